@@ -148,7 +148,7 @@ def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | 
         "per_iteration_s": {k: float(np.mean([getattr(i, k) for i in its])) if its else 0.0
                             for k in ("t_pairs_s", "t_assembly_s", "t_solve_s")},
         "pairs": int(its[-1].pairs) if its else 0, "cg_iterations": [i.solver.get("iterations") for i in its],
-        "metascans": rep.n_metascans, "targets": rep.n_targets, "queries": rep.n_queries,
+        "metascans": rep.n_metascans, "range_bias_m": rep.range_bias_m, "targets": rep.n_targets, "queries": rep.n_queries,
         "unconstrained": rep.unconstrained, "warnings": rep.warnings,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }

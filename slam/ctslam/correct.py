@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -49,7 +49,8 @@ from slam.ctslam.metascans import build_metascans, metascan_windows, spread_corr
 from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, per_profile_subset, reduce_points,
                                world_points)
 from slam.ctslam.params import SlamParams
-from slam.ctslam.semirigid import SystemParts, assemble, data_terms, input_jumps, smoothness_terms, solve_system
+from slam.ctslam.semirigid import (SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
+                                   smoothness_terms, solve_system)
 from slam.errors import SlamError
 from slam.types import Survey, Trajectory
 
@@ -78,6 +79,7 @@ class IterationStats:
     t_assembly_s: float
     t_solve_s: float
     solver: dict
+    range_bias_m: float = 0.0
 
 
 @dataclass
@@ -90,6 +92,7 @@ class SlamReport:
     n_queries: int
     n_metascans: int
     n_targets: int = 0
+    range_bias_m: float = 0.0
     metascan_stats: list[dict] = field(default_factory=list)
     metascans_unplaced: list[int] = field(default_factory=list)
     iterations: list[IterationStats] = field(default_factory=list)
@@ -194,6 +197,16 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
     return np.einsum("nij,njk->nik", E, T)
 
 
+def _means(X: np.ndarray, T: np.ndarray, idx: np.ndarray, prof: np.ndarray, offset_sensor: np.ndarray) -> np.ndarray:
+    """(len(idx), 3) world positions of the neighbourhood means of points idx (profiles prof)."""
+    return X[idx] + np.einsum("pij,pj->pi", T[prof, :3, :3], offset_sensor[idx])
+
+
+def _with_range_offset(ps: PointSet, unit: np.ndarray, xyz0: np.ndarray, bias_m: float) -> PointSet:
+    """The points with every range shortened by ``bias_m`` (moved along their rays towards the sensor)."""
+    return PointSet(xyz0 - bias_m * unit, ps.profile, ps.alpha, ps.t_s, ps.beam)
+
+
 def correct(survey: Survey, params: SlamParams, progress: Progress | None = None) -> SlamResult:
     """Continuous-time SLAM of a survey (see the module doc).
 
@@ -216,7 +229,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     report = SlamReport(params=params.model_dump(mode="json"), n_profiles=N, n_points=0, n_queries=0, n_metascans=0)
 
     t0 = time.perf_counter()
-    ps = reduce_points(P, params.voxel_m, survey.per_beam_poses)
+    ps = reduce_points(P, params.voxel_m, survey.per_beam_poses, params.edge_filter_m)
     if len(ps) == 0:
         raise SlamError("the survey has no valid points")
     T_in = survey.trajectory.T_world_sensor
@@ -227,23 +240,30 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     # pair targets: one point per voxel per short time block; queries: a few per profile
     tgt_idx = block_voxel_subset(ps, X0, params.target_voxel_m, params.target_block_s)
     q_idx = per_profile_subset(ps, params.queries_per_profile)
+    # every point of the first frame_points_s: the profiles next to the fixed profile 0 hold the frame
+    a_idx = np.nonzero(ps.t_s < params.frame_points_s)[0] if params.anchor_s > 0 else np.zeros(0, dtype=np.int64)
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
-    used = np.union1d(tgt_idx, q_idx)
+    used = np.union1d(np.union1d(tgt_idx, q_idx), a_idx)
     ps, X0 = ps.subset(used), X0[used]
-    tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
+    tgt_idx, q_idx, a_idx = (np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx),
+                             np.searchsorted(used, a_idx))
     report.wall_s["reduce"] = time.perf_counter() - t0
     n_sensor = None
     if params.metric == "plane":
         t0 = time.perf_counter()
         # neighbourhoods from the same points (one per voxel per 0.2 s block: dense over a second);
         # targets and queries both need one (the pair's normals must agree)
-        n_w, planar = estimate_normals(X0, ps.t_s, X0, ps.t_s, params.normal_radius_m,
-                                       k=params.normal_neighbours, window_s=params.normal_window_s,
-                                       workers=params.workers)
+        n_w, planar, cen_w = estimate_normals(X0, ps.t_s, X0, ps.t_s, params.normal_radius_m,
+                                              k=params.normal_neighbours, window_s=params.normal_window_s,
+                                              workers=params.workers, return_centroids=True)
         n_sensor = np.einsum("pji,pj->pi", T_in[ps.profile, :3, :3], n_w)
+        if params.pair_means:
+            # each point's neighbourhood mean, as an offset in its own sensor frame (it moves with its profile)
+            cen_offset = np.einsum("pji,pj->pi", T_in[ps.profile, :3, :3], cen_w - X0)
         tgt_idx = tgt_idx[planar[tgt_idx]]
         q_idx = q_idx[planar[q_idx]]
+        a_idx = a_idx[planar[a_idx]]
         report.wall_s["normals"] = time.perf_counter() - t0
         if len(tgt_idx) == 0:
             raise SlamError("no point has a planar neighbourhood: the point-to-plane metric cannot work "
@@ -267,6 +287,14 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
 
     t_semi = time.perf_counter()
     block_s = params.td_s / FOREST_BLOCKS_PER_TD
+    # the range offset (scanner bias): the points move along their rays, ps0 keeps the measured ones
+    bias = 0.0
+    ps0 = ps
+    xyz0 = ps.xyz_sensor_m
+    rng0 = np.linalg.norm(xyz0, axis=1)
+    unit = xyz0 / rng0[:, None]
+    origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
+    use_means = params.pair_means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
     for it in range(params.iterations):
         if params.metascan_every_iteration and it > 0:
@@ -274,6 +302,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             T = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, (1.0,), False, report, None, jumps)
             report.wall_s["metascans"] += time.perf_counter() - t0
         t0 = time.perf_counter()
+        ps = _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
         forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
         f = params.semi_rigid_d_max_factors
@@ -284,13 +313,13 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         if params.anchor_s > 0:
             # the first stretch has no past: its queries also pair with the future (everything from
             # anchor_s + td on), so that the map is tied to the first profiles, which fix the frame
-            early = np.nonzero(ps.t_s[q_idx] < params.anchor_s)[0]
+            early = np.union1d(q_idx[ps.t_s[q_idx] < params.anchor_s], a_idx)
             late = tgt_idx[ps.t_s[tgt_idx] >= params.anchor_s + params.td_s]
             if len(early) and len(late):
                 tree = cKDTree(X[late], leafsize=16, balanced_tree=False, compact_nodes=False)
-                de, je = tree.query(X[q_idx[early]], k=1, distance_upper_bound=d_max, workers=params.workers)
+                de, je = tree.query(X[early], k=1, distance_upper_bound=d_max, workers=params.workers)
                 fe = np.isfinite(de)
-                q_idx_all = np.concatenate([q_idx, q_idx[early[fe]]])
+                q_idx_all = np.concatenate([q_idx, early[fe]])
                 d = np.concatenate([d, de[fe]])
                 j = np.concatenate([j, late[je[fe]]])
                 ok = np.concatenate([ok, np.ones(int(fe.sum()), dtype=bool)])
@@ -324,7 +353,22 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         # smoothness term win exactly when the data have the most to say.)
         sigma = params.pair_sigma_m
         w = 1.0 / sigma**2
-        diag_d, rhs_d, off_ij, off_H = data_terms(X[qi], X[tj], pi, pj, w, N, params.metric, nq)
+        if params.huber_k > 0:
+            # Huber weights on the pair residual (outliers such as mixed pixels at depth edges
+            # pull with a bounded force instead of quadratically)
+            Zr = (_means(X, T, qi, pi, cen_offset) - _means(X, T, tj, pj, cen_offset)) if use_means else X[qi] - X[tj]
+            res_m = np.abs(np.einsum("pi,pi->p", nq, Zr)) if nq is not None else np.linalg.norm(Zr, axis=1)
+            kk = params.huber_k * sigma
+            w = w * np.where(res_m > kk, kk / np.maximum(res_m, 1e-300), 1.0)
+        if use_means:
+            Xq, Xt = _means(X, T, qi, pi, cen_offset), _means(X, T, tj, pj, cen_offset)
+        else:
+            Xq, Xt = X[qi], X[tj]
+        diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.metric, nq)
+        if params.estimate_range_bias:
+            Dr = X - world_points(T, origins)  # rays, sensor origin to point (length: the corrected range)
+            Dr /= np.linalg.norm(Dr, axis=1)[:, None]
+            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[qi], Dr[tj], pi, pj, w, N, params.metric, nq)
         diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, params.smooth_sigma_m,
                                                  params.smooth_sigma_rad, jumps)
         diag = diag_d + diag_s
@@ -342,8 +386,22 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s)
         A, b = assemble(parts)
         t_asm = time.perf_counter() - t0
-        x, sinfo = solve_system(A, b, parts, params.solver, params.cg_tol, params.cg_maxiter,
-                                params.coarse_profiles)
+        if params.estimate_range_bias:
+            # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
+            # with A x1 = b and A y = C solved with one preconditioner
+            prior = 1.0 / params.range_bias_prior_m**2
+            damp = 1.0 / params.damping_m**2 if params.damping_m > 0 else 0.0
+            Cf = C_b[1:].ravel()
+            xy, sinfo = solve_system(A, np.stack([b, Cf], axis=1), parts, params.solver, params.cg_tol,
+                                     params.cg_maxiter, params.coarse_profiles)
+            x1, y = xy[:, 0], xy[:, 1]
+            beta = (-e_b - prior * bias - Cf @ x1) / (h_b + prior + damp - Cf @ y)
+            x = x1 - beta * y
+            bias += float(beta)
+        else:
+            beta = 0.0
+            x, sinfo = solve_system(A, b, parts, params.solver, params.cg_tol, params.cg_maxiter,
+                                    params.coarse_profiles)
         t1 = time.perf_counter()
         delta = np.zeros((N, 6))
         delta[1:] = x.reshape(N - 1, 6)
@@ -352,14 +410,15 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         mdt, mdr, xdt = _motion_stats(delta, T)
         pairs_per_profile = (np.bincount(pi, minlength=N) + np.bincount(pj, minlength=N)).astype(float)
         st = IterationStats(it, int(len(qi)), int(len(off_ij)), mdt, mdr, xdt, float(np.sqrt(np.mean(d[ok] ** 2))),
-                            sigma, t_pairs, t_asm, t_solve, sinfo)
+                            sigma, t_pairs, t_asm, t_solve, sinfo, bias)
         report.iterations.append(st)
         log.info("ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
                  "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)", it, len(qi), mdt, mdr, st.rms_pair_m, sigma,
                  t_pairs, t_asm, t_solve, sinfo.get("iterations"))
         if progress is not None:
             progress(it + 1, params.iterations, "semi-rigid")
-        if mdt < params.convergence_m and mdr < params.convergence_rad and it >= len(f) - 1:
+        if (mdt < params.convergence_m and mdr < params.convergence_rad and abs(beta) < params.convergence_m
+                and it >= len(f) - 1):
             report.converged = True
             break
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi
@@ -381,5 +440,10 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
     T_out[:, :3, :3] = U @ Vt
     out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
+    report.range_bias_m = bias
+    if bias != 0.0:
+        # the corrected cloud without the estimated range offset
+        out = Survey(replace(P, ranges_m=(P.ranges_m.astype(np.float64) - bias).astype(np.float32)), out.trajectory,
+                     out.per_beam_poses)
     report.wall_s["total"] = time.perf_counter() - t_start
     return SlamResult(out, report)

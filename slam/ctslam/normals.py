@@ -19,8 +19,11 @@ from scipy.spatial import cKDTree
 
 def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, q_t: np.ndarray, radius_m: float,
                      k: int = 12, window_s: float = 1.0, max_curvature: float = 0.04, min_spread: float = 0.02,
-                     workers: int = -1, chunk: int = 200_000) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (Q, 3) at the query points and a (Q,) bool mask of the reliable ones.
+                     workers: int = -1, chunk: int = 200_000,
+                     return_centroids: bool = False) -> tuple[np.ndarray, ...]:
+    """Unit normals (Q, 3) at the query points and a (Q,) bool mask of the reliable ones
+    (and, with ``return_centroids``, the (Q, 3) mean of each neighbourhood: a point on the local
+    plane with the noise of its neighbours averaged).
 
     Parameters
     ----------
@@ -35,8 +38,9 @@ def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, 
     Q = len(q_xyz)
     normals = np.zeros((Q, 3))
     ok = np.zeros(Q, dtype=bool)
+    centroids = np.array(q_xyz, dtype=float, copy=True)
     if Q == 0 or len(src_xyz) == 0:
-        return normals, ok
+        return (normals, ok, centroids) if return_centroids else (normals, ok)
     t0 = min(float(src_t.min()), float(q_t.min()))
     s_order = np.argsort(src_t, kind="stable")
     s_blk = np.floor((src_t[s_order] - t0) / window_s).astype(np.int64)
@@ -73,4 +77,5 @@ def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, 
             good &= (lam[:, 0] / tot <= max_curvature) & (lam[:, 1] / tot >= min_spread)
             normals[qi] = vec[:, :, 0]
             ok[qi] = good
-    return normals, ok
+            centroids[qi] = np.where((cnt > 0)[:, None], mean, q_xyz[qi])
+    return (normals, ok, centroids) if return_centroids else (normals, ok)

@@ -60,15 +60,43 @@ def voxel_keys(profile: np.ndarray, xyz: np.ndarray, voxel_m: float) -> np.ndarr
     return (profile.astype(np.int64) << 48) | (g[:, 0] << 32) | (g[:, 1] << 16) | g[:, 2]
 
 
-def reduce_points(profiles: Profiles, voxel_m: float, per_beam: bool) -> PointSet:
+def depth_edges(ranges_m: np.ndarray, edge_m: float) -> np.ndarray:
+    """(N, B) bool: beams that float between two surfaces at a depth edge (mixed pixels).
+
+    A beam whose footprint straddles a near and a far surface returns a range in between: a
+    point off both surfaces, always on the same side of them for a given viewpoint, which biases
+    the registration (and a range-offset estimate). Its signature in the profile: it differs from
+    BOTH neighbours by more than ``edge_m``, in the same direction (between them), while each
+    neighbour continues its own surface (its gap to the next beam outward is less than half of
+    that). A slanted plane, whose ranges also change quickly from beam to beam, changes by similar
+    steps along several beams and is kept; the last real points on either side of the edge are
+    kept. Beams next to a missing return are not judged.
+    """
+    r = np.asarray(ranges_m, dtype=np.float64)
+    out = np.zeros(r.shape, dtype=bool)
+    if edge_m <= 0 or r.shape[1] < 5:
+        return out
+    g = np.diff(r, axis=1)  # g[:, b] = r[b + 1] - r[b]
+    gl, gr = g[:, 1:-2], g[:, 2:-1]  # gaps left and right of beams 2 .. B-3
+    ol, orr = np.abs(g[:, :-3]), np.abs(g[:, 3:])  # the next gaps outward
+    with np.errstate(invalid="ignore"):
+        small = np.minimum(np.abs(gl), np.abs(gr))
+        out[:, 2:-2] = (small > edge_m) & (np.sign(gl) == np.sign(gr)) & (ol < 0.5 * small) & (orr < 0.5 * small)
+    return out
+
+
+def reduce_points(profiles: Profiles, voxel_m: float, per_beam: bool, edge_m: float = 0.0) -> PointSet:
     """The valid points of every profile, reduced to one per voxel of ``voxel_m`` in the scan
     plane (the first beam of each voxel, so that the choice does not depend on the pose).
+    With ``edge_m`` > 0 the beams at depth edges (:func:`depth_edges`) are left out first.
 
     The reduction happens once, in sensor coordinates: within one profile the grid in the sensor
     frame and one in the world frame differ by a rigid motion only.
     """
     valid = np.isfinite(profiles.ranges_m)
     valid &= (profiles.ranges_m >= profiles.range_min_m) & (profiles.ranges_m <= profiles.range_max_m)
+    if edge_m > 0:
+        valid &= ~depth_edges(profiles.ranges_m, edge_m)
     n_idx, b_idx = np.nonzero(valid)
     r = profiles.ranges_m[n_idx, b_idx].astype(float)
     a = profiles.angles_rad[b_idx]

@@ -75,6 +75,11 @@ class SlamParams(BaseModel):
     )
     # --- point reduction and pairs ------------------------------------------------------------
     voxel_m: float = Field(0.05, gt=0, description="point reduction: one point per voxel per profile and per metascan, m")
+    edge_filter_m: float = Field(
+        0.05, ge=0,
+        description="leave out beams that float between two surfaces at a depth edge of their profile (mixed "
+        "pixels: farther than this from both neighbours, m; see pairs.depth_edges; 0: keep every beam)",
+    )
     normal_radius_m: float = Field(0.2, gt=0, description="neighbourhood radius of the surface normals, m")
     normal_neighbours: int = Field(24, ge=5, description="neighbours (at most) of a surface normal")
     normal_max_angle_deg: float = Field(
@@ -86,6 +91,17 @@ class SlamParams(BaseModel):
     queries_per_profile: int = Field(32, ge=1, description="semi-rigid query points per profile (evenly spread)")
     # --- semi-rigid stage ---------------------------------------------------------------------
     pair_sigma_m: float = Field(0.01, gt=0, description="standard deviation of a pair's residual, m (its weight)")
+    pair_means: bool = Field(
+        True,
+        description="point-to-plane pairs measure between the means of the two points' neighbourhoods (from the normal "
+        "estimation, fixed in each point's sensor frame) instead of between the two noisy points: the range noise "
+        "of single points averaged out (point-to-plane metric only)",
+    )
+    huber_k: float = Field(
+        0.0, ge=0,
+        description="robust pair weights: a pair whose residual exceeds huber_k x pair_sigma_m is down-weighted "
+        "(Huber); 0: every pair counts fully",
+    )
     smooth_sigma_m: float = Field(
         0.001, gt=0,
         description="smoothness: random-walk intensity of the correction's translation, m/sqrt(s) "
@@ -105,10 +121,23 @@ class SlamParams(BaseModel):
         "it had a prior of this standard deviation, m (0: none; no effect on the converged solution)",
     )
     damping_rad: float = Field(0.01, gt=0, description="... and its rotation, rad")
+    estimate_range_bias: bool = Field(
+        True,
+        description="estimate a constant offset of every measured range (the scanner's systematic error, e.g. "
+        "the LMS141's up to +-30 mm) as one more unknown of the semi-rigid system; the corrected cloud has it removed",
+    )
+    range_bias_prior_m: float = Field(
+        0.03, gt=0, description="standard deviation of the prior on the range offset (centred on 0), m"
+    )
     anchor_s: float = Field(
         8.0, ge=0,
         description="queries of the first anchor_s seconds also pair with the future (from anchor_s + td on): they "
         "have no past, and without them the map is tied to the first profile, which fixes the frame, only weakly",
+    )
+    frame_points_s: float = Field(
+        0.0, ge=0,
+        description="every point (not only the queries) of the profiles of the first frame_points_s seconds pairs "
+        "with the future like the anchor queries: the fixed profile 0 and its neighbours hold the map's frame",
     )
     jump_m: float = Field(
         0.005, ge=0,

@@ -87,16 +87,18 @@ class SystemParts:
     rhs: np.ndarray
 
 
-def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w: float, N: int,
+def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w: float | np.ndarray, N: int,
                metric: str = "point", nq: np.ndarray | None = None):
     """Blocks of the point pairs (p of profile pi, q of profile pj), vectorised over pairs.
 
     ``metric`` "point": residual Z = p - q (3 components); "plane": nq.Z along the normal nq of the
-    target q. Returns diag (N, 6, 6), rhs (N, 6), off_ij (G, 2), off_H (G, 6, 6).
+    target q. ``w``: the pairs' weight (1/m^2), one for all or (P,) per pair.
+    Returns diag (N, 6, 6), rhs (N, 6), off_ij (G, 2), off_H (G, 6, 6).
     """
     Z = xp - xq
     u = 0.5 * (xp + xq)
-    mom = geo.summands(metric, u, Z, nq) * w
+    w = np.asarray(w, dtype=float)
+    mom = geo.summands(metric, u, Z, nq) * (w[:, None] if w.ndim == 1 else w)
     Si = geo.group_sums(pi, mom, N)
     Sj = geo.group_sums(pj, mom, N)
     Hi, gi, _ = geo.to_normal(metric, Si)
@@ -111,6 +113,47 @@ def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w
     Hg, _, _ = geo.to_normal(metric, Sg)
     off_ij = np.stack([uk // N, uk % N], axis=1)
     return diag, rhs, off_ij, Hg
+
+
+def range_offset_terms(xp: np.ndarray, xq: np.ndarray, dp: np.ndarray, dq: np.ndarray, pi: np.ndarray,
+                       pj: np.ndarray, w: float | np.ndarray, N: int, metric: str = "point",
+                       nq: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+    """How one more unknown, a constant offset beta of every measured range (m), enters the pairs.
+
+    A range offset moves every point along its own ray: p(beta) = p - beta d_p with d_p the unit
+    ray direction in the world frame (sensor origin to point). The residual of a pair becomes
+    Z + M(u) (delta_i - delta_j) + g beta with g = -(d_p - d_q) ("point") or g = -n.(d_p - d_q)
+    ("plane"). Points seen from different places and angles move differently, so the offset is
+    observable whenever the trajectory views the surfaces from varied ranges and incidences.
+
+    Parameters
+    ----------
+    xp, xq : (P, 3) the pair's points (world, m); dp, dq : (P, 3) their unit ray directions.
+    pi, pj : (P,) profiles of p and q; w : pair weight (1/m^2), scalar or (P,); N : profiles.
+    metric, nq : as in :func:`data_terms`.
+
+    Returns
+    -------
+    C : (N, 6) the coupling column of beta with every profile's delta (the normal-equation block),
+    h : float, sum of w g^2 (1/m^2 per m^2 of offset), e : float, sum of w g.Z (the gradient part).
+    """
+    Z = xp - xq
+    u = 0.5 * (xp + xq)
+    w = np.broadcast_to(np.asarray(w, dtype=float), (len(Z),))
+    if metric == "plane":
+        g = -np.einsum("pi,pi->p", nq, dp - dq)
+        Jg = np.concatenate([nq, geo.cross(u, nq)], axis=1) * (w * g)[:, None]
+        h = float(np.dot(w * g, g))
+        e = float(np.dot(w * g, np.einsum("pi,pi->p", nq, Z)))
+    else:
+        g = -(dp - dq)
+        Jg = np.concatenate([g, geo.cross(u, g)], axis=1) * w[:, None]
+        h = float(np.einsum("p,pi,pi->", w, g, g))
+        e = float(np.einsum("p,pi,pi->", w, g, Z))
+    C = np.empty((N, 6))
+    for c in range(6):  # a loop over the 6 components, not over pairs
+        C[:, c] = np.bincount(pi, weights=Jg[:, c], minlength=N) - np.bincount(pj, weights=Jg[:, c], minlength=N)
+    return C, h, e
 
 
 JUMP_WINDOW = 5
@@ -307,7 +350,8 @@ class TwoLevelPreconditioner:
 
 def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: str, tol: float,
                  maxiter: int, coarse_spacing: int = 0) -> tuple[np.ndarray, dict]:
-    """Solve A x = b; returns x and solver information (method, iterations, residual, times).
+    """Solve A x = b (b (n,) or (n, m): several right-hand sides, one factorisation); returns x
+    (shaped like b) and solver information (method, iterations, residual, times).
 
     ``cg`` uses the band preconditioner, plus the coarse space of :class:`TwoLevelPreconditioner`
     when ``coarse_spacing`` > 0 (a knot every that many profiles).
@@ -334,12 +378,22 @@ def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: st
         def cb(_xk):
             count[0] += 1
 
-        x, code = spla.cg(A, b, rtol=tol, atol=0.0, maxiter=maxiter, M=Mop, callback=cb)
-        info["iterations"] = count[0]
-        info["converged"] = code == 0
+        cols = b[:, None] if b.ndim == 1 else b
+        xs, its, conv = [], [], True
+        for c in range(cols.shape[1]):  # one CG per right-hand side, one preconditioner for all
+            count[0] = 0
+            xc, code = spla.cg(A, cols[:, c], rtol=tol, atol=0.0, maxiter=maxiter, M=Mop, callback=cb)
+            xs.append(xc)
+            its.append(count[0])
+            conv &= code == 0
+        x = xs[0] if b.ndim == 1 else np.stack(xs, axis=1)
+        info["iterations"] = its[0]
+        if len(its) > 1:
+            info["iterations_per_rhs"] = its
+        info["converged"] = bool(conv)
     else:
         raise SlamError(f"unknown semi-rigid solver {method!r}; use 'cg' or 'splu'")
-    res = np.linalg.norm(A @ x - b) / max(np.linalg.norm(b), 1e-300)
+    res = np.linalg.norm(A @ x - b) / max(np.linalg.norm(b), 1e-300)  # (Frobenius over columns)
     info["relative_residual"] = float(res)
     info["solve_s"] = time.perf_counter() - t0
     info["nnz"] = int(A.nnz)

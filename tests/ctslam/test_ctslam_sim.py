@@ -8,6 +8,7 @@ of the smoothness term by 1/sqrt(0.1) (the same correction then costs the same, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -23,12 +24,13 @@ from slam.ctslam import SlamParams, correct
 from slam.io.bag import read_recording
 from slam.io.survey_io import read_survey, write_survey
 from slam.io.tum import read_tum
-from slam.types import Trajectory
+from slam.types import Survey, Trajectory
 
 SCALE = 0.1
 PARAMS = SlamParams(td_s=4.0 * SCALE, k=40, l=40, smooth_sigma_m=0.001 / SCALE**0.5,
                     smooth_sigma_rad=0.0001 / SCALE**0.5, normal_neighbours=12, metascan_queries=300,
-                    metascan_d_max_factors=(1.0,), iterations=10, anchor_s=8.0 * SCALE)
+                    metascan_d_max_factors=(1.0,), iterations=10, anchor_s=8.0 * SCALE,
+                    normal_window_s=1.0 * SCALE)
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +83,26 @@ def test_linear_distortion_is_reduced(sim, spec):
     assert pos.max() < 0.01, pos.max()
     assert rot.max() < 0.1, rot.max()
     assert res.report.iterations and res.report.iterations[-1].mean_dt_m < 1e-3
+
+
+def test_a_constant_range_offset_is_estimated_and_removed(sim):
+    """The scanner measures every range 20 mm too long: the semi-rigid step finds the offset and
+    the corrected cloud is without it."""
+    survey, truth = sim
+    P = survey.profiles
+    biased = Survey(dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory,
+                    survey.per_beam_poses)
+    res = correct(biased, PARAMS)
+    assert res.report.range_bias_m == pytest.approx(0.02, abs=0.002)
+    pos, _ = _errors(res.survey.trajectory, truth)
+    assert pos.max() < 0.005, pos.max()
+    ok = np.isfinite(P.ranges_m)
+    dr = res.survey.profiles.ranges_m[ok].astype(float) - P.ranges_m[ok]
+    assert np.abs(dr).max() < 0.002
+    assert [it.range_bias_m for it in res.report.iterations][-1] == res.report.range_bias_m
+    off = correct(biased, PARAMS.model_copy(update={"estimate_range_bias": False}))
+    assert off.report.range_bias_m == 0.0
+    np.testing.assert_array_equal(off.survey.profiles.ranges_m, biased.profiles.ranges_m)
 
 
 def test_rigid_offset_of_one_stretch_is_recovered(sim):
