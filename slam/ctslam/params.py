@@ -201,21 +201,27 @@ def _preset(name: str, description: str, paper_k: int, paper_l: int, paper_it: i
 
 
 _SINE = dict(metascan_iterations=0, sequential=False, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
-             semi_rigid_d_max_factors=(2.0, 2.0, 1.5, 1.5, 1.0), iterations=15)
+             semi_rigid_d_max_factors=(2.0, 2.0, 1.5, 1.5, 1.0), iterations=15, td_s=1.0)
 """Our values for sinusoidal distortions: no metascan stage (a metascan of several seconds is not
 rigid under a wave of 6-12 s), a softer smoothness term (the wave's velocity of 0.1-0.2 m/s must be
-allowed) and a coarse-to-fine d_max in the semi-rigid step (the wave moves passes up to twice its
-amplitude apart)."""
+allowed), a coarse-to-fine d_max in the semi-rigid step (the wave moves passes up to twice its
+amplitude apart) and td = 1 s (pairs closer in the wave's phase; Multiline sine z wn 20, p95 to the
+surface: td 4 s 0.0375 m, 2 s 0.0342, 1 s 0.0324, 0.5 s 0.0380). The LM damping stays: without it
+the soft smoothness lets the whole map drift off profile 0.
+
+The linear presets run without the damping: it resists a motion of the whole map (every profile
+pays for it), so a map that the metascan stage left a few mm off the first metascan is pulled back
+only a little per iteration (undistorted Circle 10.4 -> 5.2 mm, Multiline linear x 9.3 -> 6.9 mm)."""
 
 PRESETS: dict[str, SlamPreset] = {
     p.name: p
     for p in (
         _preset("circle", "Circle (15,194 profiles), Table 1: k=100, l=200, 200 iterations", 100, 200, 200,
-                iterations=30),
+                iterations=30, damping_m=0.0),
         _preset("circle-sine", "Circle with a sinusoid (Table 1: k=100, l=200, 200 iterations)", 100, 200, 200,
                 **_SINE),
         _preset("multiline", "Multiline (12,321 profiles), Table 1: k=400, l=400, 200 iterations", 400, 400, 200,
-                iterations=30),
+                iterations=30, damping_m=0.0),
         _preset("multiline-sine", "Multiline with a sinusoid (Table 1: k=400, l=400, 200 iterations)", 400, 400, 200,
                 **_SINE),
         _preset("x-a", "X (8,400 profiles), Table 1 first row: k=4200, l=4200, 50 iterations", 4200, 4200, 50,
