@@ -111,6 +111,8 @@ def register(app: typer.Typer) -> None:
              f"iteration(s){' (converged)' if rep.converged else ''}"
              + (f", last: {last.pairs} pairs, mean change {last.mean_dt_m:.2e} m" if last else "")
              + f"; {rep.wall_s.get('total', 0.0):.1f} s")
+        if params.estimate_range_bias and its:
+            echo(f"  range offset of the scanner: {1000 * rep.range_bias_m:+.1f} mm (removed from the corrected cloud)")
         for w in rep.warnings:
             echo(f"  warning: {w}")
         echo(f"  {run.out_dir}/ (trajectory.tum, cloud.ply, survey.json, slam.json)")
