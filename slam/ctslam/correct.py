@@ -395,9 +395,17 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             xy, sinfo = solve_system(A, np.stack([b, Cf], axis=1), parts, params.solver, params.cg_tol,
                                      params.cg_maxiter, params.coarse_profiles)
             x1, y = xy[:, 0], xy[:, 1]
-            beta = (-e_b - prior * bias - Cf @ x1) / (h_b + prior + damp - Cf @ y)
+            schur = h_b + prior + damp - Cf @ y
+            if schur > 4.0 * prior:
+                beta = float((-e_b - prior * bias - Cf @ x1) / schur)
+                # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
+                # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
+                lim = 3.0 * params.range_bias_prior_m
+                beta = float(np.clip(bias + beta, -lim, lim) - bias)
+            else:
+                beta = 0.0  # the data barely see the offset (less than 3x the prior's information)
             x = x1 - beta * y
-            bias += float(beta)
+            bias += beta
         else:
             beta = 0.0
             x, sinfo = solve_system(A, b, parts, params.solver, params.cg_tol, params.cg_maxiter,
@@ -440,6 +448,13 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
     T_out[:, :3, :3] = U @ Vt
     out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
+    lim = 3.0 * params.range_bias_prior_m
+    if params.estimate_range_bias and abs(bias) >= lim * (1 - 1e-9):
+        msg = (f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_bias_prior_m): the pairs do not "
+               f"determine it; the corrected cloud keeps the measured ranges")
+        log.warning("ct-SLAM: %s", msg)
+        report.warnings.append(msg)
+        bias = 0.0
     report.range_bias_m = bias
     if bias != 0.0:
         # the corrected cloud without the estimated range offset

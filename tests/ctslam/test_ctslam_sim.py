@@ -105,6 +105,19 @@ def test_a_constant_range_offset_is_estimated_and_removed(sim):
     np.testing.assert_array_equal(off.survey.profiles.ranges_m, biased.profiles.ranges_m)
 
 
+def test_a_range_offset_beyond_its_limit_is_reported_and_not_applied(sim):
+    """The offset is held within 3 prior sigmas; one that runs to the limit is not trusted."""
+    survey, _ = sim
+    P = survey.profiles
+    biased = Survey(dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory,
+                    survey.per_beam_poses)
+    res = correct(biased, PARAMS.model_copy(update={"range_bias_prior_m": 0.005, "iterations": 3}))
+    assert max(abs(it.range_bias_m) for it in res.report.iterations) == pytest.approx(0.015)
+    assert res.report.range_bias_m == 0.0
+    assert any("range offset ran to its limit" in w for w in res.report.warnings)
+    np.testing.assert_array_equal(res.survey.profiles.ranges_m, biased.profiles.ranges_m)
+
+
 def test_rigid_offset_of_one_stretch_is_recovered(sim):
     survey, truth = sim
     N = len(survey)
