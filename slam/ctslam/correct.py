@@ -240,14 +240,11 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     # pair targets: one point per voxel per short time block; queries: a few per profile
     tgt_idx = block_voxel_subset(ps, X0, params.target_voxel_m, params.target_block_s)
     q_idx = per_profile_subset(ps, params.queries_per_profile)
-    # every point of the first frame_points_s: the profiles next to the fixed profile 0 hold the frame
-    a_idx = np.nonzero(ps.t_s < params.frame_points_s)[0] if params.anchor_s > 0 else np.zeros(0, dtype=np.int64)
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
-    used = np.union1d(np.union1d(tgt_idx, q_idx), a_idx)
+    used = np.union1d(tgt_idx, q_idx)
     ps, X0 = ps.subset(used), X0[used]
-    tgt_idx, q_idx, a_idx = (np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx),
-                             np.searchsorted(used, a_idx))
+    tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0
     n_sensor = None
     if params.metric == "plane":
@@ -263,7 +260,6 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             cen_offset = np.einsum("pji,pj->pi", T_in[ps.profile, :3, :3], cen_w - X0)
         tgt_idx = tgt_idx[planar[tgt_idx]]
         q_idx = q_idx[planar[q_idx]]
-        a_idx = a_idx[planar[a_idx]]
         report.wall_s["normals"] = time.perf_counter() - t0
         if len(tgt_idx) == 0:
             raise SlamError("no point has a planar neighbourhood: the point-to-plane metric cannot work "
@@ -291,8 +287,8 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     bias = 0.0
     ps0 = ps
     xyz0 = ps.xyz_sensor_m
-    rng0 = np.linalg.norm(xyz0, axis=1)
-    unit = xyz0 / rng0[:, None]
+    unit = xyz0 / np.linalg.norm(xyz0, axis=1)[:, None]
+    bias_lim = 3.0 * params.range_bias_prior_m
     origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
     use_means = params.pair_means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
@@ -302,7 +298,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             T = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, (1.0,), False, report, None, jumps)
             report.wall_s["metascans"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        ps = _with_range_offset(ps0, unit, xyz0, bias)
+        ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
         forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
         f = params.semi_rigid_d_max_factors
@@ -313,13 +309,13 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         if params.anchor_s > 0:
             # the first stretch has no past: its queries also pair with the future (everything from
             # anchor_s + td on), so that the map is tied to the first profiles, which fix the frame
-            early = np.union1d(q_idx[ps.t_s[q_idx] < params.anchor_s], a_idx)
+            early = np.nonzero(ps.t_s[q_idx] < params.anchor_s)[0]
             late = tgt_idx[ps.t_s[tgt_idx] >= params.anchor_s + params.td_s]
             if len(early) and len(late):
                 tree = cKDTree(X[late], leafsize=16, balanced_tree=False, compact_nodes=False)
-                de, je = tree.query(X[early], k=1, distance_upper_bound=d_max, workers=params.workers)
+                de, je = tree.query(X[q_idx[early]], k=1, distance_upper_bound=d_max, workers=params.workers)
                 fe = np.isfinite(de)
-                q_idx_all = np.concatenate([q_idx, early[fe]])
+                q_idx_all = np.concatenate([q_idx, q_idx[early[fe]]])
                 d = np.concatenate([d, de[fe]])
                 j = np.concatenate([j, late[je[fe]]])
                 ok = np.concatenate([ok, np.ones(int(fe.sum()), dtype=bool)])
@@ -353,22 +349,17 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         # smoothness term win exactly when the data have the most to say.)
         sigma = params.pair_sigma_m
         w = 1.0 / sigma**2
-        if params.huber_k > 0:
-            # Huber weights on the pair residual (outliers such as mixed pixels at depth edges
-            # pull with a bounded force instead of quadratically)
-            Zr = (_means(X, T, qi, pi, cen_offset) - _means(X, T, tj, pj, cen_offset)) if use_means else X[qi] - X[tj]
-            res_m = np.abs(np.einsum("pi,pi->p", nq, Zr)) if nq is not None else np.linalg.norm(Zr, axis=1)
-            kk = params.huber_k * sigma
-            w = w * np.where(res_m > kk, kk / np.maximum(res_m, 1e-300), 1.0)
         if use_means:
             Xq, Xt = _means(X, T, qi, pi, cen_offset), _means(X, T, tj, pj, cen_offset)
         else:
             Xq, Xt = X[qi], X[tj]
         diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.metric, nq)
         if params.estimate_range_bias:
-            Dr = X - world_points(T, origins)  # rays, sensor origin to point (length: the corrected range)
+            # unit rays, sensor origin to point, of the pairs' two points
+            pq = np.concatenate([qi, tj])
+            Dr = X[pq] - world_points(T, origins.subset(pq))
             Dr /= np.linalg.norm(Dr, axis=1)[:, None]
-            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[qi], Dr[tj], pi, pj, w, N, params.metric, nq)
+            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[:len(qi)], Dr[len(qi):], pi, pj, w, N, params.metric, nq)
         diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, params.smooth_sigma_m,
                                                  params.smooth_sigma_rad, jumps)
         diag = diag_d + diag_s
@@ -400,8 +391,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
                 beta = float((-e_b - prior * bias - Cf @ x1) / schur)
                 # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
                 # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
-                lim = 3.0 * params.range_bias_prior_m
-                beta = float(np.clip(bias + beta, -lim, lim) - bias)
+                beta = float(np.clip(bias + beta, -bias_lim, bias_lim) - bias)
             else:
                 beta = 0.0  # the data barely see the offset (less than 3x the prior's information)
             x = x1 - beta * y
@@ -448,8 +438,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
     T_out[:, :3, :3] = U @ Vt
     out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
-    lim = 3.0 * params.range_bias_prior_m
-    if params.estimate_range_bias and abs(bias) >= lim * (1 - 1e-9):
+    if params.estimate_range_bias and abs(bias) >= bias_lim * (1 - 1e-9):
         msg = (f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_bias_prior_m): the pairs do not "
                f"determine it; the corrected cloud keeps the measured ranges")
         log.warning("ct-SLAM: %s", msg)

@@ -97,11 +97,6 @@ class SlamParams(BaseModel):
         "estimation, fixed in each point's sensor frame) instead of between the two noisy points: the range noise "
         "of single points averaged out (point-to-plane metric only)",
     )
-    huber_k: float = Field(
-        0.0, ge=0,
-        description="robust pair weights: a pair whose residual exceeds huber_k x pair_sigma_m is down-weighted "
-        "(Huber); 0: every pair counts fully",
-    )
     smooth_sigma_m: float = Field(
         0.001, gt=0,
         description="smoothness: random-walk intensity of the correction's translation, m/sqrt(s) "
@@ -133,11 +128,6 @@ class SlamParams(BaseModel):
         8.0, ge=0,
         description="queries of the first anchor_s seconds also pair with the future (from anchor_s + td on): they "
         "have no past, and without them the map is tied to the first profile, which fixes the frame, only weakly",
-    )
-    frame_points_s: float = Field(
-        0.0, ge=0,
-        description="every point (not only the queries) of the profiles of the first frame_points_s seconds pairs "
-        "with the future like the anchor queries: the fixed profile 0 and its neighbours hold the map's frame",
     )
     jump_m: float = Field(
         0.005, ge=0,
