@@ -70,7 +70,8 @@ def register(app: typer.Typer) -> None:
         inp: Path = typer.Argument(..., metavar="IN", help="Survey folder (trajectory.tum + cloud.ply)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
         preset: Optional[str] = typer.Option(
-            None, "--preset", help="circle, multiline, multiline-sine, x-a, x-b (our values) or NAME:paper "
+            None, "--preset", help="circle, multiline, multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine "
+            "(our values) or NAME:paper "
             "(Table 1: k, l, iterations as published)."),
         k: Optional[int] = typer.Option(None, "--k", help="A metascan every k profiles."),
         l: Optional[int] = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),

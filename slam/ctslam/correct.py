@@ -50,7 +50,7 @@ from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, per_pro
                                world_points)
 from slam.ctslam.params import SlamParams
 from slam.ctslam.semirigid import (SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
-                                   smoothness_terms, solve_system)
+                                   smoothness_terms, solve_system, accel_terms)
 from slam.errors import SlamError
 from slam.types import Survey, Trajectory
 
@@ -363,6 +363,11 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, params.smooth_sigma_m,
                                                  params.smooth_sigma_rad, jumps)
         diag = diag_d + diag_s
+        sub2 = None
+        if params.accel_sigma_m > 0 and params.accel_sigma_rad > 0:
+            diag_a, sub_a, sub2, rhs_a, _ = accel_terms(T, T_input, stamps_rel, params.accel_sigma_m,
+                                                        params.accel_sigma_rad, jumps)
+            diag, sub, rhs_s = diag + diag_a, sub + sub_a, rhs_s + rhs_a
         if params.damping_m > 0:
             # Levenberg-Marquardt damping of the step, in the sensor's own terms (its displacement
             # d + w x t and its rotation w): directions the data barely see (e.g. the whole map
@@ -374,7 +379,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             J[:, 3:, 3:] = np.eye(3)
             lam = np.concatenate([np.full(3, 1 / params.damping_m**2), np.full(3, 1 / params.damping_rad**2)])
             diag = diag + np.einsum("nki,k,nkj->nij", J, lam, J)
-        parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s)
+        parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
         A, b = assemble(parts)
         t_asm = time.perf_counter() - t0
         if params.estimate_range_bias:

@@ -105,6 +105,13 @@ class SlamParams(BaseModel):
     smooth_sigma_rad: float = Field(
         0.0001, gt=0, description="smoothness: random-walk intensity of the correction's rotation, rad/sqrt(s)"
     )
+    accel_sigma_m: float = Field(
+        0.0, ge=0,
+        description="second-order smoothness: white-noise intensity of the correction's acceleration, m/s^1.5 (0: "
+        "off). A constant drift then costs nothing, so where the data are weak (the first and last seconds) the "
+        "correction continues the drift of its neighbours instead of stopping (semirigid.accel_terms)",
+    )
+    accel_sigma_rad: float = Field(0.0, ge=0, description="... of the correction's angular acceleration, rad/s^1.5")
     semi_rigid_d_max_factors: tuple[float, ...] = Field(
         (1.0,),
         description="coarse-to-fine d_max of the semi-rigid iterations: iteration i uses d_max_m times factor i "
@@ -157,6 +164,9 @@ class SlamParams(BaseModel):
             raise ValueError(
                 f"l={self.l} < k={self.k}: metascans of l profiles every k profiles leave gaps; use l >= k"
             )
+        if (self.accel_sigma_m > 0) != (self.accel_sigma_rad > 0):
+            raise ValueError("accel_sigma_m and accel_sigma_rad switch the second-order smoothness on together: "
+                             "give both > 0 (or both 0: off)")
         for name in ("metascan_d_max_factors", "semi_rigid_d_max_factors"):
             f = getattr(self, name)
             if not f or any(x <= 0 for x in f):
@@ -197,32 +207,54 @@ rigid under a wave of 6-12 s), a softer smoothness term (the wave's velocity of 
 allowed), a coarse-to-fine d_max in the semi-rigid step (the wave moves passes up to twice its
 amplitude apart) and td = 1 s (pairs closer in the wave's phase; Multiline sine z wn 20, p95 to the
 surface: td 4 s 0.0375 m, 2 s 0.0342, 1 s 0.0324, 0.5 s 0.0380). The LM damping stays: without it
-the soft smoothness lets the whole map drift off profile 0.
+the soft smoothness lets the whole map drift off profile 0. ``multiline-sine40`` (Table 1 "sine 2",
+waves of 12 s) uses these values as they are."""
 
-The linear presets run without the damping: it resists a motion of the whole map (every profile
-pays for it), so a map that the metascan stage left a few mm off the first metascan is pulled back
-only a little per iteration (undistorted Circle 10.4 -> 5.2 mm, Multiline linear x 9.3 -> 6.9 mm)."""
+_SINE_ACCEL = dict(_SINE, smooth_sigma_m=0.1, smooth_sigma_rad=0.01, accel_sigma_m=0.003, accel_sigma_rad=0.001)
+"""Waves of 25 s and longer (Multiline wn 20, Circle wn 12.5): the second-order smoothness
+(``accel_sigma_*``) with a weak first-order term. The first-order term holds the correction
+constant where the data are weak, which left the map of Multiline sine z wn 20 10-20 mm off
+profile 0 (the wave's slope at the start); the second-order one continues the wave's slope there
+(surface p95 0.0324 -> 0.0271 m, max position error 0.104 -> 0.048 m). It is too stiff for the
+12-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
+0.01), which therefore keep :data:`_SINE`."""
+
+_LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
+               accel_sigma_m=2e-5, accel_sigma_rad=2e-5)
+"""Our values for linear drifts (and no distortion): the second-order smoothness, stiff, and a weak
+first-order term. A drift constant in time costs the second-order term nothing, so the drift of
+the weakly observed first and last seconds is continued from their neighbours instead of being
+left in (the first-order term alone, 1 mm/sqrt(s): Circle linear x 1 m max position error 16.6 mm,
+the map 13 mm off profile 0 and the last 5% another 8 mm off; with it 0.8 mm). Stiff, it also keeps
+the pairs' noise out of the trajectory (undistorted Circle 5.2 -> 1.2 mm). The rotation term is
+10x softer than stiff (2e-5, not 2e-6 rad/s^1.5): a heading offset about the sensor's own axis
+turns with the wrist roll in the world frame (Multiline linear yaw 5 deg: max orientation error
+0.366 deg at 2e-6, 0.060 at 2e-5). No LM damping: it resists a motion of the whole map (every
+profile pays for it), so a map that the metascan stage left a few mm off the first metascan was
+pulled back only a little per iteration (undistorted Circle, first-order term alone: 10.4 -> 5.2 mm)."""
 
 PRESETS: dict[str, SlamPreset] = {
     p.name: p
     for p in (
         _preset("circle", "Circle (15,194 profiles), Table 1: k=100, l=200, 200 iterations", 100, 200, 200,
-                iterations=30, damping_m=0.0),
+                **_LINEAR),
         _preset("circle-sine", "Circle with a sinusoid (Table 1: k=100, l=200, 200 iterations)", 100, 200, 200,
-                **_SINE),
+                **_SINE_ACCEL),
         _preset("multiline", "Multiline (12,321 profiles), Table 1: k=400, l=400, 200 iterations", 400, 400, 200,
-                iterations=30, damping_m=0.0),
-        _preset("multiline-sine", "Multiline with a sinusoid (Table 1: k=400, l=400, 200 iterations)", 400, 400, 200,
-                **_SINE),
+                **_LINEAR),
+        _preset("multiline-sine", "Multiline with a sinusoid of wavenumber about 20 (Table 1 sine 1: k=400, l=400, "
+                "200 iterations)", 400, 400, 200, **_SINE_ACCEL),
+        _preset("multiline-sine40", "Multiline with a sinusoid of wavenumber about 40 (Table 1 sine 2: k=400, l=400, "
+                "200 iterations)", 400, 400, 200, **_SINE),
         _preset("x-a", "X (8,400 profiles), Table 1 first row: k=4200, l=4200, 50 iterations", 4200, 4200, 50,
-                iterations=20),
+                **dict(_LINEAR, iterations=20)),
         _preset("x-b", "X (8,400 profiles), Table 1 second row: k=250, l=500, 100 iterations", 250, 500, 100,
-                iterations=30),
+                **_LINEAR),
     )
 }
 
 
-PRESET_ORDER = ("circle", "multiline", "multiline-sine", "x-a", "x-b", "circle-sine")
+PRESET_ORDER = ("circle", "multiline", "multiline-sine", "multiline-sine40", "x-a", "x-b", "circle-sine")
 """The order presets are listed in messages (the Table 1 rows first)."""
 assert set(PRESET_ORDER) == set(PRESETS)
 

@@ -48,6 +48,15 @@ The defaults (1 mm/sqrt(s), 0.1 mrad/sqrt(s)) keep noise out of the trajectory a
 through; a wave of 0.1-0.2 m/s (the paper's sinusoids) needs about ten times softer values
 (the ``*-sine`` presets).
 
+Second order (optional, ``accel_terms``). The first-order term charges a drift: where the data
+are weak (the first and last seconds, a standstill, a stretch that sees little) it holds the
+correction CONSTANT, so the drift accumulated there is left in and the map ends up offset
+against profile 0 by the drift of those seconds. The second-order term penalises the change of
+the correction's velocity instead (white noise on its acceleration): an offset and a constant
+drift are free, and weakly observed stretches continue the drift of their neighbours. With it
+the first-order term can be weak. It adds a second sub-diagonal block (i+2, i) to the system
+(``SystemParts.sub2``); the banded preconditioner then has bandwidth 17.
+
 Solve. The system is block-tridiagonal (smoothness, data of each profile with itself) plus
 long-range blocks (pairs between profiles far apart in time). Those long-range blocks connect
 almost every part of the trajectory with every other (a rotating scanner sees the whole room all
@@ -77,7 +86,8 @@ class SystemParts:
 
     diag : (N, 6, 6) diagonal blocks; sub : (N-1, 6, 6) block (i+1, i) of the smoothness term;
     off_ij : (G, 2) profile pairs (i > j) with data blocks off_H (G, 6, 6) (the matrix holds -off_H
-    at (i, j) and (j, i)); rhs : (N, 6).
+    at (i, j) and (j, i)); rhs : (N, 6); sub2 : (N-2, 6, 6) block (i+2, i) of the second-order
+    smoothness term, or None.
     """
 
     diag: np.ndarray
@@ -85,6 +95,7 @@ class SystemParts:
     off_ij: np.ndarray
     off_H: np.ndarray
     rhs: np.ndarray
+    sub2: np.ndarray | None = None
 
 
 def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w: float | np.ndarray, N: int,
@@ -185,6 +196,30 @@ def input_jumps(T0: np.ndarray, jump_m: float, jump_rad: float) -> np.ndarray:
     return ((dv > jump_m) if jump_m > 0 else False) | ((dw > jump_rad) if jump_rad > 0 else False)
 
 
+def _links(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray):
+    """Per link i -> i+1: the deviation r (N-1, 6) of the world-frame motion from the input's and
+    its Jacobians Jn (w.r.t. delta_{i+1}) and Jp (w.r.t. delta_i), (N-1, 6, 6) each; dt (N-1,)."""
+    N = len(T)
+    dt = np.diff(stamps_s)
+    if np.any(dt <= 0):
+        raise SlamError("profile stamps must increase strictly for the smoothness term")
+    t, t0 = T[:, :3, 3], T0[:, :3, 3]
+    R, R0 = T[:, :3, :3], T0[:, :3, :3]
+    A = np.einsum("nij,nkj->nik", R[1:], R[:-1])  # R_{i+1} R_i^T
+    A0 = np.einsum("nij,nkj->nik", R0[1:], R0[:-1])
+    r = np.concatenate([np.diff(t, axis=0) - np.diff(t0, axis=0),
+                        se3.rotvec_from_R(np.einsum("nij,nkj->nik", A, A0))], axis=1)
+    Jn = np.zeros((N - 1, 6, 6))
+    Jn[:, :3, :3] = np.eye(3)
+    Jn[:, :3, 3:] = -geo.skew(t[1:])
+    Jn[:, 3:, 3:] = np.eye(3)
+    Jp = np.zeros((N - 1, 6, 6))
+    Jp[:, :3, :3] = -np.eye(3)
+    Jp[:, :3, 3:] = geo.skew(t[:-1])
+    Jp[:, 3:, 3:] = -A
+    return r, Jn, Jp, dt
+
+
 def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float,
                      cut: np.ndarray | None = None):
     """Blocks of the smoothness term (see the module doc).
@@ -200,27 +235,11 @@ def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_
     Returns diag (N, 6, 6), sub (N-1, 6, 6) (block (i+1, i)), rhs (N, 6) and the residuals r (N-1, 6).
     """
     N = len(T)
-    dt = np.diff(stamps_s)
-    if np.any(dt <= 0):
-        raise SlamError("profile stamps must increase strictly for the smoothness term")
-    t, t0 = T[:, :3, 3], T0[:, :3, 3]
-    R, R0 = T[:, :3, :3], T0[:, :3, :3]
-    A = np.einsum("nij,nkj->nik", R[1:], R[:-1])  # R_{i+1} R_i^T
-    A0 = np.einsum("nij,nkj->nik", R0[1:], R0[:-1])
-    r = np.concatenate([np.diff(t, axis=0) - np.diff(t0, axis=0),
-                        se3.rotvec_from_R(np.einsum("nij,nkj->nik", A, A0))], axis=1)
+    r, Jn, Jp, dt = _links(T, T0, stamps_s)
     Wd = np.concatenate([np.full(3, 1 / sigma_m**2), np.full(3, 1 / sigma_rad**2)])
     W = Wd[None, :] / dt[:, None]  # (N-1, 6)
     if cut is not None and np.any(cut):
         W = W * np.where(cut, JUMP_WEIGHT, 1.0)[:, None]
-    Jn = np.zeros((N - 1, 6, 6))
-    Jn[:, :3, :3] = np.eye(3)
-    Jn[:, :3, 3:] = -geo.skew(t[1:])
-    Jn[:, 3:, 3:] = np.eye(3)
-    Jp = np.zeros((N - 1, 6, 6))
-    Jp[:, :3, :3] = -np.eye(3)
-    Jp[:, :3, 3:] = geo.skew(t[:-1])
-    Jp[:, 3:, 3:] = -A
     JnW = np.swapaxes(Jn, 1, 2) * W[:, None, :]
     JpW = np.swapaxes(Jp, 1, 2) * W[:, None, :]
     diag = np.zeros((N, 6, 6))
@@ -233,6 +252,58 @@ def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_
     return diag, sub, rhs, r
 
 
+def accel_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float,
+                cut: np.ndarray | None = None):
+    """Blocks of the second-order smoothness term: the correction's change of VELOCITY.
+
+    With r_i the deviation of link i from the input (:func:`smoothness_terms`), the correction's
+    mean velocity over link i is r_i / dt_i; the residual of profile i+1 (between links i and i+1) is
+
+        s_i = r_{i+1} / dt_{i+1} - r_i / dt_i,        i = 0 .. N-3,
+
+    weighted as white noise on the correction's acceleration, W_i = diag(1 / (sigma_m^2 tau_i) I3,
+    1 / (sigma_rad^2 tau_i) I3), tau_i = (dt_i + dt_{i+1}) / 2: its cost for a correction c(t) is
+    int |c''(t)|^2 / sigma^2 dt. A constant offset AND a constant drift cost nothing, so where the
+    data are weak (the first and last seconds, the paper's "incremental error over time") the
+    correction is extrapolated linearly from its constrained neighbours instead of being held
+    constant as the first-order term does. sigma_m in m / s^1.5, sigma_rad in rad / s^1.5.
+
+    ``cut`` (N-1,) bool: links across a jump of the input; the residuals that contain them are cut.
+
+    Returns diag (N, 6, 6), sub (N-1, 6, 6) (block (i+1, i)), sub2 (N-2, 6, 6) (block (i+2, i)),
+    rhs (N, 6) and the residuals s (N-2, 6).
+    """
+    N = len(T)
+    diag = np.zeros((N, 6, 6))
+    sub = np.zeros((N - 1, 6, 6))
+    sub2 = np.zeros((max(N - 2, 0), 6, 6))
+    rhs = np.zeros((N, 6))
+    if N < 3:
+        return diag, sub, sub2, rhs, np.zeros((0, 6))
+    r, Jn, Jp, dt = _links(T, T0, stamps_s)
+    a, b = 1.0 / dt[:-1], 1.0 / dt[1:]  # links i and i+1
+    s = r[1:] * b[:, None] - r[:-1] * a[:, None]
+    Ja = -Jp[:-1] * a[:, None, None]  # d s_i / d delta_i
+    Jb = Jp[1:] * b[:, None, None] - Jn[:-1] * a[:, None, None]  # ... / d delta_{i+1}
+    Jc = Jn[1:] * b[:, None, None]  # ... / d delta_{i+2}
+    tau = 0.5 * (dt[:-1] + dt[1:])
+    Wd = np.concatenate([np.full(3, 1 / sigma_m**2), np.full(3, 1 / sigma_rad**2)])
+    W = Wd[None, :] / tau[:, None]
+    if cut is not None and np.any(cut):
+        W = W * np.where(cut[:-1] | cut[1:], JUMP_WEIGHT, 1.0)[:, None]
+    JaW, JbW, JcW = (np.swapaxes(J, 1, 2) * W[:, None, :] for J in (Ja, Jb, Jc))
+    diag[:-2] += JaW @ Ja
+    diag[1:-1] += JbW @ Jb
+    diag[2:] += JcW @ Jc
+    sub[:-1] += JbW @ Ja  # block (i+1, i)
+    sub[1:] += JcW @ Jb  # block (i+2, i+1)
+    sub2[:] = JcW @ Ja  # block (i+2, i)
+    rhs[:-2] -= np.einsum("nij,nj->ni", JaW, s)
+    rhs[1:-1] -= np.einsum("nij,nj->ni", JbW, s)
+    rhs[2:] -= np.einsum("nij,nj->ni", JcW, s)
+    return diag, sub, sub2, rhs, s
+
+
 def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
     """The free system (profiles 1..N-1) as a (6(N-1), 6(N-1)) BSR matrix and its rhs."""
     N = len(parts.diag)
@@ -240,6 +311,10 @@ def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
     bi = [idx, idx[1:], idx[:-1]]
     bj = [idx, idx[:-1], idx[1:]]
     vals = [parts.diag, parts.sub, np.swapaxes(parts.sub, 1, 2)]
+    if parts.sub2 is not None and len(parts.sub2):
+        bi += [idx[2:], idx[:-2]]
+        bj += [idx[:-2], idx[2:]]
+        vals += [parts.sub2, np.swapaxes(parts.sub2, 1, 2)]
     if len(parts.off_ij):
         i, j = parts.off_ij[:, 0], parts.off_ij[:, 1]
         bi += [i, j]
@@ -270,13 +345,15 @@ def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
 
 
 class BandPreconditioner:
-    """Exact solves with the block-tridiagonal part (diagonal blocks + smoothness sub-diagonal)
-    of the free system, by a banded Cholesky factorisation (bandwidth 11)."""
+    """Exact solves with the banded part (diagonal blocks + the smoothness sub-diagonal, and the
+    second sub-diagonal of the second-order smoothness if given) of the free system, by a banded
+    Cholesky factorisation (bandwidth 11, or 17 with ``sub2``)."""
 
-    def __init__(self, diag: np.ndarray, sub: np.ndarray) -> None:
-        # diag: (n, 6, 6) free diagonal blocks; sub: (n-1, 6, 6) blocks (f+1, f)
+    def __init__(self, diag: np.ndarray, sub: np.ndarray, sub2: np.ndarray | None = None) -> None:
+        # diag: (n, 6, 6) free diagonal blocks; sub: (n-1, 6, 6) blocks (f+1, f); sub2: (n-2, 6, 6) (f+2, f)
         n = len(diag)
-        ab = np.zeros((12, 6 * n))
+        two = sub2 is not None and n > 2
+        ab = np.zeros((18 if two else 12, 6 * n))
         f6 = 6 * np.arange(n)
         for r in range(6):
             for c in range(r + 1):
@@ -285,6 +362,10 @@ class BandPreconditioner:
             for r in range(6):
                 for c in range(6):
                     ab[6 + r - c, f6[:-1] + c] = sub[:, r, c]
+        if two:
+            for r in range(6):
+                for c in range(6):
+                    ab[12 + r - c, f6[:-2] + c] = sub2[:, r, c]
         try:
             self.cb = sla.cholesky_banded(ab, lower=True)
         except np.linalg.LinAlgError as e:
@@ -305,8 +386,9 @@ class TwoLevelPreconditioner:
     assembled from A's blocks (4 weighted contributions per block) and factored densely.
     """
 
-    def __init__(self, A: sp.bsr_matrix, diag: np.ndarray, sub: np.ndarray, spacing: int) -> None:
-        self.band = BandPreconditioner(diag, sub)
+    def __init__(self, A: sp.bsr_matrix, diag: np.ndarray, sub: np.ndarray, spacing: int,
+                 sub2: np.ndarray | None = None) -> None:
+        self.band = BandPreconditioner(diag, sub, sub2)
         n = len(diag)
         self.n = n
         K = max(2, int(np.ceil((n - 1) / max(spacing, 1))) + 1)
@@ -366,11 +448,12 @@ def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: st
         info["fill_nnz"] = int(lu.L.nnz + lu.U.nnz)
         info["iterations"] = 1
     elif method == "cg":
+        sub2 = parts.sub2[1:] if parts.sub2 is not None else None  # blocks (f+2, f) of the free system
         if coarse_spacing > 0 and len(parts.diag) - 1 > 2 * coarse_spacing:
-            P = TwoLevelPreconditioner(A, parts.diag[1:], parts.sub[1:], coarse_spacing)
+            P = TwoLevelPreconditioner(A, parts.diag[1:], parts.sub[1:], coarse_spacing, sub2)
             info["coarse_knots"] = P.K
         else:
-            P = BandPreconditioner(parts.diag[1:], parts.sub[1:])
+            P = BandPreconditioner(parts.diag[1:], parts.sub[1:], sub2)
         info["factor_s"] = time.perf_counter() - t0
         Mop = spla.LinearOperator(A.shape, matvec=P.solve, dtype=float)
         count = [0]

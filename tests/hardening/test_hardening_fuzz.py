@@ -239,7 +239,7 @@ def test_a_distortion_of_unknown_kind_is_an_input_error():
 
 
 @FUZZ
-@given(st.none() | st.sampled_from(["circle", "multiline", "multiline-sine", "x-a", "x-b", "circle:paper", "x:paper",
+@given(st.none() | st.sampled_from(["circle", "multiline", "multiline-sine", "multiline-sine40", "x-a", "x-b", "circle:paper", "x:paper",
                                     "nope", ":paper"]) | st.text(max_size=8),
        st.none() | st.integers(-5, 10**6), st.none() | st.integers(-5, 10**6),
        st.none() | st.floats(allow_nan=True, allow_infinity=True), st.none() | st.floats(allow_nan=True),

@@ -16,7 +16,7 @@ from _hardening_common import assert_nothing_written, cli, one_line_error
     (["simulate", "--program"], "Option '--program' requires an argument"),
     (["run", "--out", "OUT", "--program", "x", "--time-scale", "-1"], "ctbench run: time_scale: Input should be greater than 0"),
     (["run", "--out", "OUT", "--program", "x", "--preset", "nope"],
-     "unknown preset 'nope'; choose one of circle, multiline, multiline-sine, x-a, x-b, circle-sine (optionally NAME:paper)"),
+     "unknown preset 'nope'; choose one of circle, multiline, multiline-sine, multiline-sine40, x-a, x-b, circle-sine (optionally NAME:paper)"),
     (["run", "--out", "OUT", "--program", "x", "--slam", "nope=1"], "SLAM option nope: Extra inputs are not permitted"),
     (["run", "--out", "OUT", "--program", "x", "--slam", "k=0"], "SLAM option k: Input should be greater than or equal to 1"),
     (["run", "--out", "OUT", "--program", "x", "--distortion", "linear:q:1"],

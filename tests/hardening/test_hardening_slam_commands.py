@@ -35,7 +35,7 @@ def test_distort_works_on_the_unbroken_survey(good, tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--preset", "spiral"], "unknown preset 'spiral'; choose one of circle, multiline, multiline-sine, x-a, x-b, circle-sine"),
+    (["--preset", "spiral"], "unknown preset 'spiral'; choose one of circle, multiline, multiline-sine, multiline-sine40, x-a, x-b, circle-sine"),
     (["--k", "0"], "--k: Input should be greater than or equal to 1"),
     (["--d-max", "-0.5"], "--d-max:"),
     (["--iterations", "-1"], "--iterations:"),

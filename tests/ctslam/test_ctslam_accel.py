@@ -1,0 +1,136 @@
+"""The second-order smoothness term (``semirigid.accel_terms``) against finite differences, and
+its place in the sparse system and the banded preconditioner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam import se3
+from slam.ctslam import geometry as geo
+from slam.ctslam.params import SlamParams
+from slam.ctslam.semirigid import (BandPreconditioner, SystemParts, accel_terms, assemble, data_terms,
+                                   smoothness_terms, solve_system)
+
+
+def _traj(rng, N):
+    t = np.cumsum(rng.uniform(0.02, 0.06, N))
+    pos = np.stack([np.cos(t), np.sin(2 * t), 0.3 * t], axis=1)
+    T = se3.make_T(se3.R_from_rotvec(np.stack([t, -0.5 * t, 0.2 * t], axis=1)), pos)
+    T0 = geo.apply_motion(rng.normal(0, 1e-4, (N, 6)), T)
+    return T, T0, t
+
+
+def _s_of(delta, T, T0, stamps):
+    """The second-order residuals at poses G(delta) T, from the first-order ones (independent path)."""
+    _, _, _, r = smoothness_terms(geo.apply_motion(delta, T), T0, stamps, 1.0, 1.0)
+    dt = np.diff(stamps)
+    return r[1:] / dt[1:, None] - r[:-1] / dt[:-1, None]
+
+
+def _weights(stamps, sm, sr):
+    dt = np.diff(stamps)
+    tau = 0.5 * (dt[:-1] + dt[1:])
+    return np.concatenate([np.full(3, 1 / sm**2), np.full(3, 1 / sr**2)])[None, :] / tau[:, None]
+
+
+def test_residual_is_the_change_of_the_correction_velocity():
+    rng = np.random.default_rng(0)
+    N = 9
+    T, T0, stamps = _traj(rng, N)
+    s = accel_terms(T, T0, stamps, 0.1, 0.01)[4]
+    np.testing.assert_allclose(s, _s_of(np.zeros((N, 6)), T, T0, stamps), atol=1e-12)
+    # a constant drift of the input (translation growing linearly in time) costs nothing ...
+    drift = stamps[:, None] * np.array([0.01, -0.02, 0.005])
+    Td = T.copy()
+    Td[:, :3, 3] += drift
+    assert np.abs(accel_terms(Td, T, stamps, 0.1, 0.01)[4][:, :3]).max() < 1e-12
+    # ... while the first-order term charges it
+    assert np.abs(smoothness_terms(Td, T, stamps, 0.1, 0.01)[3][:, :3]).max() > 1e-4
+
+
+def test_blocks_are_gauss_newton_of_the_residual():
+    rng = np.random.default_rng(1)
+    N = 7
+    T, T0, stamps = _traj(rng, N)
+    sm, sr = 0.05, 0.02
+    diag, sub, sub2, rhs, s = accel_terms(T, T0, stamps, sm, sr)
+    # Jacobian of s (N-2, 6) w.r.t. all deltas (N, 6) by central differences
+    h = 1e-7
+    J = np.zeros(((N - 2) * 6, N * 6))
+    for i in range(N):
+        for k in range(6):
+            d = np.zeros((N, 6))
+            d[i, k] = h
+            J[:, 6 * i + k] = ((_s_of(d, T, T0, stamps) - _s_of(-d, T, T0, stamps)) / (2 * h)).ravel()
+    W = _weights(stamps, sm, sr).ravel()
+    H = J.T @ (W[:, None] * J)
+    g = -J.T @ (W * s.ravel())
+    dense = np.zeros((6 * N, 6 * N))
+    for i in range(N):
+        dense[6 * i:6 * i + 6, 6 * i:6 * i + 6] = diag[i]
+    for i in range(N - 1):
+        dense[6 * (i + 1):6 * i + 12, 6 * i:6 * i + 6] = sub[i]
+        dense[6 * i:6 * i + 6, 6 * (i + 1):6 * i + 12] = sub[i].T
+    for i in range(N - 2):
+        dense[6 * (i + 2):6 * i + 18, 6 * i:6 * i + 6] = sub2[i]
+        dense[6 * i:6 * i + 6, 6 * (i + 2):6 * i + 18] = sub2[i].T
+    # first order in the residual (log(E exp(x)) ~ r + x): relative error of the order of |r|
+    np.testing.assert_allclose(dense, H, rtol=0, atol=2e-3 * np.abs(H).max())
+    np.testing.assert_allclose(rhs.ravel(), g, rtol=0, atol=2e-3 * np.abs(g).max())
+
+
+def test_system_with_second_order_term_is_spd_and_solvers_agree():
+    rng = np.random.default_rng(2)
+    N, P = 90, 2000
+    T, T0, stamps = _traj(rng, N)
+    pi = rng.integers(N // 2, N, P)
+    pj = rng.integers(0, N // 3, P)
+    p = rng.normal(0, 2, (P, 3))
+    q = p + rng.normal(0, 0.01, (P, 3))
+    n = rng.normal(0, 1, (P, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    dd, rd, oij, oH = data_terms(p, q, pi, pj, 1e4, N, "plane", n)
+    ds, sub, rs, _ = smoothness_terms(T, T0, stamps, 0.003, 0.001)
+    da, suba, sub2, ra, _ = accel_terms(T, T0, stamps, 0.01, 0.003)
+    parts = SystemParts(dd + ds + da, sub + suba, oij, oH, rd + rs + ra, sub2)
+    A, b = assemble(parts)
+    Ad = A.toarray()
+    np.testing.assert_allclose(Ad, Ad.T, atol=1e-10 * np.abs(Ad).max())
+    assert np.linalg.eigvalsh(Ad).min() > 0
+    # the second sub-diagonal is in the matrix
+    i = 10
+    np.testing.assert_allclose(Ad[6 * (i + 1):6 * (i + 2), 6 * (i - 1):6 * i], sub2[i] + _off(oij, oH, i + 2, i),
+                               atol=1e-9 * np.abs(Ad).max())
+    x_dense = np.linalg.solve(Ad, b)
+    for method, coarse in (("splu", 0), ("cg", 0), ("cg", 10)):
+        x, info = solve_system(A, b, parts, method, 1e-10, 3000, coarse)
+        np.testing.assert_allclose(x, x_dense, atol=1e-6 * np.abs(x_dense).max(), err_msg=f"{method} {coarse}")
+    # the banded preconditioner is the exact inverse of the pentadiagonal part
+    n1 = N - 1
+    band = BandPreconditioner(parts.diag[1:], parts.sub[1:], parts.sub2[1:])
+    B = np.zeros((6 * n1, 6 * n1))
+    for f in range(n1):
+        B[6 * f:6 * f + 6, 6 * f:6 * f + 6] = parts.diag[f + 1]
+    for f in range(n1 - 1):
+        B[6 * (f + 1):6 * f + 12, 6 * f:6 * f + 6] = parts.sub[f + 1]
+        B[6 * f:6 * f + 6, 6 * (f + 1):6 * f + 12] = parts.sub[f + 1].T
+    for f in range(n1 - 2):
+        B[6 * (f + 2):6 * f + 18, 6 * f:6 * f + 6] = parts.sub2[f + 1]
+        B[6 * f:6 * f + 6, 6 * (f + 2):6 * f + 18] = parts.sub2[f + 1].T
+    r = rng.normal(size=6 * n1)
+    np.testing.assert_allclose(band.solve(r), np.linalg.solve(B, r), rtol=1e-8, atol=1e-12)
+
+
+def _off(oij, oH, i, j):
+    """The data block of profile pair (i, j) (zero if none)."""
+    for (a, b), H in zip(oij, oH):
+        if a == i and b == j:
+            return -H
+    return np.zeros((6, 6))
+
+
+def test_accel_sigmas_switch_on_together():
+    with pytest.raises(ValueError, match="accel_sigma_m and accel_sigma_rad"):
+        SlamParams(accel_sigma_m=0.001)
+    SlamParams(accel_sigma_m=0.001, accel_sigma_rad=0.0001)
