@@ -85,6 +85,30 @@ def test_linear_distortion_is_reduced(sim, spec):
     assert res.report.iterations and res.report.iterations[-1].mean_dt_m < 1e-3
 
 
+# the second-order smoothness of the linear presets, at the test's time scale: its cost
+# int |c''|^2 / sigma^2 dt grows as SCALE^-3 for the same correction, and the data of the short
+# program, SCALE times fewer profiles, weigh SCALE times less: sigma x SCALE^-2
+ACCEL = PARAMS.model_copy(update={"smooth_sigma_m": 0.01 / SCALE**0.5, "smooth_sigma_rad": 0.001 / SCALE**0.5,
+                                  "accel_sigma_m": 2e-5 / SCALE**2, "accel_sigma_rad": 2e-5 / SCALE**2})
+
+
+@pytest.mark.parametrize("spec", [
+    DistortionSpec(kind="linear", axis="x", amplitude=0.3),
+    DistortionSpec(kind="linear", axis="yaw", amplitude=np.deg2rad(3.0)),
+], ids=lambda s: s.label())
+def test_second_order_smoothness_corrects_a_linear_drift(sim, spec):
+    """With the second-order term a constant drift costs nothing: the correction is at least as
+    good as with the first-order term alone, and within 3 mm / 0.05 deg of the truth everywhere."""
+    survey, truth = sim
+    bad = distort(survey, [spec])
+    res = correct(bad, ACCEL)
+    pos, rot = _errors(res.survey.trajectory, truth)
+    assert pos.max() < 0.003, pos.max()
+    assert rot.max() < 0.05, rot.max()
+    first, _ = _errors(correct(bad, PARAMS).survey.trajectory, truth)
+    assert pos.max() <= first.max() + 2e-4, (pos.max(), first.max())
+
+
 def test_a_constant_range_offset_is_estimated_and_removed(sim):
     """The scanner measures every range 20 mm too long: the semi-rigid step finds the offset and
     the corrected cloud is without it."""
