@@ -233,6 +233,16 @@ turns with the wrist roll in the world frame (Multiline linear yaw 5 deg: max or
 profile pays for it), so a map that the metascan stage left a few mm off the first metascan was
 pulled back only a little per iteration (undistorted Circle, first-order term alone: 10.4 -> 5.2 mm)."""
 
+_X = dict(_LINEAR, estimate_range_bias=False)
+"""X: the scanner does not roll, every surface is seen from nearly one direction, so the range
+offset is barely observable and soaks up other errors instead (the X program at a fifth of its
+duration, no time sync, RSI delay 24 / 100 ms: offset -56 / +41 mm, map error 12.8 -> 36.7 and
+18.5 -> 41.9 mm, with the trajectory itself within 5 / 16 mm); it is not estimated.
+
+``x-a`` (two metascans, the paper's failure) keeps the first-order term and the LM damping: with
+the second-order term and no damping the 0.5 m drift came out worse than the input (max 0.52 m,
+mean 0.38 m for the input's 0.25 m); with them 0.42 m, "almost no improvement" as in the paper."""
+
 PRESETS: dict[str, SlamPreset] = {
     p.name: p
     for p in (
@@ -247,9 +257,9 @@ PRESETS: dict[str, SlamPreset] = {
         _preset("multiline-sine40", "Multiline with a sinusoid of wavenumber about 40 (Table 1 sine 2: k=400, l=400, "
                 "200 iterations)", 400, 400, 200, **_SINE),
         _preset("x-a", "X (8,400 profiles), Table 1 first row: k=4200, l=4200, 50 iterations", 4200, 4200, 50,
-                **dict(_LINEAR, iterations=20)),
+                iterations=20),
         _preset("x-b", "X (8,400 profiles), Table 1 second row: k=250, l=500, 100 iterations", 250, 500, 100,
-                **_LINEAR),
+                **_X),
     )
 }
 
