@@ -225,8 +225,8 @@ _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_r
 first-order term. A drift constant in time costs the second-order term nothing, so the drift of
 the weakly observed first and last seconds is continued from their neighbours instead of being
 left in (the first-order term alone, 1 mm/sqrt(s): Circle linear x 1 m max position error 16.6 mm,
-the map 13 mm off profile 0 and the last 5% another 8 mm off; with it 0.8 mm). Stiff, it also keeps
-the pairs' noise out of the trajectory (undistorted Circle 5.2 -> 1.2 mm). The rotation term is
+the map 13 mm off profile 0 and the last 5% another 8 mm off; with it 0.9 mm). Stiff, it also keeps
+the pairs' noise out of the trajectory (undistorted Circle 5.2 -> 0.9 mm). The rotation term is
 10x softer than stiff (2e-5, not 2e-6 rad/s^1.5): a heading offset about the sensor's own axis
 turns with the wrist roll in the world frame (Multiline linear yaw 5 deg: max orientation error
 0.366 deg at 2e-6, 0.060 at 2e-5). No LM damping: it resists a motion of the whole map (every
