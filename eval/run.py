@@ -47,15 +47,6 @@ class RunResult:
     rrd: Path | None = None
 
 
-def _wavenumber(distortion: str) -> float:
-    """The wavenumber of a ``sine:AXIS:AMP:WAVENUMBER`` distortion (0 if malformed: the distortion
-    stage reports that with its own message)."""
-    try:
-        return float(distortion.split(":")[3])
-    except (IndexError, ValueError):
-        return 0.0
-
-
 def slam_params_for(spec: RunSpec):
     """The SLAM parameters of a run: its preset (or the program's) with the ``slam`` overrides."""
     from pydantic import ValidationError
@@ -66,7 +57,7 @@ def slam_params_for(spec: RunSpec):
     if spec.preset is None and spec.program in ("multiline", "circle"):
         # a sinusoid needs the softer smoothness of the *-sine presets; Multiline's 12-s waves
         # (wavenumber about 40) the first-order one
-        wn = [_wavenumber(d) for d in spec.distortions if d.startswith("sine")]
+        wn = [d.wavenumber for d in _distortion_specs(spec.distortions) if d.kind == "sine"]
         if wn:
             name = f"{spec.program}-sine" + ("40" if spec.program == "multiline" and max(wn) >= 30 else "")
     base = preset_params(name)

@@ -352,20 +352,17 @@ class BandPreconditioner:
     def __init__(self, diag: np.ndarray, sub: np.ndarray, sub2: np.ndarray | None = None) -> None:
         # diag: (n, 6, 6) free diagonal blocks; sub: (n-1, 6, 6) blocks (f+1, f); sub2: (n-2, 6, 6) (f+2, f)
         n = len(diag)
-        two = sub2 is not None and n > 2
-        ab = np.zeros((18 if two else 12, 6 * n))
+        subs = [sub] if sub2 is None else [sub, sub2]  # block sub-diagonal k = 1, 2
+        ab = np.zeros((6 + 6 * len(subs), 6 * n))
         f6 = 6 * np.arange(n)
         for r in range(6):
             for c in range(r + 1):
                 ab[r - c, f6 + c] = diag[:, r, c]
-        if n > 1:
-            for r in range(6):
-                for c in range(6):
-                    ab[6 + r - c, f6[:-1] + c] = sub[:, r, c]
-        if two:
-            for r in range(6):
-                for c in range(6):
-                    ab[12 + r - c, f6[:-2] + c] = sub2[:, r, c]
+        for k, blocks in enumerate(subs, start=1):
+            if n > k:
+                for r in range(6):
+                    for c in range(6):
+                        ab[6 * k + r - c, f6[:-k] + c] = blocks[:, r, c]
         try:
             self.cb = sla.cholesky_banded(ab, lower=True)
         except np.linalg.LinAlgError as e:

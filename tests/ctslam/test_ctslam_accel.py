@@ -9,8 +9,8 @@ import pytest
 from slam import se3
 from slam.ctslam import geometry as geo
 from slam.ctslam.params import SlamParams
-from slam.ctslam.semirigid import (BandPreconditioner, SystemParts, accel_terms, assemble, data_terms,
-                                   smoothness_terms, solve_system)
+from slam.ctslam.semirigid import BandPreconditioner, accel_terms, smoothness_terms, solve_system
+from tests.ctslam.test_ctslam_solver import _banded_dense, _system
 
 
 def _traj(rng, N):
@@ -66,59 +66,30 @@ def test_blocks_are_gauss_newton_of_the_residual():
     W = _weights(stamps, sm, sr).ravel()
     H = J.T @ (W[:, None] * J)
     g = -J.T @ (W * s.ravel())
-    dense = np.zeros((6 * N, 6 * N))
-    for i in range(N):
-        dense[6 * i:6 * i + 6, 6 * i:6 * i + 6] = diag[i]
-    for i in range(N - 1):
-        dense[6 * (i + 1):6 * i + 12, 6 * i:6 * i + 6] = sub[i]
-        dense[6 * i:6 * i + 6, 6 * (i + 1):6 * i + 12] = sub[i].T
-    for i in range(N - 2):
-        dense[6 * (i + 2):6 * i + 18, 6 * i:6 * i + 6] = sub2[i]
-        dense[6 * i:6 * i + 6, 6 * (i + 2):6 * i + 18] = sub2[i].T
+    dense = _banded_dense(diag, sub, sub2)
     # first order in the residual (log(E exp(x)) ~ r + x): relative error of the order of |r|
     np.testing.assert_allclose(dense, H, rtol=0, atol=2e-3 * np.abs(H).max())
     np.testing.assert_allclose(rhs.ravel(), g, rtol=0, atol=2e-3 * np.abs(g).max())
 
 
 def test_system_with_second_order_term_is_spd_and_solvers_agree():
-    rng = np.random.default_rng(2)
-    N, P = 90, 2000
-    T, T0, stamps = _traj(rng, N)
-    pi = rng.integers(N // 2, N, P)
-    pj = rng.integers(0, N // 3, P)
-    p = rng.normal(0, 2, (P, 3))
-    q = p + rng.normal(0, 0.01, (P, 3))
-    n = rng.normal(0, 1, (P, 3))
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    dd, rd, oij, oH = data_terms(p, q, pi, pj, 1e4, N, "plane", n)
-    ds, sub, rs, _ = smoothness_terms(T, T0, stamps, 0.003, 0.001)
-    da, suba, sub2, ra, _ = accel_terms(T, T0, stamps, 0.01, 0.003)
-    parts = SystemParts(dd + ds + da, sub + suba, oij, oH, rd + rs + ra, sub2)
-    A, b = assemble(parts)
+    traj = _traj(np.random.default_rng(2), 90)
+    A, b, parts = _system(P=2000, seed=2, accel=(0.01, 0.003), traj=traj)
     Ad = A.toarray()
     np.testing.assert_allclose(Ad, Ad.T, atol=1e-10 * np.abs(Ad).max())
     assert np.linalg.eigvalsh(Ad).min() > 0
     # the second sub-diagonal is in the matrix
     i = 10
-    np.testing.assert_allclose(Ad[6 * (i + 1):6 * (i + 2), 6 * (i - 1):6 * i], sub2[i] + _off(oij, oH, i + 2, i),
-                               atol=1e-9 * np.abs(Ad).max())
+    np.testing.assert_allclose(Ad[6 * (i + 1):6 * (i + 2), 6 * (i - 1):6 * i],
+                               parts.sub2[i] + _off(parts.off_ij, parts.off_H, i + 2, i), atol=1e-9 * np.abs(Ad).max())
     x_dense = np.linalg.solve(Ad, b)
     for method, coarse in (("splu", 0), ("cg", 0), ("cg", 10)):
         x, info = solve_system(A, b, parts, method, 1e-10, 3000, coarse)
         np.testing.assert_allclose(x, x_dense, atol=1e-6 * np.abs(x_dense).max(), err_msg=f"{method} {coarse}")
     # the banded preconditioner is the exact inverse of the pentadiagonal part
-    n1 = N - 1
     band = BandPreconditioner(parts.diag[1:], parts.sub[1:], parts.sub2[1:])
-    B = np.zeros((6 * n1, 6 * n1))
-    for f in range(n1):
-        B[6 * f:6 * f + 6, 6 * f:6 * f + 6] = parts.diag[f + 1]
-    for f in range(n1 - 1):
-        B[6 * (f + 1):6 * f + 12, 6 * f:6 * f + 6] = parts.sub[f + 1]
-        B[6 * f:6 * f + 6, 6 * (f + 1):6 * f + 12] = parts.sub[f + 1].T
-    for f in range(n1 - 2):
-        B[6 * (f + 2):6 * f + 18, 6 * f:6 * f + 6] = parts.sub2[f + 1]
-        B[6 * f:6 * f + 6, 6 * (f + 2):6 * f + 18] = parts.sub2[f + 1].T
-    r = rng.normal(size=6 * n1)
+    B = _banded_dense(parts.diag[1:], parts.sub[1:], parts.sub2[1:])
+    r = np.random.default_rng(3).normal(size=len(B))
     np.testing.assert_allclose(band.solve(r), np.linalg.solve(B, r), rtol=1e-8, atol=1e-12)
 
 

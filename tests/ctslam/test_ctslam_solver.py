@@ -7,17 +7,37 @@ import pytest
 
 from slam import se3
 from slam.ctslam import geometry as geo
-from slam.ctslam.semirigid import (BandPreconditioner, SystemParts, TwoLevelPreconditioner, assemble, data_terms,
-                                   smoothness_terms, solve_system)
+from slam.ctslam.semirigid import (BandPreconditioner, SystemParts, TwoLevelPreconditioner, accel_terms, assemble,
+                                   data_terms, smoothness_terms, solve_system)
 
 
-def _system(N=120, P=3000, seed=0):
+def _banded_dense(diag, sub, sub2=None):
+    """The dense symmetric matrix of diagonal blocks (n, 6, 6), sub-diagonal blocks (n-1, 6, 6)
+    (block (i+1, i)) and, if given, second sub-diagonal blocks (n-2, 6, 6) (block (i+2, i))."""
+    n = len(diag)
+    D = np.zeros((6 * n, 6 * n))
+    for i in range(n):
+        D[6 * i:6 * i + 6, 6 * i:6 * i + 6] = diag[i]
+    for k, blocks in enumerate([sub] if sub2 is None else [sub, sub2], start=1):
+        for i in range(n - k):
+            D[6 * (i + k):6 * (i + k + 1), 6 * i:6 * i + 6] = blocks[i]
+            D[6 * i:6 * i + 6, 6 * (i + k):6 * (i + k + 1)] = blocks[i].T
+    return D
+
+
+def _system(N=120, P=3000, seed=0, accel=None, traj=None):
+    """A semi-rigid system with long-range pairs only; ``accel`` = (sigma_m, sigma_rad) adds the
+    second-order smoothness term; ``traj`` = (T, T0, stamps) replaces the built-in trajectory."""
     rng = np.random.default_rng(seed)
-    t = np.linspace(0, 1, N)
-    pos = np.stack([np.cos(3 * t), np.sin(3 * t), 0.2 * t], axis=1)
-    T = se3.make_T(se3.R_from_rotvec(np.stack([t, 0.5 * t, -t], axis=1)), pos)
-    T0 = geo.apply_motion(rng.normal(0, 1e-3, (N, 6)), T)
-    stamps = 0.02 * np.arange(N)
+    if traj is None:
+        t = np.linspace(0, 1, N)
+        pos = np.stack([np.cos(3 * t), np.sin(3 * t), 0.2 * t], axis=1)
+        T = se3.make_T(se3.R_from_rotvec(np.stack([t, 0.5 * t, -t], axis=1)), pos)
+        T0 = geo.apply_motion(rng.normal(0, 1e-3, (N, 6)), T)
+        stamps = 0.02 * np.arange(N)
+    else:
+        T, T0, stamps = traj
+        N = len(T)
     pi = rng.integers(N // 2, N, P)
     pj = rng.integers(0, N // 3, P)  # long-range pairs only (far apart in time)
     p = rng.normal(0, 2, (P, 3))
@@ -26,7 +46,11 @@ def _system(N=120, P=3000, seed=0):
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     dd, rd, oij, oH = data_terms(p, q, pi, pj, 1e4, N, "plane", n)
     ds, sub, rs, _ = smoothness_terms(T, T0, stamps, 0.003, 0.001)
-    parts = SystemParts(dd + ds, sub, oij, oH, rd + rs)
+    sub2 = None
+    if accel is not None:
+        da, suba, sub2, ra, _ = accel_terms(T, T0, stamps, *accel)
+        ds, sub, rs = ds + da, sub + suba, rs + ra
+    parts = SystemParts(dd + ds, sub, oij, oH, rd + rs, sub2)
     A, b = assemble(parts)
     return A, b, parts
 
@@ -35,12 +59,7 @@ def test_assembled_matrix_matches_the_blocks():
     A, b, parts = _system(N=8, P=40)
     Ad = A.toarray()
     N = 8
-    dense = np.zeros((6 * N, 6 * N))
-    for i in range(N):
-        dense[6 * i:6 * i + 6, 6 * i:6 * i + 6] += parts.diag[i]
-    for i in range(N - 1):
-        dense[6 * (i + 1):6 * i + 12, 6 * i:6 * i + 6] += parts.sub[i]
-        dense[6 * i:6 * i + 6, 6 * (i + 1):6 * i + 12] += parts.sub[i].T
+    dense = _banded_dense(parts.diag, parts.sub)
     for (i, j), H in zip(parts.off_ij, parts.off_H):
         dense[6 * i:6 * i + 6, 6 * j:6 * j + 6] -= H
         dense[6 * j:6 * j + 6, 6 * i:6 * i + 6] -= H.T
@@ -70,13 +89,7 @@ def test_band_solve_is_exact_and_two_level_helps():
     _, i2 = solve_system(A, b, parts, "cg", 1e-8, 2000, 10)
     assert i2["iterations"] < i1["iterations"]
     # the band solve is exact for the block-tridiagonal part
-    B = np.zeros((n, n))
-    N1 = len(parts.diag) - 1
-    for i in range(N1):
-        B[6 * i:6 * i + 6, 6 * i:6 * i + 6] = parts.diag[i + 1]
-    for i in range(N1 - 1):
-        B[6 * (i + 1):6 * i + 12, 6 * i:6 * i + 6] = parts.sub[i + 1]
-        B[6 * i:6 * i + 6, 6 * (i + 1):6 * i + 12] = parts.sub[i + 1].T
+    B = _banded_dense(parts.diag[1:], parts.sub[1:])
     r = np.random.default_rng(1).normal(size=n)
     np.testing.assert_allclose(band.solve(r), np.linalg.solve(B, r), rtol=1e-8, atol=1e-12)
     assert two.K >= 2
