@@ -353,7 +353,7 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
     T_rep (M, 4, 4) and t_rep_s (M,): the representatives' poses and times at the start of the
     stage. Consecutive metascans are tied by the smoothness term of the semi-rigid step applied
     to the representatives (the input's relative motion between them, trusted to
-    smooth_sigma * sqrt(dt)): metascans of a rolling scanner that see disjoint parts of the room
+    metascan_smooth_sigma * sqrt(dt)): metascans of a rolling scanner that see disjoint parts of the room
     (a 90 deg wedge of scan planes covers two opposite quadrants) have no real overlap with their
     neighbours, and without that term their relative pose would rest on the few accidental pairs.
 
@@ -366,6 +366,8 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
     if M < 2:
         return reg
     td, d_max = params.td_s, params.d_max_m
+    sig_m = params.metascan_smooth_sigma_m or params.smooth_sigma_m
+    sig_rad = params.metascan_smooth_sigma_rad or params.smooth_sigma_rad
     if sequential:
         sequential_pass(scans, E, td, d_max, params.sequential_window_s, params.metascan_queries,
                         params.min_pairs, params.min_overlap, 10, params.workers, reg.stats,
@@ -385,8 +387,7 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
                 graph = edges.ab
             t1 = time.perf_counter()
             T_now = np.einsum("nij,njk->nik", E, T_rep)
-            pd, psub, prhs, _ = smoothness_terms(T_now, T_rep, t_rep_s, params.smooth_sigma_m, params.smooth_sigma_rad,
-                                                 cut)
+            pd, psub, prhs, _ = smoothness_terms(T_now, T_rep, t_rep_s, sig_m, sig_rad, cut)
             delta = solve_graph(M, edges, (pd, psub, prhs))
             for a in range(1, M):
                 G = geo.motion_matrix(delta[a])

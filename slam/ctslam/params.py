@@ -57,6 +57,15 @@ class SlamParams(BaseModel):
         1e-4, ge=0, description="stop a LUM stage when the mean metascan motion of an iteration is below this, m"
     )
     metascan_convergence_rad: float = Field(1e-5, ge=0, description="... and the mean rotation below this, rad")
+    metascan_smooth_sigma_m: float | None = Field(
+        None, gt=0,
+        description="smoothness between consecutive metascans in LUM, m/sqrt(s) (None: smooth_sigma_m). Separate "
+        "because the semi-rigid step may lean on the second-order term and keep its first-order term weak, "
+        "while LUM has only this one to tie metascans with little overlap",
+    )
+    metascan_smooth_sigma_rad: float | None = Field(
+        None, gt=0, description="... and of their rotation, rad/sqrt(s) (None: smooth_sigma_rad)"
+    )
     metascan_every_iteration: bool = Field(
         False, description="re-run the metascan LUM (at d_max) before every semi-rigid iteration"
     )
@@ -220,7 +229,8 @@ profile 0 (the wave's slope at the start); the second-order one continues the wa
 0.01), which therefore keep :data:`_SINE`."""
 
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
-               accel_sigma_m=2e-5, accel_sigma_rad=2e-5)
+               accel_sigma_m=2e-5, accel_sigma_rad=2e-5,
+               metascan_smooth_sigma_m=0.001, metascan_smooth_sigma_rad=0.0001)
 """Our values for linear drifts (and no distortion): the second-order smoothness, stiff, and a weak
 first-order term. A drift constant in time costs the second-order term nothing, so the drift of
 the weakly observed first and last seconds is continued from their neighbours instead of being

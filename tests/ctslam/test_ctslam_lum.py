@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from slam.ctslam import geometry as geo
-from slam.ctslam.lum import EdgeSet, edge_statistics, lum_iteration, solve_graph, _move
+from slam.ctslam.lum import EdgeSet, edge_statistics, lum_iteration, register_metascans, solve_graph, _move
+from slam.ctslam.params import SlamParams
 from slam.ctslam.metascans import Metascan, metascan_windows, spread_corrections
 from slam import se3
 
@@ -44,6 +45,33 @@ def test_two_metascans_known_motion(metric):
         _move(scans[1], geo.motion_matrix(d[1]))
     # exact correspondences (identical samples): b is brought back onto a
     np.testing.assert_allclose(scans[1].xyz, P, atol=1e-6)
+
+
+def _register_pair(params):
+    """Two metascans 1 s apart seeing the same box, the second after a small motion; returns the
+    second's correction from LUM (no sequential pass)."""
+    rng = np.random.default_rng(3)
+    P, n = _box_points(rng)
+    a = Metascan(np.arange(len(P)), P.copy(), np.zeros(len(P)), 0.0, n.copy(), None)
+    b = Metascan(np.arange(len(P)), P.copy(), np.full(len(P), 1.0), 1.0, n.copy(), None)
+    _move(b, geo.motion_matrix(np.array([0.004, -0.003, 0.002, 0.001, -0.0015, 0.002])))
+    T_rep = np.repeat(np.eye(4)[None], 2, axis=0)
+    reg = register_metascans([a, b], T_rep, np.array([0.0, 1.0]), params, (1.0,), sequential=False)
+    return reg.E[1]
+
+
+def test_lum_uses_its_own_smoothness_sigma():
+    base = dict(td_s=0.5, metascan_iterations=4, metascan_queries=2000, workers=1)
+    stiff = dict(metascan_smooth_sigma_m=1e-6, metascan_smooth_sigma_rad=1e-7)
+    free = _register_pair(SlamParams(**base, smooth_sigma_m=1.0, smooth_sigma_rad=1.0))
+    held = _register_pair(SlamParams(**base, smooth_sigma_m=1.0, smooth_sigma_rad=1.0, **stiff))
+    fallback = _register_pair(SlamParams(**base, smooth_sigma_m=1e-6, smooth_sigma_rad=1e-7))
+    # weak smoothness: LUM follows the data and undoes the motion (about 5 mm, 2 mrad)
+    assert np.linalg.norm(free[:3, 3]) > 3e-3
+    # a stiff LUM sigma holds the metascans together whatever the semi-rigid sigma is ...
+    assert np.linalg.norm(held[:3, 3]) < 0.1 * np.linalg.norm(free[:3, 3])
+    # ... and without its own sigma LUM takes the semi-rigid one
+    np.testing.assert_allclose(fallback, held, atol=1e-12)
 
 
 def test_edge_statistics_formula():
