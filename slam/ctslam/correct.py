@@ -47,7 +47,7 @@ from slam.ctslam.lum import _ranges, register_metascans
 from slam.ctslam.normals import estimate_normals
 from slam.ctslam.metascans import build_metascans, metascan_windows, spread_corrections
 from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, per_profile_subset, reduce_points,
-                               world_points)
+                               profile_tangents, query_past_by_orientation, world_points)
 from slam.ctslam.params import SlamParams
 from slam.ctslam.semirigid import (SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
                                    smoothness_terms, solve_system, accel_terms)
@@ -243,6 +243,9 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
     used = np.union1d(tgt_idx, q_idx)
+    tangents = None
+    if params.pair_by_orientation and params.tangent_max_angle_deg > 0:
+        tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
     ps, X0 = ps.subset(used), X0[used]
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0
@@ -292,6 +295,8 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
     use_means = params.pair_means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
+    cos_normal = float(np.cos(np.deg2rad(params.normal_max_angle_deg)))
+    sin_tangent = float(np.sin(np.deg2rad(params.tangent_max_angle_deg)))
     for it in range(params.iterations):
         if params.metascan_every_iteration and it > 0:
             t0 = time.perf_counter()
@@ -300,12 +305,20 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         t0 = time.perf_counter()
         ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
-        forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
         f = params.semi_rigid_d_max_factors
         d_max = params.d_max_m * f[min(it, len(f) - 1)]
-        d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.td_s, d_max, params.workers)
+        if params.pair_by_orientation and n_sensor is not None:
+            R = T[ps.profile, :3, :3]
+            n_world = np.einsum("pij,pj->pi", R, n_sensor)
+            tan_w = None if tangents is None else np.einsum("pij,pj->pi", R, tangents)
+            d, j, agree = query_past_by_orientation(X, ps.t_s, n_world, tgt_idx, q_idx, block_s, params.td_s, d_max,
+                                                    cos_normal, params.workers, tan_w, sin_tangent)
+        else:
+            agree = None
+            forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
+            d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.td_s, d_max, params.workers)
+            j = np.where(j >= 0, tgt_idx[np.maximum(j, 0)], -1)
         ok = j >= 0
-        j = np.where(ok, tgt_idx[np.maximum(j, 0)], -1)
         if params.anchor_s > 0:
             # the first stretch has no past: its queries also pair with the future (everything from
             # anchor_s + td on), so that the map is tied to the first profiles, which fix the frame
@@ -328,7 +341,10 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             jj = np.maximum(j, 0)
             nq_w = np.einsum("pij,pj->pi", T[ps.profile[q_idx_all], :3, :3], n_sensor[q_idx_all])
             nt_w = np.einsum("pij,pj->pi", T[ps.profile[jj], :3, :3], n_sensor[jj])
-            ok &= np.abs(np.einsum("pi,pi->p", nq_w, nt_w)) >= np.cos(np.deg2rad(params.normal_max_angle_deg))
+            agrees = np.abs(np.einsum("pi,pi->p", nq_w, nt_w)) >= cos_normal
+            if agree is not None:  # the queries' own candidates (not the anchor's extra pairs): as ranked
+                agrees[:len(agree)] = agree >= 1
+            ok &= agrees
         if params.trim > 0 and f[min(it, len(f) - 1)] <= 1.0 and ok.any():
             # (not in the coarse iterations: there the far pairs carry the large corrections)
             ok &= d <= params.trim * np.median(d[ok])

@@ -332,3 +332,94 @@ class TimeForest:
         found = best_i >= 0
         best_i[found] = self.order[best_i[found]]
         return best_d, best_i
+
+
+HORIZONTAL_NZ = float(np.sqrt(0.5))
+"""A surface counts as horizontal (floor, table, ceiling) if its normal is within 45 deg of z."""
+
+
+def query_past_by_orientation(xyz: np.ndarray, t_s: np.ndarray, normals_w: np.ndarray, tgt_idx: np.ndarray,
+                              q_idx: np.ndarray, block_s: float, td: float, d_max: float, cos_max: float,
+                              workers: int = -1, tangents_w: np.ndarray | None = None,
+                              sin_tangent: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest allowed-past target of every query, searched among horizontal and among other
+    surfaces separately; of the two candidates the nearer one whose normal agrees with the query's.
+
+    A point whose trajectory is off by more than the distance to the nearest other surface is
+    matched to that surface by a plain nearest-neighbour search (a floor point 0.3 m too high
+    next to a wall finds the wall) and the pair is then dropped for its normal; searching the
+    horizontal surfaces on their own finds the floor. The z axis of the world is vertical.
+
+    Parameters
+    ----------
+    xyz : (P, 3) world points, m; t_s : (P,) their times, s; normals_w : (P, 3) world unit normals.
+    tgt_idx, q_idx : indices into the points of the targets and the queries.
+    block_s, td, d_max : as :meth:`TimeForest.query_past`.
+    cos_max : a pair's normals agree if ``|n_q . n_t| >= cos_max``.
+    tangents_w : optional (P, 3) world directions of the points' scan lines (NaN: none,
+        :func:`profile_tangents`); a candidate whose normal does not agree with the query's is still
+        accepted, ranked after agreeing ones, if the target is horizontal and the query's scan line
+        lies in the target's plane, ``|t_q . n_t| <= sin_tangent``: the query's own normal comes from
+        many profiles and is wrong where the trajectory is (a floor seen by a scanner that moves up
+        and down fast looks tilted), its scan line is not. Only for horizontal targets: a line along
+        x on the floor also lies in every wall facing y, and walls are near floors.
+
+    Returns
+    -------
+    (Q,) distances (inf where none), (Q,) indices into the points (-1 where none) and (Q,) the
+    candidate's agreement: 2 normals agree, 1 only the scan line, 0 neither (or none found).
+    """
+    Q = len(q_idx)
+    best_d = np.full(Q, np.inf)
+    best_j = np.full(Q, -1, dtype=np.int64)
+    best_ok = np.zeros(Q, dtype=np.int8)
+    horizontal = np.abs(normals_w[tgt_idx, 2]) >= HORIZONTAL_NZ
+    for cls, by_line in ((horizontal, True), (~horizontal, False)):
+        sub = tgt_idx[cls]
+        if len(sub) == 0:
+            continue
+        d, j = TimeForest(xyz[sub], t_s[sub], block_s).query_past(xyz[q_idx], t_s[q_idx], td, d_max, workers)
+        found = j >= 0
+        jj = np.where(found, sub[np.maximum(j, 0)], -1)
+        n_t = normals_w[np.maximum(jj, 0)]
+        ok = (found & (np.abs(np.einsum("pi,pi->p", normals_w[q_idx], n_t)) >= cos_max)).astype(np.int8) * 2
+        if tangents_w is not None and by_line:
+            with np.errstate(invalid="ignore"):
+                in_plane = np.abs(np.einsum("pi,pi->p", tangents_w[q_idx], n_t)) <= sin_tangent
+            ok = np.maximum(ok, (found & in_plane).astype(np.int8))
+        # an agreeing candidate beats one that does not, then the nearer one
+        better = found & ((ok > best_ok) | ((ok == best_ok) & (d < best_d)))
+        best_d[better], best_j[better], best_ok[better] = d[better], jj[better], ok[better]
+    return best_d, best_j, best_ok
+
+
+def profile_tangents(ps: PointSet, max_step_m: float = 0.25, max_bend_deg: float = 20.0) -> np.ndarray:
+    """Unit direction of each point's scan line in its own sensor frame (P, 3), NaN where the
+    line is not straight there.
+
+    From the point's two neighbours in its profile (by beam): the chord between them, kept where
+    both are within ``max_step_m`` and the line bends by less than ``max_bend_deg``. A profile
+    is measured in 20 ms, so the tangent does not depend on the trajectory, unlike a normal
+    estimated from the points of many profiles; the surface normal at the point is perpendicular
+    to it.
+    """
+    P = len(ps)
+    out = np.full((P, 3), np.nan)
+    if P < 3:
+        return out
+    order = np.lexsort((ps.beam, ps.profile))
+    x = ps.xyz_sensor_m[order]
+    prof = ps.profile[order]
+    a, b = x[1:-1] - x[:-2], x[2:] - x[1:-1]
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    same = (prof[:-2] == prof[1:-1]) & (prof[2:] == prof[1:-1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_bend = np.einsum("pi,pi->p", a, b) / (la * lb)
+        ok = same & (la <= max_step_m) & (lb <= max_step_m) & (la > 0) & (lb > 0) & (
+            cos_bend >= np.cos(np.deg2rad(max_bend_deg)))
+        chord = x[2:] - x[:-2]
+        chord = chord / np.linalg.norm(chord, axis=1)[:, None]
+    mid = np.full((P, 3), np.nan)
+    mid[1:-1][ok] = chord[ok]
+    out[order] = mid
+    return out

@@ -97,6 +97,19 @@ class SlamParams(BaseModel):
     normal_window_s: float = Field(1.0, gt=0, description="normals from points measured within about this time, s")
     target_voxel_m: float = Field(0.05, gt=0, description="pair targets: one point per voxel of this size ...")
     target_block_s: float = Field(0.2, gt=0, description="... per time block of this length, s")
+    pair_by_orientation: bool = Field(
+        False,
+        description="semi-rigid pairs: search the nearest target among horizontal surfaces (normal within 45 deg "
+        "of z) and among the others separately and keep the nearer one whose normal agrees (a floor point far "
+        "off still finds the floor when a wall is nearer; point-to-plane metric only). Off in every preset: "
+        "with tangent_max_angle_deg=10 on Multiline sine wn 40 it takes z from surface p95 0.0518 to 0.0435 m "
+        "but x from 0.0273 to 0.0301 (yaw 0.0347 -> 0.0344)",
+    )
+    tangent_max_angle_deg: float = Field(
+        0.0, ge=0, le=90,
+        description="with pair_by_orientation: also accept a pair whose normals disagree if the query's scan "
+        "line lies within this angle of the target's plane (0: off; pairs.query_past_by_orientation), deg",
+    )
     queries_per_profile: int = Field(32, ge=1, description="semi-rigid query points per profile (evenly spread)")
     # --- semi-rigid stage ---------------------------------------------------------------------
     pair_sigma_m: float = Field(0.01, gt=0, description="standard deviation of a pair's residual, m (its weight)")

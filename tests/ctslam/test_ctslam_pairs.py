@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from slam import se3
-from slam.ctslam.pairs import (TimeForest, block_voxel_subset, nearest_with_time, per_profile_subset,
-                               reduce_points, world_points)
+from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, nearest_with_time, per_profile_subset,
+                               profile_tangents, query_past_by_orientation, reduce_points, world_points)
 from slam.types import Profiles, Survey, Trajectory
 from scipy.spatial import cKDTree
 
@@ -107,3 +107,61 @@ def test_reduction_and_subsets():
     X = world_points(s.trajectory.T_world_sensor, ps)
     sub = block_voxel_subset(ps, X, 1.0, 0.1)
     assert np.all(np.diff(sub) > 0) and len(sub) <= len(ps)
+
+
+def _floor_and_wall():
+    """Targets at t = 0: a floor (z = 0, x >= 0.05) and a wall (x = 0), 2-cm grids, their normals;
+    the queries are appended at t = 10 s."""
+    g = np.arange(-0.5, 0.5, 0.02)
+    fx, fy = np.meshgrid(np.arange(0.05, 1.0, 0.02), g)
+    floor = np.stack([fx.ravel(), fy.ravel(), np.zeros(fx.size)], axis=1)
+    wz, wy = np.meshgrid(np.arange(0.0, 1.0, 0.02), g)
+    wall = np.stack([np.zeros(wz.size), wy.ravel(), wz.ravel()], axis=1)
+    n = np.concatenate([np.tile([0.0, 0, 1], (len(floor), 1)), np.tile([1.0, 0, 0], (len(wall), 1))])
+    return np.concatenate([floor, wall]), n
+
+
+def test_orientation_search_finds_the_floor_behind_a_nearer_wall():
+    tgt, n_t = _floor_and_wall()
+    # one query 0.25 m above the floor, 0.15 m from the wall: A with the floor's normal, B with a
+    # wrong normal (agrees with neither surface) but a scan line lying in the floor plane
+    q = np.array([[0.15, 0.0, 0.25], [0.15, 0.0, 0.25]])
+    n_b = np.array([0.5, 0.5, np.sqrt(0.5)])
+    xyz = np.concatenate([tgt, q])
+    t = np.concatenate([np.zeros(len(tgt)), [10.0, 10.0]])
+    normals = np.concatenate([n_t, [[0.0, 0, 1], n_b]])
+    tangents = np.full((len(xyz), 3), np.nan)
+    tangents[-1] = np.array([1.0, -1.0, 0.0]) / np.sqrt(2)  # perpendicular to n_b, horizontal
+    tgt_idx, q_idx = np.arange(len(tgt)), np.arange(len(tgt), len(xyz))
+    cos30 = np.cos(np.deg2rad(30))
+    # a plain nearest-neighbour search finds the wall for both
+    d_plain, j_plain = cKDTree(tgt).query(q)
+    assert np.allclose(d_plain, 0.15, atol=2e-3) and np.all(tgt[j_plain, 0] == 0.0)
+    d, j, agree = query_past_by_orientation(xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, cos30, 1)
+    np.testing.assert_allclose(d[0], 0.25, atol=1e-9)
+    assert xyz[j[0], 2] == 0.0 and agree[0] == 2  # A: the floor straight below, normals agree
+    assert agree[1] == 0 and xyz[j[1], 0] == 0.0  # B without scan lines: nothing agrees, the nearest (wall)
+    d, j, agree = query_past_by_orientation(xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, cos30, 1,
+                                            tangents, np.sin(np.deg2rad(10)))
+    assert agree[1] == 1 and xyz[j[1], 2] == 0.0 and np.isclose(d[1], 0.25)  # B: the floor, by its scan line
+    # the time threshold still holds: with td beyond the queries' age nothing is found
+    d, j, agree = query_past_by_orientation(xyz, t, normals, tgt_idx, q_idx, 0.5, 11.0, 0.3, cos30, 1)
+    assert np.all(j == -1) and np.all(np.isinf(d)) and np.all(agree == 0)
+
+
+def test_profile_tangents_follow_straight_lines_only():
+    # profile 0: a straight line along (3, 4)/5 then a 90-deg corner; profile 1: two points only
+    a = np.arange(6) * 0.05
+    line = np.stack([3 * a / 5, 4 * a / 5, np.zeros(6)], axis=1)
+    corner = line[-1] + np.stack([-4 * a[1:4] / 5, 3 * a[1:4] / 5, np.zeros(3)], axis=1)
+    xyz0 = np.concatenate([line, corner])
+    xyz = np.concatenate([xyz0, [[1.0, 0, 0], [1.05, 0, 0]]])
+    profile = np.array([0] * len(xyz0) + [1, 1])
+    beam = np.concatenate([np.arange(len(xyz0)), [0, 1]])
+    perm = np.random.default_rng(0).permutation(len(xyz))  # the order of the points must not matter
+    ps = PointSet(xyz[perm], profile[perm], np.zeros(len(xyz)), np.zeros(len(xyz)), beam[perm])
+    tan = np.empty_like(xyz)
+    tan[perm] = profile_tangents(ps, max_step_m=0.1, max_bend_deg=20)
+    np.testing.assert_allclose(np.abs(tan[1:5] @ [0.6, 0.8, 0]), 1.0)  # inside the straight part
+    assert np.all(np.isnan(tan[[0, 5, 8, 9, 10]]))  # line ends, the corner, a profile of two points
+    np.testing.assert_allclose(np.abs(tan[6:8] @ [-0.8, 0.6, 0]), 1.0)  # along the second leg

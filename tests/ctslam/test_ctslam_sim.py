@@ -85,6 +85,17 @@ def test_linear_distortion_is_reduced(sim, spec):
     assert res.report.iterations and res.report.iterations[-1].mean_dt_m < 1e-3
 
 
+def test_pairs_by_orientation_reduce_a_z_drift(sim):
+    """The opt-in pair search by surface orientation (horizontal / other targets apart, floor pairs
+    accepted by the scan line) corrects a drift on z as the plain search does."""
+    survey, truth = sim
+    bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
+    res = correct(bad, PARAMS.model_copy(update={"pair_by_orientation": True, "tangent_max_angle_deg": 10.0}))
+    pos, rot = _errors(res.survey.trajectory, truth)
+    assert pos.max() < 0.01, pos.max()
+    assert rot.max() < 0.1, rot.max()
+
+
 # the second-order smoothness of the linear presets, at the test's time scale: its cost
 # int |c''|^2 / sigma^2 dt grows as SCALE^-3 for the same correction, and the data of the short
 # program, SCALE times fewer profiles, weigh SCALE times less: sigma x SCALE^-2
