@@ -55,8 +55,8 @@ def slam_params_for(spec: RunSpec):
 
     name = spec.preset or DEFAULT_PRESET[spec.program]
     if spec.preset is None and spec.program in ("multiline", "circle"):
-        # a sinusoid needs the softer smoothness of the *-sine presets; Multiline's 12-s waves
-        # (wavenumber about 40) the first-order one
+        # a sinusoid needs the softer smoothness of the *-sine presets; Multiline's 6-s waves
+        # (wavenumber about 40) the first-order one and the pair search by orientation
         wn = [d.wavenumber for d in _distortion_specs(spec.distortions) if d.kind == "sine"]
         if wn:
             name = f"{spec.program}-sine" + ("40" if spec.program == "multiline" and max(wn) >= 30 else "")

@@ -246,6 +246,14 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     tangents = None
     if params.pair_by_orientation and params.tangent_max_angle_deg > 0:
         tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
+        if params.tangent_max_turn_deg_s > 0:
+            # only where the scanner hardly turns: there a point's neighbourhood spreads by the
+            # trajectory's translation alone, and its normal depends on the trajectory's errors
+            rel = np.einsum("nji,njk->nik", T_in[:-1, :3, :3], T_in[1:, :3, :3])
+            rate = np.rad2deg(se3.rotation_angle(rel)) / np.maximum(np.diff(stamps_rel), 1e-9)
+            rate = np.concatenate([rate, rate[-1:]]) if len(rate) else np.zeros(1)
+            turning = rate > params.tangent_max_turn_deg_s
+            tangents[turning[ps.profile[used]]] = np.nan
     ps, X0 = ps.subset(used), X0[used]
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0

@@ -101,14 +101,16 @@ class SlamParams(BaseModel):
         False,
         description="semi-rigid pairs: search the nearest target among horizontal surfaces (normal within 45 deg "
         "of z) and among the others separately and keep the nearer one whose normal agrees (a floor point far "
-        "off still finds the floor when a wall is nearer; point-to-plane metric only). Off in every preset: "
-        "with tangent_max_angle_deg=10 on Multiline sine wn 40 it takes z from surface p95 0.0518 to 0.0435 m "
-        "but x from 0.0273 to 0.0301 (yaw 0.0347 -> 0.0344)",
+        "off still finds the floor when a wall is nearer; point-to-plane metric only; preset multiline-sine40)",
     )
     tangent_max_angle_deg: float = Field(
         0.0, ge=0, le=90,
         description="with pair_by_orientation: also accept a pair whose normals disagree if the query's scan "
         "line lies within this angle of the target's plane (0: off; pairs.query_past_by_orientation), deg",
+    )
+    tangent_max_turn_deg_s: float = Field(
+        0.0, ge=0,
+        description="... and only where the input trajectory turns slower than this, deg/s (0: everywhere)",
     )
     queries_per_profile: int = Field(32, ge=1, description="semi-rigid query points per profile (evenly spread)")
     # --- semi-rigid stage ---------------------------------------------------------------------
@@ -230,20 +232,29 @@ allowed), a coarse-to-fine d_max in the semi-rigid step (the wave moves passes u
 amplitude apart) and td = 1 s (pairs closer in the wave's phase; Multiline sine z wn 20, p95 to the
 surface: td 4 s 0.0375 m, 2 s 0.0342, 1 s 0.0324, 0.5 s 0.0380). The LM damping stays: without it
 the soft smoothness lets the whole map drift off profile 0. ``multiline-sine40`` (Table 1 "sine 2",
-waves of 12 s) uses these values as they are."""
+waves of 6 s) builds on them (:data:`_SINE40`)."""
 
 _SINE_ACCEL = dict(_SINE, smooth_sigma_m=0.1, smooth_sigma_rad=0.01, accel_sigma_m=0.003, accel_sigma_rad=0.001)
-"""Waves of 25 s and longer (Multiline wn 20, Circle wn 12.5): the second-order smoothness
+"""Waves of 12 s and longer (Multiline wn 20: 12 s, Circle wn 12.5: 24 s; the profiles come at 50 Hz): the second-order smoothness
 (``accel_sigma_*``) with a weak first-order term. The first-order term holds the correction
 constant where the data are weak, which left the map of Multiline sine z wn 20 10-20 mm off
 profile 0 (the wave's slope at the start); the second-order one continues the wave's slope there
 (surface p95 0.0324 -> 0.0271 m, max position error 0.104 -> 0.048 m). It is too stiff for the
-12-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
+6-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
 0.01), which therefore keep :data:`_SINE`."""
 
+_SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=2.0)
+"""Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
+horizontal and other surfaces apart, and a floor pair accepted by the query's scan line where the
+scanner does not turn. Multiline raises the scanner three times for 4.6 s without roll; there z is
+held by the floor alone, and the normals, from a second of profiles that the wave moves up and down
+up to four times faster than the raise, disagree, so the floor pairs were dropped and the raises
+stayed up to 0.27 m off. Surface p95 (bench rows): sine z wn 40 0.0518 -> 0.0397 m, yaw 0.0347 ->
+0.0343, x 0.0273 -> 0.0287; with the scan-line test everywhere, not only where the scanner does not
+turn, x went to 0.0301 and z only to 0.0435."""
+
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
-               accel_sigma_m=2e-5, accel_sigma_rad=2e-5,
-               metascan_smooth_sigma_m=0.001, metascan_smooth_sigma_rad=0.0001)
+               accel_sigma_m=2e-5, accel_sigma_rad=2e-5)
 """Our values for linear drifts (and no distortion): the second-order smoothness, stiff, and a weak
 first-order term. A drift constant in time costs the second-order term nothing, so the drift of
 the weakly observed first and last seconds is continued from their neighbours instead of being
@@ -255,6 +266,13 @@ turns with the wrist roll in the world frame (Multiline linear yaw 5 deg: max or
 0.366 deg at 2e-6, 0.060 at 2e-5). No LM damping: it resists a motion of the whole map (every
 profile pays for it), so a map that the metascan stage left a few mm off the first metascan was
 pulled back only a little per iteration (undistorted Circle, first-order term alone: 10.4 -> 5.2 mm)."""
+
+_CIRCLE = dict(_LINEAR, metascan_smooth_sigma_m=0.001, metascan_smooth_sigma_rad=0.0001)
+"""Circle: :data:`_LINEAR`, with LUM's own (stiffer) smoothness between metascans: with the weak
+first-order term of the semi-rigid step LUM took 84 s on Circle's 152 metascans, with 1 mm/sqrt(s)
+47-53 s, the corrected rows the same to 0.1 mm. Not for Multiline (its 31 metascans take 6 s
+either way): on the short Multiline with an RSI delay of 100 ms and no sync it made the map worse,
+60.0 -> 65.4 mm (60.9 mm before ct-SLAM)."""
 
 _X = dict(_LINEAR, estimate_range_bias=False)
 """X: the scanner does not roll, every surface is seen from nearly one direction, so the range
@@ -270,7 +288,7 @@ PRESETS: dict[str, SlamPreset] = {
     p.name: p
     for p in (
         _preset("circle", "Circle (15,194 profiles), Table 1: k=100, l=200, 200 iterations", 100, 200, 200,
-                **_LINEAR),
+                **_CIRCLE),
         _preset("circle-sine", "Circle with a sinusoid (Table 1: k=100, l=200, 200 iterations)", 100, 200, 200,
                 **_SINE_ACCEL),
         _preset("multiline", "Multiline (12,321 profiles), Table 1: k=400, l=400, 200 iterations", 400, 400, 200,
@@ -278,7 +296,7 @@ PRESETS: dict[str, SlamPreset] = {
         _preset("multiline-sine", "Multiline with a sinusoid of wavenumber about 20 (Table 1 sine 1: k=400, l=400, "
                 "200 iterations)", 400, 400, 200, **_SINE_ACCEL),
         _preset("multiline-sine40", "Multiline with a sinusoid of wavenumber about 40 (Table 1 sine 2: k=400, l=400, "
-                "200 iterations)", 400, 400, 200, **_SINE),
+                "200 iterations)", 400, 400, 200, **_SINE40),
         _preset("x-a", "X (8,400 profiles), Table 1 first row: k=4200, l=4200, 50 iterations", 4200, 4200, 50,
                 iterations=20),
         _preset("x-b", "X (8,400 profiles), Table 1 second row: k=250, l=500, 100 iterations", 250, 500, 100,

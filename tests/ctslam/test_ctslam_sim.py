@@ -90,7 +90,9 @@ def test_pairs_by_orientation_reduce_a_z_drift(sim):
     accepted by the scan line) corrects a drift on z as the plain search does."""
     survey, truth = sim
     bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
-    res = correct(bad, PARAMS.model_copy(update={"pair_by_orientation": True, "tangent_max_angle_deg": 10.0}))
+    # the short program rolls 10x faster (about 80 deg/s along its lines, 0 in the raises)
+    res = correct(bad, PARAMS.model_copy(update={"pair_by_orientation": True, "tangent_max_angle_deg": 10.0,
+                                                 "tangent_max_turn_deg_s": 20.0}))
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.01, pos.max()
     assert rot.max() < 0.1, rot.max()
