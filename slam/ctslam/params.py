@@ -235,13 +235,13 @@ the soft smoothness lets the whole map drift off profile 0. ``multiline-sine40``
 waves of 6 s) builds on them (:data:`_SINE40`)."""
 
 _SINE_ACCEL = dict(_SINE, smooth_sigma_m=0.1, smooth_sigma_rad=0.01, accel_sigma_m=0.003, accel_sigma_rad=0.001)
-"""Waves of 12 s and longer (Multiline wn 20: 12 s, Circle wn 12.5: 24 s; the profiles come at 50 Hz): the second-order smoothness
-(``accel_sigma_*``) with a weak first-order term. The first-order term holds the correction
+"""Waves of 12 s and longer (Multiline wn 20: 12 s, Circle wn 12.5: 24 s, at 50 profiles/s): the
+second-order smoothness (``accel_sigma_*``) with a weak first-order term. The first-order term holds the correction
 constant where the data are weak, which left the map of Multiline sine z wn 20 10-20 mm off
 profile 0 (the wave's slope at the start); the second-order one continues the wave's slope there
 (surface p95 0.0324 -> 0.0271 m, max position error 0.104 -> 0.048 m). It is too stiff for the
 6-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
-0.01), which therefore keep :data:`_SINE`."""
+0.01), which therefore keep the first-order values of :data:`_SINE`."""
 
 _SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=2.0)
 """Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
