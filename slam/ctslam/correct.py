@@ -313,6 +313,17 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         t0 = time.perf_counter()
         ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
+        if params.renormal_iteration > 0 and it == params.renormal_iteration and n_sensor is not None:
+            # the first normals came from the input trajectory, whose errors tilt them (a floor seen
+            # while the wave moves the scanner up and down); after the coarse iterations the
+            # trajectory is closer. The planar selection of targets and queries is kept.
+            n_w, _, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normal_radius_m,
+                                             k=params.normal_neighbours, window_s=params.normal_window_s,
+                                             workers=params.workers, return_centroids=True)
+            Rc = T[ps.profile, :3, :3]
+            n_sensor = np.einsum("pji,pj->pi", Rc, n_w)
+            if params.pair_means:
+                cen_offset = np.einsum("pji,pj->pi", Rc, cen_w - X)
         f = params.semi_rigid_d_max_factors
         d_max = params.d_max_m * f[min(it, len(f) - 1)]
         if params.pair_by_orientation and n_sensor is not None:

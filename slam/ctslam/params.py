@@ -112,6 +112,11 @@ class SlamParams(BaseModel):
         0.0, ge=0,
         description="... and only where the input trajectory turns slower than this, deg/s (0: everywhere)",
     )
+    renormal_iteration: int = Field(
+        0, ge=0,
+        description="re-estimate the normals (and neighbourhood means) from the corrected trajectory before this "
+        "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
+    )
     queries_per_profile: int = Field(32, ge=1, description="semi-rigid query points per profile (evenly spread)")
     # --- semi-rigid stage ---------------------------------------------------------------------
     pair_sigma_m: float = Field(0.01, gt=0, description="standard deviation of a pair's residual, m (its weight)")
@@ -243,7 +248,8 @@ profile 0 (the wave's slope at the start); the second-order one continues the wa
 6-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
 0.01), which therefore keep the first-order values of :data:`_SINE`."""
 
-_SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=2.0)
+_SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=2.0,
+               renormal_iteration=4)
 """Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
 horizontal and other surfaces apart, and a floor pair accepted by the query's scan line where the
 scanner does not turn. Multiline raises the scanner three times for 4.6 s without roll; there z is
@@ -251,7 +257,9 @@ held by the floor alone, and the normals, from a second of profiles that the wav
 up to four times faster than the raise, disagree, so the floor pairs were dropped and the raises
 stayed up to 0.27 m off. Surface p95 (bench rows): sine z wn 40 0.0518 -> 0.0397 m, yaw 0.0347 ->
 0.0343, x 0.0273 -> 0.0287; with the scan-line test everywhere, not only where the scanner does not
-turn, x went to 0.0301 and z only to 0.0435."""
+turn, x went to 0.0301 and z only to 0.0435. The normals are estimated again from the corrected
+trajectory after the four coarse iterations: z 0.0397 -> 0.0338, x 0.0287 -> 0.0272, but yaw
+0.0343 -> 0.0364."""
 
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
                accel_sigma_m=2e-5, accel_sigma_rad=2e-5)
