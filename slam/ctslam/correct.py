@@ -197,6 +197,22 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
     return np.einsum("nij,njk->nik", E, T)
 
 
+def _sensor_normals(X: np.ndarray, T: np.ndarray, ps: PointSet, params: SlamParams):
+    """Surface normals of the points X (P, 3; world, placed by the poses T (N, 4, 4)) and their
+    neighbourhood means, both in each point's own sensor frame (they move with its profile).
+
+    Returns (P, 3) unit normals, (P,) bool planar neighbourhood, and (P, 3) offsets of the means
+    from the points (None unless ``params.pair_means``).
+    """
+    n_w, planar, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normal_radius_m,
+                                          k=params.normal_neighbours, window_s=params.normal_window_s,
+                                          workers=params.workers, return_centroids=True)
+    R = T[ps.profile, :3, :3]
+    n_sensor = np.einsum("pji,pj->pi", R, n_w)
+    cen_offset = np.einsum("pji,pj->pi", R, cen_w - X) if params.pair_means else None
+    return n_sensor, planar, cen_offset
+
+
 def _means(X: np.ndarray, T: np.ndarray, idx: np.ndarray, prof: np.ndarray, offset_sensor: np.ndarray) -> np.ndarray:
     """(len(idx), 3) world positions of the neighbourhood means of points idx (profiles prof)."""
     return X[idx] + np.einsum("pij,pj->pi", T[prof, :3, :3], offset_sensor[idx])
@@ -262,13 +278,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         t0 = time.perf_counter()
         # neighbourhoods from the same points (one per voxel per 0.2 s block: dense over a second);
         # targets and queries both need one (the pair's normals must agree)
-        n_w, planar, cen_w = estimate_normals(X0, ps.t_s, X0, ps.t_s, params.normal_radius_m,
-                                              k=params.normal_neighbours, window_s=params.normal_window_s,
-                                              workers=params.workers, return_centroids=True)
-        n_sensor = np.einsum("pji,pj->pi", T_in[ps.profile, :3, :3], n_w)
-        if params.pair_means:
-            # each point's neighbourhood mean, as an offset in its own sensor frame (it moves with its profile)
-            cen_offset = np.einsum("pji,pj->pi", T_in[ps.profile, :3, :3], cen_w - X0)
+        n_sensor, planar, cen_offset = _sensor_normals(X0, T_in, ps, params)
         tgt_idx = tgt_idx[planar[tgt_idx]]
         q_idx = q_idx[planar[q_idx]]
         report.wall_s["normals"] = time.perf_counter() - t0
@@ -317,13 +327,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             # the first normals came from the input trajectory, whose errors tilt them (a floor seen
             # while the wave moves the scanner up and down); after the coarse iterations the
             # trajectory is closer. The planar selection of targets and queries is kept.
-            n_w, _, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normal_radius_m,
-                                             k=params.normal_neighbours, window_s=params.normal_window_s,
-                                             workers=params.workers, return_centroids=True)
-            Rc = T[ps.profile, :3, :3]
-            n_sensor = np.einsum("pji,pj->pi", Rc, n_w)
-            if params.pair_means:
-                cen_offset = np.einsum("pji,pj->pi", Rc, cen_w - X)
+            n_sensor, _, cen_offset = _sensor_normals(X, T, ps, params)
         f = params.semi_rigid_d_max_factors
         d_max = params.d_max_m * f[min(it, len(f) - 1)]
         if params.pair_by_orientation and n_sensor is not None:
@@ -357,12 +361,15 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             q_idx_all = q_idx
         if n_sensor is not None and ok.any():
             # the normals of a pair must agree (a point matched to another surface nearby is wrong)
-            jj = np.maximum(j, 0)
-            nq_w = np.einsum("pij,pj->pi", T[ps.profile[q_idx_all], :3, :3], n_sensor[q_idx_all])
-            nt_w = np.einsum("pij,pj->pi", T[ps.profile[jj], :3, :3], n_sensor[jj])
+            # (the orientation search already ranked the queries' own candidates: only the anchor's
+            # extra pairs after them are checked here)
+            start = 0 if agree is None else len(agree)
+            qa, ja = q_idx_all[start:], np.maximum(j[start:], 0)
+            nq_w = np.einsum("pij,pj->pi", T[ps.profile[qa], :3, :3], n_sensor[qa])
+            nt_w = np.einsum("pij,pj->pi", T[ps.profile[ja], :3, :3], n_sensor[ja])
             agrees = np.abs(np.einsum("pi,pi->p", nq_w, nt_w)) >= cos_normal
-            if agree is not None:  # the queries' own candidates (not the anchor's extra pairs): as ranked
-                agrees[:len(agree)] = agree >= 1
+            if agree is not None:
+                agrees = np.concatenate([agree >= 1, agrees])
             ok &= agrees
         if params.trim > 0 and f[min(it, len(f) - 1)] <= 1.0 and ok.any():
             # (not in the coarse iterations: there the far pairs carry the large corrections)

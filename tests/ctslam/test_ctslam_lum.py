@@ -27,16 +27,19 @@ def _box_points(rng, n=4000):
     return p, np.concatenate(nrm)
 
 
+def _moved_pair(seed: int, t_b: float):
+    """Two metascans of the same box (points, normals), the second at time t_b after a small
+    rigid motion; also returns the box's points."""
+    P, n = _box_points(np.random.default_rng(seed))
+    a = Metascan(np.arange(len(P)), P.copy(), np.zeros(len(P)), 0.0, n.copy(), None)
+    b = Metascan(np.arange(len(P)), P.copy(), np.full(len(P), t_b), t_b, n.copy(), None)
+    _move(b, geo.motion_matrix(np.array([0.004, -0.003, 0.002, 0.001, -0.0015, 0.002])))
+    return [a, b], P
+
+
 @pytest.mark.parametrize("metric", ["point", "plane"])
 def test_two_metascans_known_motion(metric):
-    rng = np.random.default_rng(0)
-    P, n = _box_points(rng)
-    delta = np.array([0.004, -0.003, 0.002, 0.001, -0.0015, 0.002])
-    G = geo.motion_matrix(delta)
-    a = Metascan(np.arange(len(P)), P.copy(), np.zeros(len(P)), 0.0, n.copy(), None)
-    b = Metascan(np.arange(len(P)), P.copy(), np.full(len(P), 100.0), 100.0, n.copy(), None)
-    _move(b, G)  # metascan b = the same surfaces seen after a small rigid motion
-    scans = [a, b]
+    scans, P = _moved_pair(0, 100.0)  # metascan b = the same surfaces seen after a small rigid motion
     for it in range(8):
         edges, _ = lum_iteration(scans, td=4.0, d_max=0.25, n_query=len(P), min_pairs=10, workers=1, metric=metric)
         assert len(edges.ab) == 1
@@ -50,13 +53,9 @@ def test_two_metascans_known_motion(metric):
 def _register_pair(params):
     """Two metascans 1 s apart seeing the same box, the second after a small motion; returns the
     second's correction from LUM (no sequential pass)."""
-    rng = np.random.default_rng(3)
-    P, n = _box_points(rng)
-    a = Metascan(np.arange(len(P)), P.copy(), np.zeros(len(P)), 0.0, n.copy(), None)
-    b = Metascan(np.arange(len(P)), P.copy(), np.full(len(P), 1.0), 1.0, n.copy(), None)
-    _move(b, geo.motion_matrix(np.array([0.004, -0.003, 0.002, 0.001, -0.0015, 0.002])))
+    scans, _ = _moved_pair(3, 1.0)
     T_rep = np.repeat(np.eye(4)[None], 2, axis=0)
-    reg = register_metascans([a, b], T_rep, np.array([0.0, 1.0]), params, (1.0,), sequential=False)
+    reg = register_metascans(scans, T_rep, np.array([0.0, 1.0]), params, (1.0,), sequential=False)
     return reg.E[1]
 
 
