@@ -80,6 +80,7 @@ class IterationStats:
     t_solve_s: float
     solver: dict
     range_bias_m: float = 0.0
+    normals_renewed: bool = False
 
 
 @dataclass
@@ -323,10 +324,14 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         t0 = time.perf_counter()
         ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
-        if params.renormal_iteration > 0 and it == params.renormal_iteration and n_sensor is not None:
+        r0, r_every = params.renormal_iteration, params.renormal_every
+        renew = (r0 > 0 and n_sensor is not None
+                and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0)))
+        if renew:
             # the first normals came from the input trajectory, whose errors tilt them (a floor seen
             # while the wave moves the scanner up and down); after the coarse iterations the
-            # trajectory is closer. The planar selection of targets and queries is kept.
+            # trajectory is closer, and with renormal_every closer again every few iterations.
+            # The planar selection of targets and queries is kept.
             n_sensor, _, cen_offset = _sensor_normals(X, T, ps, params)
         f = params.semi_rigid_d_max_factors
         d_max = params.d_max_m * f[min(it, len(f) - 1)]
@@ -335,7 +340,8 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             n_world = np.einsum("pij,pj->pi", R, n_sensor)
             tan_w = None if tangents is None else np.einsum("pij,pj->pi", R, tangents)
             d, j, agree = query_past_by_orientation(X, ps.t_s, n_world, tgt_idx, q_idx, block_s, params.td_s, d_max,
-                                                    cos_normal, params.workers, tan_w, sin_tangent)
+                                                    cos_normal, params.workers, tan_w, sin_tangent,
+                                                    params.tangent_all_targets)
         else:
             agree = None
             forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
@@ -455,7 +461,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         mdt, mdr, xdt = _motion_stats(delta, T)
         pairs_per_profile = (np.bincount(pi, minlength=N) + np.bincount(pj, minlength=N)).astype(float)
         st = IterationStats(it, int(len(qi)), int(len(off_ij)), mdt, mdr, xdt, float(np.sqrt(np.mean(d[ok] ** 2))),
-                            sigma, t_pairs, t_asm, t_solve, sinfo, bias)
+                            sigma, t_pairs, t_asm, t_solve, sinfo, bias, renew)
         report.iterations.append(st)
         log.info("ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
                  "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)", it, len(qi), mdt, mdr, st.rms_pair_m, sigma,

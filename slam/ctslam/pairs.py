@@ -341,7 +341,8 @@ HORIZONTAL_NZ = float(np.sqrt(0.5))
 def query_past_by_orientation(xyz: np.ndarray, t_s: np.ndarray, normals_w: np.ndarray, tgt_idx: np.ndarray,
                               q_idx: np.ndarray, block_s: float, td: float, d_max: float, cos_max: float,
                               workers: int = -1, tangents_w: np.ndarray | None = None,
-                              sin_tangent: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                              sin_tangent: float = 0.0,
+                              line_all: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest allowed-past target of every query, searched among horizontal and among other
     surfaces separately; of the two candidates the nearer one whose normal agrees with the query's.
 
@@ -361,8 +362,11 @@ def query_past_by_orientation(xyz: np.ndarray, t_s: np.ndarray, normals_w: np.nd
         accepted, ranked after agreeing ones, if the target is horizontal and the query's scan line
         lies in the target's plane, ``|t_q . n_t| <= sin_tangent``: the query's own normal comes from
         many profiles and is wrong where the trajectory is (a floor seen by a scanner that moves up
-        and down fast looks tilted), its scan line is not. Only for horizontal targets: a line along
-        x on the floor also lies in every wall facing y, and walls are near floors.
+        and down fast looks tilted), its scan line is not. By default only for horizontal targets:
+        a line along x on the floor also lies in every wall facing y, and walls are near floors.
+    line_all : the scan-line test for the other targets too (walls, where a rotation about the
+        scan plane's normal tilts the walls' many-profile normals). A scan line that lies in
+        both a floor's and a wall's plane (parallel to their edge) is matched to the nearer one.
 
     Returns
     -------
@@ -383,7 +387,7 @@ def query_past_by_orientation(xyz: np.ndarray, t_s: np.ndarray, normals_w: np.nd
         jj = np.where(found, sub[np.maximum(j, 0)], -1)
         n_t = normals_w[np.maximum(jj, 0)]
         ok = (found & (np.abs(np.einsum("pi,pi->p", normals_w[q_idx], n_t)) >= cos_max)).astype(np.int8) * 2
-        if tangents_w is not None and by_line:
+        if tangents_w is not None and (by_line or line_all):
             with np.errstate(invalid="ignore"):
                 in_plane = np.abs(np.einsum("pi,pi->p", tangents_w[q_idx], n_t)) <= sin_tangent
             ok = np.maximum(ok, (found & in_plane).astype(np.int8))

@@ -117,6 +117,14 @@ class SlamParams(BaseModel):
         description="re-estimate the normals (and neighbourhood means) from the corrected trajectory before this "
         "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
+    tangent_all_targets: bool = Field(
+        False, description="the scan-line test of pair_by_orientation for every target, not only horizontal "
+        "ones (walls: a wave of rotation in the scan plane tilts their many-profile normals as a vertical "
+        "wave tilts the floor's)"
+    )
+    renormal_every: int = Field(
+        0, ge=0, description="... and again every this many iterations after that one (0: only once)"
+    )
     queries_per_profile: int = Field(32, ge=1, description="semi-rigid query points per profile (evenly spread)")
     # --- semi-rigid stage ---------------------------------------------------------------------
     pair_sigma_m: float = Field(0.01, gt=0, description="standard deviation of a pair's residual, m (its weight)")
@@ -248,18 +256,23 @@ profile 0 (the wave's slope at the start); the second-order one continues the wa
 6-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
 0.01), which therefore keep the first-order values of :data:`_SINE`."""
 
-_SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=2.0,
-               renormal_iteration=4)
+_SINE40 = dict(_SINE, smooth_sigma_rad=0.002, pair_by_orientation=True, tangent_max_angle_deg=10.0,
+               tangent_max_turn_deg_s=4.0, tangent_all_targets=True, renormal_iteration=4, renormal_every=4)
 """Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
-horizontal and other surfaces apart, and a floor pair accepted by the query's scan line where the
-scanner does not turn. Multiline raises the scanner three times for 4.6 s without roll; there z is
-held by the floor alone, and the normals, from a second of profiles that the wave moves up and down
-up to four times faster than the raise, disagree, so the floor pairs were dropped and the raises
-stayed up to 0.27 m off. Surface p95 (bench rows): sine z wn 40 0.0518 -> 0.0397 m, yaw 0.0347 ->
-0.0343, x 0.0273 -> 0.0287; with the scan-line test everywhere, not only where the scanner does not
-turn, x went to 0.0301 and z only to 0.0435. The normals are estimated again from the corrected
-trajectory after the four coarse iterations: z 0.0397 -> 0.0338, x 0.0287 -> 0.0272, but yaw
-0.0343 -> 0.0364."""
+horizontal and other surfaces apart, and a pair accepted by the query's scan line (measured within
+one profile) where the scanner turns slower than 4 deg/s. Multiline raises the scanner three times
+for 4.6 s without roll; there the normals, from a second of profiles that the wave moves four
+times faster than the raise, disagree, so the floor pairs were dropped and the raises stayed up to
+0.27 m off. The threshold is 4 deg/s, not 2, because a yaw wave of 2 deg at wn 40 turns the input
+itself by up to 2.04 deg/s (the lines roll at about 8 deg/s). The normals are estimated again from
+the corrected trajectory before iterations 4, 8 and 12. The angular random walk is twice
+:data:`_SINE`'s: the wave's angular velocity is twice wn 20's, and at 0.001 rad/sqrt(s) the
+smoothness held the yaw row's raises (surface p95 0.0346 -> 0.0282 m). Surface p95 of the bench
+rows x / z / yaw, each step on top of the last: session 4 0.0273 / 0.0518 / 0.0347; orientation
+search with the scan-line test on horizontal targets < 2 deg/s 0.0287 / 0.0397 / 0.0343; normals
+again at 4 0.0272 / 0.0338 / 0.0364; and at 8, 12 0.0272 / 0.0299 / 0.0354; these values 0.0285 /
+0.0308 / 0.0281. The rows move by 1-3 mm with small changes here (translation sigma 0.015: z 0.0295,
+yaw 0.0315; 0.02: 0.0294, 0.0307), so none of them is far from 0.03 m."""
 
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
                accel_sigma_m=2e-5, accel_sigma_rad=2e-5)

@@ -149,6 +149,29 @@ def test_orientation_search_finds_the_floor_behind_a_nearer_wall():
     assert np.all(j == -1) and np.all(np.isinf(d)) and np.all(agree == 0)
 
 
+def test_scan_line_test_for_every_target_class():
+    """With ``line_all`` a wall is accepted by the query's scan line as the floor is; without it the
+    scan line speaks for horizontal targets only."""
+    tgt, n_t = _floor_and_wall()
+    # 0.25 m above the floor, 0.15 m from the wall, a normal that agrees with neither; C's scan line
+    # is vertical (in the wall's plane, across the floor's), D's along y (in both planes)
+    q = np.array([[0.15, 0.0, 0.25], [0.15, 0.0, 0.25]])
+    xyz = np.concatenate([tgt, q])
+    t = np.concatenate([np.zeros(len(tgt)), [10.0, 10.0]])
+    normals = np.concatenate([n_t, np.tile([0.5, 0.5, np.sqrt(0.5)], (2, 1))])
+    tangents = np.full((len(xyz), 3), np.nan)
+    tangents[-2:] = [[0.0, 0, 1], [0.0, 1, 0]]
+    tgt_idx, q_idx = np.arange(len(tgt)), np.arange(len(tgt), len(xyz))
+    args = (xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, np.cos(np.deg2rad(30)), 1, tangents,
+            np.sin(np.deg2rad(10)))
+    d, j, agree = query_past_by_orientation(*args)
+    assert agree[0] == 0 and xyz[j[0], 0] == 0.0  # C: nothing agrees, the nearest (the wall) unaccepted
+    assert agree[1] == 1 and xyz[j[1], 2] == 0.0  # D: the floor, by its scan line, although the wall is nearer
+    d, j, agree = query_past_by_orientation(*args, line_all=True)
+    assert agree[0] == 1 and xyz[j[0], 0] == 0.0 and np.isclose(d[0], 0.15, atol=2e-3)  # C: the wall, by its scan line
+    assert agree[1] == 1 and xyz[j[1], 0] == 0.0  # D: both by the line, the nearer one
+
+
 def test_profile_tangents_follow_straight_lines_only():
     # profile 0: a straight line along (3, 4)/5 then a 90-deg corner; profile 1: two points only
     a = np.arange(6) * 0.05
