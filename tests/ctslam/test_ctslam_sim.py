@@ -87,15 +87,15 @@ def test_linear_distortion_is_reduced(sim, spec):
 
 def test_pairs_by_orientation_reduce_a_z_drift(sim):
     """The options of ``multiline-sine40``: the pair search by surface orientation (horizontal /
-    other targets apart, floor pairs accepted by the scan line where the scanner does not turn) and
+    other targets apart, pairs accepted by the scan line where the scanner does not turn) and
     the normals re-estimated after the coarse iterations and every second one after them correct a drift
     on z as the plain search does; the report says where they were renewed."""
     survey, truth = sim
     bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
     # the short program rolls 10x faster (about 80 deg/s along its lines, 0 in the raises)
     res = correct(bad, PARAMS.model_copy(update={"pair_by_orientation": True, "tangent_max_angle_deg": 10.0,
-                                                 "tangent_max_turn_deg_s": 20.0, "renormal_iteration": 3,
-                                                 "renormal_every": 2}))
+                                                 "tangent_max_turn_deg_s": 20.0, "tangent_all_targets": True,
+                                                 "renormal_iteration": 3, "renormal_every": 2}))
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.01, pos.max()
     assert rot.max() < 0.1, rot.max()
