@@ -67,6 +67,12 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     return np.linalg.norm(rotvec_from_R(R), axis=-1)
 
 
+def step_angles(R: np.ndarray) -> np.ndarray:
+    """(N - 1,) rotation angle, radians, between consecutive rotations of R (N, 3, 3): the angle of
+    R_n^T R_(n+1)."""
+    return rotation_angle(np.einsum("nji,njk->nik", R[:-1], R[1:]))
+
+
 def interpolate_poses(stamps_s: np.ndarray, T: np.ndarray, t_s: np.ndarray) -> np.ndarray:
     """SLERP + linear interpolation of poses (N,4,4) given at increasing stamps (N,) to t_s (M,).
 

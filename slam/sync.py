@@ -772,8 +772,7 @@ def arm_events(arm_t: np.ndarray, T_bs: np.ndarray, moving_s: tuple[float, float
     t = np.asarray(arm_t, dtype=float)
     if len(t) < 8:
         return np.empty(0)
-    step = np.linalg.norm(np.diff(T_bs[:, :3, 3], axis=0), axis=1) + lever_m * se3.rotation_angle(
-        np.einsum("mji,mjk->mik", T_bs[:-1, :3, :3], T_bs[1:, :3, :3]))
+    step = np.linalg.norm(np.diff(T_bs[:, :3, 3], axis=0), axis=1) + lever_m * se3.step_angles(T_bs[:, :3, :3])
     dt = np.diff(t)
     v = step / np.where(dt > 0, dt, np.inf)
     v = np.convolve(v, np.ones(3) / 3, mode="same")  # quantised joints: a little smoothing

@@ -266,8 +266,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         if params.tangent_max_turn_deg_s > 0:
             # only where the scanner hardly turns: there a point's neighbourhood spreads by the
             # trajectory's translation alone, and its normal depends on the trajectory's errors
-            rel = np.einsum("nji,njk->nik", T_in[:-1, :3, :3], T_in[1:, :3, :3])
-            rate = np.rad2deg(se3.rotation_angle(rel)) / np.maximum(np.diff(stamps_rel), 1e-9)
+            rate = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
             rate = np.concatenate([rate, rate[-1:]]) if len(rate) else np.zeros(1)
             turning = rate > params.tangent_max_turn_deg_s
             tangents[turning[ps.profile[used]]] = np.nan

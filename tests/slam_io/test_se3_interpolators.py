@@ -95,3 +95,12 @@ def test_points_world_with_per_beam_poses_uses_the_spline():
     Tb = se3.SplinePoseInterpolator(stamps, T).poses(stamps[k] + b / 36000)
     loc = np.stack([np.cos(angles[b]), np.sin(angles[b]), np.zeros(len(b))], 1) * ranges[k, b, None]
     np.testing.assert_allclose(pc.xyz_m, se3.transform_points(Tb, loc), atol=1e-12)
+
+
+def test_step_angles_between_consecutive_rotations():
+    # about a tilted axis by 0, 0.1, 0.3, 0.25 rad, then about another axis: steps hand-computed
+    ax = np.array([1.0, 2.0, 2.0]) / 3.0
+    R = Rotation.from_rotvec(np.outer([0.0, 0.1, 0.3, 0.25], ax)).as_matrix()
+    R = np.concatenate([R, (Rotation.from_rotvec([0.0, 0.0, 0.4]) * Rotation.from_matrix(R[-1])).as_matrix()[None]])
+    np.testing.assert_allclose(se3.step_angles(R), [0.1, 0.2, 0.05, 0.4], atol=1e-12)
+    assert se3.step_angles(R[:1]).shape == (0,)
