@@ -112,15 +112,15 @@ class SlamParams(BaseModel):
         0.0, ge=0,
         description="... and only where the input trajectory turns slower than this, deg/s (0: everywhere)",
     )
-    renormal_iteration: int = Field(
-        0, ge=0,
-        description="re-estimate the normals (and neighbourhood means) from the corrected trajectory before this "
-        "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
-    )
     tangent_all_targets: bool = Field(
         False, description="the scan-line test of pair_by_orientation for every target, not only horizontal "
         "ones (walls: a wave of rotation in the scan plane tilts their many-profile normals as a vertical "
         "wave tilts the floor's)"
+    )
+    renormal_iteration: int = Field(
+        0, ge=0,
+        description="re-estimate the normals (and neighbourhood means) from the corrected trajectory before this "
+        "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
     renormal_every: int = Field(
         0, ge=0, description="... and again every this many iterations after that one (0: only once)"
