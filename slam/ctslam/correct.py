@@ -260,16 +260,22 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
     used = np.union1d(tgt_idx, q_idx)
+    # the input's turn rate per profile, deg/s (where the scanner hardly turns, a point's
+    # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
+    turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
+    turn_deg_s = np.concatenate([turn_deg_s, turn_deg_s[-1:]]) if len(turn_deg_s) else np.zeros(1)
+    if params.target_min_turn_deg_s > 0:
+        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > params.target_min_turn_deg_s]
+        if len(tgt_idx) == 0:
+            raise SlamError(f"target_min_turn_deg_s={params.target_min_turn_deg_s:g}: the input trajectory never turns "
+                            f"faster than that, so no point can be a pair target (lower it or set it to 0)")
+        # (the points dropped as targets stay in the neighbourhoods of the normals)
     tangents = None
     if params.pair_by_orientation and params.tangent_max_angle_deg > 0:
         tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
         if params.tangent_max_turn_deg_s > 0:
-            # only where the scanner hardly turns: there a point's neighbourhood spreads by the
-            # trajectory's translation alone, and its normal depends on the trajectory's errors
-            rate = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
-            rate = np.concatenate([rate, rate[-1:]]) if len(rate) else np.zeros(1)
-            turning = rate > params.tangent_max_turn_deg_s
-            tangents[turning[ps.profile[used]]] = np.nan
+            # the scan-line test only where the scanner hardly turns
+            tangents[(turn_deg_s > params.tangent_max_turn_deg_s)[ps.profile[used]]] = np.nan
     ps, X0 = ps.subset(used), X0[used]
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0

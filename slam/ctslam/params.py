@@ -117,6 +117,13 @@ class SlamParams(BaseModel):
         "ones (walls: a wave of rotation in the scan plane tilts their many-profile normals as a vertical "
         "wave tilts the floor's)"
     )
+    target_min_turn_deg_s: float = Field(
+        0.0, ge=0,
+        description="semi-rigid pair targets only among the points of profiles where the input trajectory "
+        "turns faster than this, deg/s (0: all profiles). Where the scanner hardly turns (Multiline's raises) "
+        "a target's neighbourhood is spread by the trajectory's translation alone, so its normal carries the "
+        "trajectory's errors; the points there still pair as queries",
+    )
     renormal_iteration: int = Field(
         0, ge=0,
         description="re-estimate the normals (and neighbourhood means) from the corrected trajectory before this "
@@ -257,7 +264,8 @@ profile 0 (the wave's slope at the start); the second-order one continues the wa
 0.01), which therefore keep the first-order values of :data:`_SINE`."""
 
 _SINE40 = dict(_SINE, smooth_sigma_rad=0.002, pair_by_orientation=True, tangent_max_angle_deg=10.0,
-               tangent_max_turn_deg_s=4.0, tangent_all_targets=True, renormal_iteration=4, renormal_every=4)
+               tangent_max_turn_deg_s=4.0, tangent_all_targets=True, renormal_iteration=4, renormal_every=4,
+               target_min_turn_deg_s=4.0)
 """Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
 horizontal and other surfaces apart, and a pair accepted by the query's scan line (measured within
 one profile) where the scanner turns slower than 4 deg/s. Multiline raises the scanner three times
@@ -270,9 +278,14 @@ the corrected trajectory before iterations 4, 8 and 12. The angular random walk 
 smoothness held the yaw row's raises (surface p95 0.0346 -> 0.0282 m). Surface p95 of the bench
 rows x / z / yaw, each step on top of the last: session 4 0.0273 / 0.0518 / 0.0347; orientation
 search with the scan-line test on horizontal targets < 2 deg/s 0.0287 / 0.0397 / 0.0343; normals
-again at 4 0.0272 / 0.0338 / 0.0364; and at 8, 12 0.0272 / 0.0299 / 0.0354; these values 0.0285 /
-0.0308 / 0.0281. The rows move by 1-3 mm with small changes here (translation sigma 0.015: z 0.0295,
-yaw 0.0315; 0.02: 0.0294, 0.0307), so none of them is far from 0.03 m."""
+again at 4 0.0272 / 0.0338 / 0.0364; and at 8, 12 0.0272 / 0.0299 / 0.0354; the scan-line test
+for walls too, 4 deg/s, angular sigma 0.002 0.0285 / 0.0308 / 0.0281 (the rows then moved by 1-3 mm
+with small changes: translation sigma 0.015: z 0.0295, yaw 0.0315). Last, the pair targets only
+where the scanner turns faster than 4 deg/s: 0.0262 / 0.0278 / 0.0244, max position error 0.17 /
+0.23 / 0.27 -> 0.14 / 0.049 / 0.035 m. In the raises the corrected scanner had been pushed up to
+0.18 m sideways, along the scan plane's normal, although the wave (on z) moves it only up and down:
+there each profile sees little that fixes it sideways, and the raise's own targets, whose normals
+come from the wave-distorted neighbourhoods of the raise, were the ones that pushed."""
 
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
                accel_sigma_m=2e-5, accel_sigma_rad=2e-5)

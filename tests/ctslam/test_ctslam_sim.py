@@ -21,6 +21,7 @@ from sim.simulate import simulate
 from slam import se3
 from slam.assemble import AssembleOptions, assemble
 from slam.ctslam import SlamParams, correct
+from slam.errors import SlamError
 from slam.io.bag import read_recording
 from slam.io.survey_io import read_survey, write_survey
 from slam.io.tum import read_tum
@@ -87,20 +88,46 @@ def test_linear_distortion_is_reduced(sim, spec):
 
 def test_pairs_by_orientation_reduce_a_z_drift(sim):
     """The options of ``multiline-sine40``: the pair search by surface orientation (horizontal /
-    other targets apart, pairs accepted by the scan line where the scanner does not turn) and
-    the normals re-estimated after the coarse iterations and every second one after them correct a drift
-    on z as the plain search does; the report says where they were renewed."""
+    other targets apart, pairs accepted by the scan line where the scanner does not turn), the
+    targets only where it turns, and the normals re-estimated after the coarse iterations and
+    every second one after them correct a drift on z as the plain search does; the report says
+    where they were renewed."""
     survey, truth = sim
     bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
     # the short program rolls 10x faster (about 80 deg/s along its lines, 0 in the raises)
-    res = correct(bad, PARAMS.model_copy(update={"pair_by_orientation": True, "tangent_max_angle_deg": 10.0,
-                                                 "tangent_max_turn_deg_s": 20.0, "tangent_all_targets": True,
-                                                 "renormal_iteration": 3, "renormal_every": 2}))
+    opts = {"pair_by_orientation": True, "tangent_max_angle_deg": 10.0, "tangent_max_turn_deg_s": 20.0,
+            "tangent_all_targets": True, "renormal_iteration": 3, "renormal_every": 2}
+    res = correct(bad, PARAMS.model_copy(update={**opts, "target_min_turn_deg_s": 20.0}))
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.01, pos.max()
     assert rot.max() < 0.1, rot.max()
     done = [s.iteration for s in res.report.iterations]
     assert [s.iteration for s in res.report.iterations if s.normals_renewed] == [i for i in (3, 5, 7, 9) if i in done]
+    # the raises (no roll) lose their targets, not their queries (one iteration each, with and
+    # without the option)
+    short = {**opts, "iterations": 1}
+    every = correct(bad, PARAMS.model_copy(update=short)).report
+    turning = correct(bad, PARAMS.model_copy(update={**short, "target_min_turn_deg_s": 20.0})).report
+    assert turning.n_queries == every.n_queries == res.report.n_queries
+    assert turning.n_targets == res.report.n_targets
+    still = _still_fraction(bad, 20.0)
+    assert 0.05 < still < 0.5, still
+    dropped = every.n_targets - turning.n_targets
+    assert 0 < dropped <= 1.5 * still * every.n_targets, (dropped, every.n_targets, still)
+
+
+def _still_fraction(survey, deg_s):
+    """The fraction of profiles where the trajectory turns at most ``deg_s``."""
+    R = survey.trajectory.T_world_sensor[:, :3, :3]
+    rate = np.rad2deg(se3.step_angles(R)) / np.diff(survey.trajectory.stamps_s)
+    return float(np.mean(rate <= deg_s))
+
+
+def test_targets_only_where_the_scanner_turns_needs_a_turning_input(sim):
+    """A turn threshold the input never exceeds leaves no target: a clear error naming the option."""
+    survey, _ = sim
+    with pytest.raises(SlamError, match="target_min_turn_deg_s=1e\\+06"):
+        correct(survey, PARAMS.model_copy(update={"target_min_turn_deg_s": 1e6, "iterations": 1}))
 
 
 # the second-order smoothness of the linear presets, at the test's time scale: its cost
