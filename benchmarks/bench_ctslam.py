@@ -15,7 +15,7 @@ amplitude scaled with the prefix so that the drift rate stays the same) and prin
 of each stage grows.
 
 Usage:
-    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...] [--scaling]
+    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...] [--scaling] [--seed N]
     .venv/bin/python benchmarks/bench_ctslam.py --list
 The targets of the issue are printed next to each figure (ok / MISSED).
 """
@@ -73,11 +73,16 @@ def _run(*args: str) -> None:
         raise SystemExit(f"{' '.join(args)} failed:\n{r.stderr}")
 
 
-def prepare(work: Path, program: str) -> tuple[Path, Path]:
-    """The dataset and cloud folders of a program (simulated once, then reused)."""
-    ds, cl = work / program, work / f"{program}-cloud"
+def prepare(work: Path, program: str, seed: int = 0) -> tuple[Path, Path]:
+    """The dataset and cloud folders of a program (simulated once, then reused); ``seed`` > 0: another
+    realisation of the scene, clocks and noise, in folders of its own."""
+    name = program if seed == 0 else f"{program}-seed{seed}"
+    ds, cl = work / name, work / f"{name}-cloud"
     if not (ds / "dataset.json").exists():
-        _run(CTBENCH, "simulate", "--program", program, "--out", str(ds), "--force")
+        _run(CTBENCH, "simulate", "--program", program, "--seed", str(seed), "--out", str(ds), "--force")
+    found = json.loads((ds / "dataset.json").read_text()).get("config", {}).get("seed")
+    if found != seed:
+        raise SystemExit(f"{ds}/dataset.json was simulated with seed {found}, not {seed}: remove the folder")
     if not (cl / "cloud.ply").exists():
         _run(CTBENCH, "cloud", str(ds), "--out", str(cl), "--per-beam-poses", "--no-sync", "--force")
     return ds, cl
@@ -104,7 +109,7 @@ def _cloud_errors(survey, truth, max_points: int = 300_000) -> dict[str, float]:
     return out
 
 
-def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | None = None) -> dict:
+def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | None = None, seed: int = 0) -> dict:
     """One row in this process: distort, correct, measure. Returns a JSON-able dict."""
     from eval.distort import distort, parse_spec
     from eval.evaluation import load_truth
@@ -113,7 +118,7 @@ def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | 
     from slam.types import Survey
 
     program, dists, preset, _ = ROWS[name]
-    ds, cl = prepare(work, program)
+    ds, cl = prepare(work, program, seed)
     survey = read_survey(cl)
     scale = 1.0
     if prefix is not None and prefix < len(survey):
@@ -140,7 +145,7 @@ def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | 
     rep = res.report
     its = rep.iterations
     out = {
-        "row": name, "profiles": len(survey), "preset": preset, "wall_s": wall,
+        "row": name, "seed": seed, "profiles": len(survey), "preset": preset, "wall_s": wall,
         "input_pos_max_m": float(pos0.max()), "input_rot_max_deg": float(rot0.max()),
         "pos_max_m": float(pos.max()), "pos_p95_m": float(np.percentile(pos, 95)), "pos_mean_m": float(pos.mean()),
         "rot_max_deg": float(rot.max()), "stages_s": {k: round(v, 2) for k, v in rep.wall_s.items()},
@@ -158,8 +163,8 @@ def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | 
     return out
 
 
-def _child(name: str, work: Path, prefix: int | None = None) -> dict:
-    args = [sys.executable, __file__, "--one", name, "--work", str(work)]
+def _child(name: str, work: Path, prefix: int | None = None, seed: int = 0) -> dict:
+    args = [sys.executable, __file__, "--one", name, "--work", str(work), "--seed", str(seed)]
     if prefix is not None:
         args += ["--prefix", str(prefix)]
     r = subprocess.run(args, capture_output=True, text=True)
@@ -187,6 +192,8 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("CTBENCH_BENCH_WORK", "/tmp/ctbench-bench-ctslam")))
     ap.add_argument("--rows", default=",".join(DEFAULT_ROWS), help="comma-separated row names (see --list)")
     ap.add_argument("--scaling", action="store_true", help="only the 2k/4k/8k/all-profile scaling of Multiline")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="simulation seed of the rows' datasets (scene, clocks, noise); 0 is the table's")
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--prefix", type=int, help=argparse.SUPPRESS)
@@ -197,15 +204,15 @@ def main() -> None:
         return
     a.work.mkdir(parents=True, exist_ok=True)
     if a.one:
-        print(json.dumps(run_row(a.one, a.work, a.prefix), default=float))
+        print(json.dumps(run_row(a.one, a.work, a.prefix, seed=a.seed), default=float))
         return
     results = []
     if a.scaling:
-        prepare(a.work, "multiline")
+        prepare(a.work, "multiline", a.seed)
         print(f"{'profiles':>9} {'wall s':>7} {'reduce':>7} {'normals':>8} {'metasc.':>8} {'semi':>7} "
               f"{'its':>4} {'pairs/it':>9} {'asm/it':>7} {'solve/it':>9} {'RSS MB':>7} {'pos max m':>10}")
         for n in (2000, 4000, 8000, None):
-            r = _child("multiline/linear-x-1m", a.work, n)
+            r = _child("multiline/linear-x-1m", a.work, n, a.seed)
             results.append(r)
             if "error" in r:
                 print(n, r["error"])
@@ -219,7 +226,7 @@ def main() -> None:
         for name in a.rows.split(","):
             if name not in ROWS:
                 raise SystemExit(f"unknown row {name!r}; see --list")
-            r = _child(name, a.work)
+            r = _child(name, a.work, seed=a.seed)
             results.append(r)
             if "error" in r:
                 print(f"{name}: ERROR {r['error']}")
@@ -239,7 +246,8 @@ def main() -> None:
             if r["unconstrained"]:
                 print(f"    unconstrained: {len(r['unconstrained'])} stretch(es), e.g. {r['unconstrained'][0]}")
             print(f"    {_check(name, r)}")
-    (a.work / ("bench_ctslam_scaling.json" if a.scaling else "bench_ctslam.json")).write_text(
+    stem = ("bench_ctslam_scaling" if a.scaling else "bench_ctslam") + (f"_seed{a.seed}" if a.seed else "")
+    (a.work / f"{stem}.json").write_text(
         json.dumps(results, indent=1, default=float))
 
 
