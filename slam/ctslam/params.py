@@ -263,9 +263,8 @@ profile 0 (the wave's slope at the start); the second-order one continues the wa
 6-s waves of wn 40 (sine x wn 40: p95 0.0273 -> 0.105 m at 0.003 m/s^1.5; z wn 40 0.0529 -> 0.0525 at
 0.01), which therefore keep the first-order values of :data:`_SINE`."""
 
-_SINE40 = dict(_SINE, smooth_sigma_rad=0.002, pair_by_orientation=True, tangent_max_angle_deg=10.0,
-               tangent_max_turn_deg_s=4.0, tangent_all_targets=True, renormal_iteration=4, renormal_every=4,
-               target_min_turn_deg_s=4.0)
+_SINE40 = dict(_SINE, pair_by_orientation=True, tangent_max_angle_deg=10.0, tangent_max_turn_deg_s=4.0,
+               tangent_all_targets=True, renormal_iteration=4, renormal_every=4, target_min_turn_deg_s=4.0)
 """Waves of 6 s (Multiline wn 40): :data:`_SINE` with the semi-rigid pairs searched among
 horizontal and other surfaces apart, and a pair accepted by the query's scan line (measured within
 one profile) where the scanner turns slower than 4 deg/s. Multiline raises the scanner three times
@@ -273,9 +272,7 @@ for 4.6 s without roll; there the normals, from a second of profiles that the wa
 times faster than the raise, disagree, so the floor pairs were dropped and the raises stayed up to
 0.27 m off. The threshold is 4 deg/s, not 2, because a yaw wave of 2 deg at wn 40 turns the input
 itself by up to 2.04 deg/s (the lines roll at about 8 deg/s). The normals are estimated again from
-the corrected trajectory before iterations 4, 8 and 12. The angular random walk is twice
-:data:`_SINE`'s: the wave's angular velocity is twice wn 20's, and at 0.001 rad/sqrt(s) the
-smoothness held the yaw row's raises (surface p95 0.0346 -> 0.0282 m). Surface p95 of the bench
+the corrected trajectory before iterations 4, 8 and 12. Surface p95 of the bench
 rows x / z / yaw, each step on top of the last: session 4 0.0273 / 0.0518 / 0.0347; orientation
 search with the scan-line test on horizontal targets < 2 deg/s 0.0287 / 0.0397 / 0.0343; normals
 again at 4 0.0272 / 0.0338 / 0.0364; and at 8, 12 0.0272 / 0.0299 / 0.0354; the scan-line test
@@ -285,7 +282,12 @@ where the scanner turns faster than 4 deg/s: 0.0262 / 0.0278 / 0.0244, max posit
 0.23 / 0.27 -> 0.14 / 0.049 / 0.035 m. In the raises the corrected scanner had been pushed up to
 0.18 m sideways, along the scan plane's normal, although the wave (on z) moves it only up and down:
 there each profile sees little that fixes it sideways, and the raise's own targets, whose normals
-come from the wave-distorted neighbourhoods of the raise, were the ones that pushed."""
+come from the wave-distorted neighbourhoods of the raise, were the ones that pushed. With that the
+angular random walk went back to :data:`_SINE`'s 0.001 rad/sqrt(s) (session 6 had doubled it for
+the yaw row's raises, which the raise targets had held; 0.0346 -> 0.0282 then): 0.0242 / 0.0256 /
+0.0280, and on the datasets of simulation seeds 1 and 2 (``bench_ctslam.py --seed``), where 0.002
+gave x 0.0313 and z 0.0334, every wn 40 row <= 0.0283 m (a yaw wave is then corrected less: max
+orientation error 1.0 -> 1.5 deg on seed 0)."""
 
 _LINEAR = dict(iterations=30, damping_m=0.0, smooth_sigma_m=0.01, smooth_sigma_rad=0.001,
                accel_sigma_m=2e-5, accel_sigma_rad=2e-5)
