@@ -263,7 +263,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     # the input's turn rate per profile, deg/s (where the scanner hardly turns, a point's
     # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
     turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
-    turn_deg_s = np.concatenate([turn_deg_s, turn_deg_s[-1:]]) if len(turn_deg_s) else np.zeros(1)
+    turn_deg_s = np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
     if params.target_min_turn_deg_s > 0:
         tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > params.target_min_turn_deg_s]
         if len(tgt_idx) == 0:
