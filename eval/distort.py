@@ -1,4 +1,4 @@
-"""Trajectory distortions of the paper (section 4.2): linear and sinusoidal offsets on any axis.
+"""Trajectory distortions: the paper's linear and sinusoidal offsets (section 4.2) and a random walk, on any axis.
 
 Time base. tau = (t - t_first) / (t_last - t_first) in [0, 1] over the survey's profile stamps:
 distortions are functions of TIME, not of the profile index (gaps and rate changes stay honest).
@@ -6,7 +6,10 @@ distortions are functions of TIME, not of the profile index (gaps and rate chang
 - linear:     offset(tau) = amplitude * tau (0 at the first profile, the amplitude at the last:
               the paper's "incremental error over time");
 - sinusoidal: offset(tau) = amplitude * sin(2 pi * wavenumber * tau), wavenumber = number of
-              periods over the whole trajectory (the paper's 12.5, 20, 40).
+              periods over the whole trajectory (the paper's 12.5, 20, 40);
+- random walk: a velocity random walk (white noise on the acceleration, the drift of odometry or
+              of an inertial navigation system), seeded, scaled so that its largest excursion
+              over the survey is the amplitude (see :func:`random_walk`).
 
 Axes. ``x``, ``y``, ``z`` translate the sensor position in the base (world) frame, metres;
 ``roll``, ``pitch``, ``yaw`` rotate the sensor about its OWN x, y, z axes (about the sensor
@@ -39,10 +42,11 @@ class DistortionSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    kind: Literal["linear", "sine"]
+    kind: Literal["linear", "sine", "random-walk"]
     axis: Axis
     amplitude: float = Field(description="m for x, y, z; rad for roll, pitch, yaw")
     wavenumber: float = Field(0.0, ge=0, description="periods over the whole trajectory (sine only)")
+    seed: int = Field(0, ge=0, description="seed of the random walk (random-walk only); each axis draws its own")
 
     @model_validator(mode="after")
     def _check(self) -> "DistortionSpec":
@@ -50,14 +54,18 @@ class DistortionSpec(BaseModel):
             raise ValueError("amplitude must be finite")
         if self.kind == "sine" and self.wavenumber <= 0:
             raise ValueError("a sinusoidal distortion needs a positive wavenumber")
-        if self.kind == "linear" and self.wavenumber != 0:
-            raise ValueError("a linear distortion has no wavenumber")
+        if self.kind != "sine" and self.wavenumber != 0:
+            raise ValueError(f"a {self.kind} distortion has no wavenumber")
+        if self.kind != "random-walk" and self.seed != 0:
+            raise ValueError(f"a {self.kind} distortion has no seed")
         return self
 
     def offset(self, tau: np.ndarray) -> np.ndarray:
         """(N,) offset at normalised times tau (N,) in [0, 1]."""
         if self.kind == "linear":
             return self.amplitude * tau
+        if self.kind == "random-walk":
+            return self.amplitude * random_walk(tau, self.seed, AXES.index(self.axis))
         return self.amplitude * np.sin(2 * np.pi * self.wavenumber * tau)
 
     def label(self) -> str:
@@ -65,7 +73,37 @@ class DistortionSpec(BaseModel):
         unit = "deg" if self.axis in ROTATION_AXES else "m"
         if self.kind == "linear":
             return f"linear {self.axis} {amp:g} {unit}"
+        if self.kind == "random-walk":
+            return f"random walk {self.axis} {amp:g} {unit} (seed {self.seed})"
         return f"sine {self.axis} {amp:g} {unit} x {self.wavenumber:g} periods"
+
+
+RANDOM_WALK_STEPS = 1024
+"""Intervals of the random walk's acceleration over the survey: the walk's shape depends on its
+seed and axis only, not on the number of profiles (the acceleration is constant within each of
+these intervals, so the offset is exact and C1 at every profile time)."""
+
+
+def random_walk(tau: np.ndarray, seed: int, stream: int = 0) -> np.ndarray:
+    """A velocity random walk at normalised times ``tau`` (N,) in [0, 1], scaled so that its
+    largest absolute value over these times is 1.
+
+    White noise on the acceleration, piecewise constant over :data:`RANDOM_WALK_STEPS` equal
+    intervals of [0, 1], integrated exactly twice from rest (offset and velocity 0 at tau = 0).
+    ``seed`` and ``stream`` (the axis) choose the draw: the same pair gives the same walk, up to
+    the scale, on any set of times. Times that are all 0 give zeros (the walk starts at rest).
+    """
+    K = RANDOM_WALK_STEPS
+    a = np.random.default_rng([seed, stream]).standard_normal(K)
+    h = 1.0 / K
+    v = np.concatenate([[0.0], np.cumsum(a * h)])  # velocity at the K + 1 knots
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * h + 0.5 * a * h * h)])
+    tau = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
+    k = np.minimum((tau * K).astype(np.int64), K - 1)
+    s = tau - k * h
+    xt = x[k] + v[k] * s + 0.5 * a[k] * s * s
+    peak = float(np.abs(xt).max(initial=0.0))
+    return xt / peak if peak > 0 else np.zeros_like(xt)
 
 
 def normalised_time(stamps_s: np.ndarray) -> np.ndarray:
@@ -113,16 +151,21 @@ def distort(survey: Survey, specs: Sequence[DistortionSpec]) -> Survey:
     return survey.with_trajectory(distort_trajectory(survey.trajectory, specs))
 
 
+KINDS = ("linear", "sine", "random-walk")
+_FORMS = {"linear": ("AXIS:AMP",), "sine": ("AXIS:AMP:WAVENUMBER",), "random-walk": ("AXIS:AMP", "AXIS:AMP:SEED")}
+
+
 def parse_spec(kind: str, text: str) -> DistortionSpec:
-    """Parse ``AXIS:AMP`` (linear) or ``AXIS:AMP:WAVENUMBER`` (sine); amplitudes of roll, pitch
-    and yaw in degrees. Raises :class:`InputError` naming the option."""
-    if kind not in ("linear", "sine"):
-        raise InputError(f"distortion kind {kind!r}: choose 'linear' or 'sine'")
-    opt = "--linear" if kind == "linear" else "--sine"
+    """Parse ``AXIS:AMP`` (linear), ``AXIS:AMP:WAVENUMBER`` (sine) or ``AXIS:AMP[:SEED]``
+    (random walk, seed 0 by default); amplitudes of roll, pitch and yaw in degrees. Raises
+    :class:`InputError` naming the option."""
+    if kind not in KINDS:
+        raise InputError(f"distortion kind {kind!r}: choose one of {', '.join(KINDS)}")
+    opt = f"--{kind}"
     parts = [p.strip() for p in text.split(":")]
-    want = 2 if kind == "linear" else 3
-    form = "AXIS:AMP" if kind == "linear" else "AXIS:AMP:WAVENUMBER"
-    if len(parts) != want:
+    forms = _FORMS[kind]
+    form = " or ".join(forms)
+    if len(parts) not in [f.count(":") + 1 for f in forms]:
         raise InputError(f"{opt} {text!r}: expected {form}")
     axis = parts[0].lower()
     if axis not in AXES:
@@ -134,6 +177,25 @@ def parse_spec(kind: str, text: str) -> DistortionSpec:
     if not all(np.isfinite(nums)):
         raise InputError(f"{opt} {text!r}: numbers must be finite")
     amp = np.deg2rad(nums[0]) if axis in ROTATION_AXES else nums[0]
-    if kind == "sine" and nums[1] <= 0:
-        raise InputError(f"{opt} {text!r}: the wavenumber (periods over the trajectory) must be positive")
-    return DistortionSpec(kind=kind, axis=axis, amplitude=amp, wavenumber=nums[1] if kind == "sine" else 0.0)
+    if kind == "sine":
+        if nums[1] <= 0:
+            raise InputError(f"{opt} {text!r}: the wavenumber (periods over the trajectory) must be positive")
+        return DistortionSpec(kind=kind, axis=axis, amplitude=amp, wavenumber=nums[1])
+    if kind == "random-walk":
+        seed = nums[1] if len(nums) > 1 else 0.0
+        if seed < 0 or seed != int(seed):
+            raise InputError(f"{opt} {text!r}: the seed must be a whole number >= 0")
+        return DistortionSpec(kind=kind, axis=axis, amplitude=amp, seed=int(seed))
+    return DistortionSpec(kind=kind, axis=axis, amplitude=amp)
+
+
+def parse_distortion(text: str) -> DistortionSpec:
+    """One ``KIND:...`` string (``linear:x:1.0``, ``sine:z:0.2:20``, ``random-walk:yaw:2:3``) as
+    used by ``ctbench run --distortion``; errors name the string."""
+    kind, _, rest = text.partition(":")
+    try:
+        return parse_spec(kind, rest)
+    except InputError as e:
+        msg = str(e)
+        head = f"--{kind} {rest!r}: "
+        raise InputError(f"--distortion {text!r}: {msg[len(head):] if msg.startswith(head) else msg}") from None

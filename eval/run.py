@@ -196,19 +196,10 @@ def _title(spec: RunSpec) -> str:
 
 
 def _distortion_specs(distortions: tuple[str, ...]) -> list:
-    """``linear:AXIS:AMP`` / ``sine:AXIS:AMP:WAVENUMBER`` strings into DistortionSpecs; errors name the string."""
-    from eval.distort import parse_spec
+    """``KIND:...`` strings into DistortionSpecs (:func:`eval.distort.parse_distortion`); errors name the string."""
+    from eval.distort import parse_distortion
 
-    specs = []
-    for d in distortions:
-        kind, _, rest = d.partition(":")
-        try:
-            specs.append(parse_spec(kind, rest))
-        except InputError as e:
-            msg = str(e)
-            head = f"--{kind} {rest!r}: "
-            raise InputError(f"--distortion {d!r}: {msg[len(head):] if msg.startswith(head) else msg}") from None
-    return specs
+    return [parse_distortion(d) for d in distortions]
 
 
 def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:
@@ -216,7 +207,8 @@ def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:
 
     kinds = [d.partition(":") for d in distortions]
     run_distort(inp, out, linear=[r for k, _, r in kinds if k == "linear"],
-                sine=[r for k, _, r in kinds if k == "sine"], force=True)
+                sine=[r for k, _, r in kinds if k == "sine"], force=True,
+                random_walk=[r for k, _, r in kinds if k == "random-walk"])
 
 
 def _correct(inp: Path, out: Path, params, progress) -> None:

@@ -18,6 +18,9 @@ from slam.errors import InputError
 CALIB_KEYS = ("calib_dx_m", "calib_dy_m", "calib_dz_m", "calib_droll_deg", "calib_dpitch_deg", "calib_dyaw_deg")
 
 
+DISTORTION_FORMS = "linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED]"
+
+
 class RunSpec(BaseModel):
     """One run: simulate -> cloud -> distort -> correct -> evaluate.
 
@@ -45,7 +48,7 @@ class RunSpec(BaseModel):
     sync: Literal["standstill", "none", "truth"] = Field(
         "standstill", description="standstill: estimate the offset; none: stamps as recorded; truth: the injected offset")
     per_beam_poses: bool = True
-    distortions: tuple[str, ...] = Field((), description="e.g. linear:x:1.0, sine:x:0.2:20")
+    distortions: tuple[str, ...] = Field((), description="e.g. linear:x:1.0, sine:x:0.2:20, random-walk:yaw:2:1")
     preset: str | None = None
     slam: dict[str, float | int | bool] = Field(default_factory=dict, description="SLAM parameter overrides")
     correct: bool = True
@@ -62,10 +65,12 @@ class RunSpec(BaseModel):
 
     @model_validator(mode="after")
     def _check(self):
+        # the form only (kind and number of fields); the values are checked where the run parses them
+        parts_of = {"linear": (3,), "sine": (4,), "random-walk": (3, 4)}
         for d in self.distortions:
             parts = d.split(":")
-            if parts[0] not in ("linear", "sine") or len(parts) != (3 if parts[0] == "linear" else 4):
-                raise ValueError(f"distortion {d!r}: use linear:AXIS:AMP or sine:AXIS:AMP:WAVENUMBER")
+            if len(parts) not in parts_of.get(parts[0], ()):
+                raise ValueError(f"distortion {d!r}: use {DISTORTION_FORMS}")
         return self
 
     @property

@@ -44,8 +44,9 @@ def register(app: typer.Typer) -> None:
         program: str = typer.Option(..., "--program", help="circle, multiline or x."),
         out: Path = typer.Option(..., "--out", help="Run folder (dataset/, cloud/, distorted/, corrected/, eval/)."),
         distortion: Optional[list[str]] = typer.Option(
-            None, "--distortion", help="linear:AXIS:AMP or sine:AXIS:AMP:WAVENUMBER (repeatable); axes x y z (m), "
-                                       "roll pitch yaw (deg); wavenumber = periods over the whole trajectory."),
+            None, "--distortion", help="linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED] "
+                                       "(repeatable); axes x y z (m), roll pitch yaw (deg); wavenumber = periods "
+                                       "over the whole trajectory."),
         preset: Optional[str] = typer.Option(None, "--preset", help="SLAM preset (a Table 1 row group; NAME:paper for "
                                                                     "the paper's own values)."),
         seed: int = typer.Option(0, "--seed", min=0),

@@ -40,8 +40,21 @@ def test_distort_command_writes_distorted_survey(survey_dir, tmp_path, capsys):
     assert rc == 2 and "--force" in capsys.readouterr().err
 
 
+def test_distort_command_random_walk_combines(survey_dir, tmp_path, capsys):
+    out = tmp_path / "rw"
+    rc = main(["distort", str(survey_dir), "--random-walk", "x:0.3:2", "--linear", "x:0.1", "--out", str(out)])
+    assert rc == 0, capsys.readouterr()
+    a, b = read_survey(survey_dir), read_survey(out)
+    dx = b.trajectory.positions_m[:, 0] - a.trajectory.positions_m[:, 0]
+    tau = (a.profiles.stamps_s - a.profiles.stamps_s[0]) / (a.profiles.stamps_s[-1] - a.profiles.stamps_s[0])
+    walk = dx - 0.1 * tau  # offsets on one axis add
+    assert np.abs(walk).max() == pytest.approx(0.3, abs=1e-6)
+    assert "random walk x 0.3 m (seed 2)" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("args, msg", [
     ([], "at least one"),
+    (["--random-walk", "x"], "AXIS:AMP or AXIS:AMP:SEED"),
     (["--linear", "q:1"], "unknown axis"),
     (["--sine", "x:1"], "AXIS:AMP:WAVENUMBER"),
 ])

@@ -93,3 +93,59 @@ def test_parse_spec():
                              ("linear", "x:abc", "numbers"), ("linear", "x:nan", "finite")]:
         with pytest.raises(InputError, match=what):
             parse_spec(kind, text)
+
+
+def test_random_walk_scaled_exactly_and_seeded():
+    stamps = 1000.0 + np.sort(np.random.default_rng(5).uniform(0, 240, 3000))
+    tr = Trajectory(stamps, np.repeat(np.eye(4)[None], len(stamps), axis=0))
+    spec = DistortionSpec(kind="random-walk", axis="y", amplitude=0.5, seed=3)
+    d = distort_trajectory(tr, [spec]).positions_m - tr.positions_m
+    assert np.abs(d[:, 1]).max() == pytest.approx(0.5, abs=1e-12)  # the largest excursion is the amplitude
+    np.testing.assert_allclose(d[:, [0, 2]], 0.0, atol=1e-15)
+    assert d[0, 1] == pytest.approx(0.0, abs=1e-12)  # starts at rest
+    # the same seed gives the same walk; another seed or another axis another one
+    again = distort_trajectory(tr, [spec]).positions_m - tr.positions_m
+    np.testing.assert_array_equal(d, again)
+    other = offsets(stamps, [DistortionSpec(kind="random-walk", axis="y", amplitude=0.5, seed=4)])["y"]
+    other_axis = offsets(stamps, [DistortionSpec(kind="random-walk", axis="x", amplitude=0.5, seed=3)])["x"]
+    assert np.abs(other - d[:, 1]).max() > 0.1 and np.abs(other_axis - d[:, 1]).max() > 0.1
+    # rotations in radians, about the sensor's own axes like the other kinds
+    rot = distort_trajectory(tr, [DistortionSpec(kind="random-walk", axis="yaw", amplitude=np.deg2rad(2.0))])
+    ang = np.rad2deg(se3.rotation_angle(rot.T_world_sensor[:, :3, :3]))
+    assert ang.max() == pytest.approx(2.0, abs=1e-9)
+
+
+def test_random_walk_is_a_velocity_random_walk():
+    # white noise on the acceleration, constant over each interval of the walk's grid: the
+    # second difference at knot k is h^2 (a_{k-1} + a_k) / 2, so neighbouring ones correlate
+    # by 1/2 (they share one interval) and those two knots apart not at all
+    from eval.distort import RANDOM_WALK_STEPS, random_walk
+
+    K = RANDOM_WALK_STEPS
+    tau = np.arange(K + 1) / K
+    x = random_walk(tau, seed=11)
+    a = np.diff(x, 2)
+    assert abs(np.corrcoef(a[:-1], a[1:])[0, 1] - 0.5) < 0.1
+    assert abs(np.corrcoef(a[:-2], a[2:])[0, 1]) < 0.1
+    v = np.diff(x)
+    assert np.corrcoef(v[:-1], v[1:])[0, 1] > 0.9  # the velocity wanders smoothly
+    # C1: no step in the velocity between the intervals (finite differences at a knot)
+    h = 1e-7
+    t = 0.5
+    v_left = (random_walk(np.array([t, t - h, 0.9]), seed=11)[:2] @ [1, -1]) / h
+    v_right = (random_walk(np.array([t + h, t, 0.9]), seed=11)[:2] @ [1, -1]) / h
+    assert abs(v_left - v_right) < 1e-3 * max(1.0, abs(v_left))
+
+
+def test_random_walk_parsing():
+    s = parse_spec("random-walk", "pitch:2")
+    assert (s.kind, s.axis, s.seed) == ("random-walk", "pitch", 0)
+    assert s.amplitude == pytest.approx(np.deg2rad(2.0))
+    assert parse_spec("random-walk", "z:0.5:7").seed == 7
+    for bad, msg in (("z", "expected AXIS:AMP or AXIS:AMP:SEED"), ("z:0.5:1.5", "the seed must be a whole number"),
+                     ("z:0.5:-1", "the seed must be a whole number"), ("w:0.5", "unknown axis 'w'"),
+                     ("z:0.5:1:2", "expected AXIS:AMP or AXIS:AMP:SEED")):
+        with pytest.raises(InputError, match=msg):
+            parse_spec("random-walk", bad)
+    with pytest.raises(ValueError, match="has no seed"):
+        DistortionSpec(kind="linear", axis="x", amplitude=1.0, seed=2)

@@ -24,7 +24,7 @@ from _hardening_common import assert_nothing_written, cli, one_line_error
     (["run", "--out", "OUT", "--program", "x", "--distortion", "sine:x:0.2:0"],
      "--distortion 'sine:x:0.2:0': the wavenumber (periods over the trajectory) must be positive"),
     (["run", "--out", "OUT", "--program", "x", "--distortion", "shear:x:1"],
-     "ctbench run: distortion 'shear:x:1': use linear:AXIS:AMP or sine:AXIS:AMP:WAVENUMBER"),
+     "ctbench run: distortion 'shear:x:1': use linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED]"),
     (["run", "--out", "OUT", "--program", "x", "--sync", "ntp"], "ctbench run: sync: Input should be 'standstill', 'none' or 'truth'"),
     (["run", "--out", "OUT", "--program", "x", "--laser-offset-ms", "5000"],
      "ctbench run: laser_offset_ms: Input should be less than or equal to 2000"),
@@ -79,7 +79,7 @@ SWEEP_FILES = [
     ("[base]\nparams.radius_m = 'big'\n", "params.radius_m: Input should be a valid number"),
     ("[base]\nslam = 3\n", "slam: Input should be a valid dictionary"),
     ("[base]\nrsi_delay_ms = 5000\n", "rsi_delay_ms: Input should be less than or equal to 2000"),
-    ("[base]\ndistortions = 'linear:x'\n", "distortion 'linear:x': use linear:AXIS:AMP or sine:AXIS:AMP:WAVENUMBER"),
+    ("[base]\ndistortions = 'linear:x'\n", "distortion 'linear:x': use linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED]"),
     ("[base]\ndistortions = 5\n", "distortions: Input should be a valid tuple"),  # was a TypeError (fuzzing)
     ("cells = 3\n", "[base] and [grid] must be tables and [[cells]] an array of tables"),
     ("[[cells]]\nprogram = 'x'\n[[cells]]\nprogramme = 'x'\n",
