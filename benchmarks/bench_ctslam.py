@@ -1,23 +1,26 @@
-"""ct-SLAM benchmark (issue 4): accuracy and speed on the full simulated programs.
+"""ct-SLAM benchmark: the default configuration (and, with --presets, the tuned presets) on the
+full simulated programs, against the simulated truth, in one table.
 
-For every row: simulate the program once (``ctbench simulate``, default noise), build its cloud
-(``ctbench cloud --per-beam-poses --no-sync``), distort it (``eval.distort``), correct it
-(``slam.ctslam.correct`` with the row's preset) and measure against the simulated truth:
+For every row: simulate the program once (``ctbench simulate``, default noise, the row's
+simulation seed), build its cloud (``ctbench cloud --per-beam-poses --no-sync``), distort it
+(``eval.distort``), correct it (``slam.ctslam.correct``) and measure:
 
 - trajectory: max / p95 position error (m) and max orientation error (deg) of every profile;
-- cloud: distance of the corrected points to the truth surface (the scene mesh; mean, p95, max,
-  on a deterministic subsample) and to the truth point of the same (profile, beam);
-- wall time per stage (reduce, normals, metascans, semi-rigid; per semi-rigid iteration: pairs,
-  assembly, solve), peak memory (each row runs in its own process).
+- cloud: distance of the corrected points to the truth surface (the scene mesh; mean, p95, on a
+  deterministic subsample) and to the truth point of the same (profile, beam);
+- wall time, peak memory (each correction runs in its own process).
 
-``--scaling`` corrects the first 2k / 4k / 8k / all profiles of Multiline (linear 1 m on x, the
-amplitude scaled with the prefix so that the drift rate stays the same) and prints how the time
-of each stage grows.
+Rows: the paper's Table 1 shapes (none, linear, sinusoidal, on Circle, Multiline and X), random
+walks on all six axes at once on every program and simulation seed, and mixtures no issue names
+(several kinds and axes at once, errors that change character along the run). Each row carries
+its acceptance bounds (``ok`` / ``MISSED`` in the table); ``p95_ratio`` bounds the cloud p95
+against the same program's undistorted row on the same seed.
 
 Usage:
-    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...] [--scaling] [--seed N]
+    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...|GROUP] [--presets]
     .venv/bin/python benchmarks/bench_ctslam.py --list
-The targets of the issue are printed next to each figure (ok / MISSED).
+    .venv/bin/python benchmarks/bench_ctslam.py --scaling
+Groups for --rows: all (default), table, random-walk, mixtures, quick (one row per kind).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import resource
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,34 +41,78 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 CTBENCH = str(ROOT / ".venv" / "bin" / "ctbench")
 
-# name: (program, distortions, preset, targets) -- targets: metric -> upper bound (issue 4)
-ROWS: dict[str, tuple[str, list[str], str, dict[str, float]]] = {
-    "multiline/none": ("multiline", [], "multiline", {"pos_max_m": 0.005}),
-    "multiline/linear-x-1m": ("multiline", ["linear:x:1.0"], "multiline",
-                              {"pos_max_m": 0.045, "rot_max_deg": 0.45, "surf_mean_m": 0.02}),
-    "multiline/linear-z-1m": ("multiline", ["linear:z:1.0"], "multiline",
-                              {"pos_max_m": 0.045, "rot_max_deg": 0.45, "surf_mean_m": 0.02}),
-    "multiline/linear-yaw-5deg": ("multiline", ["linear:yaw:5"], "multiline",
-                                  {"pos_max_m": 0.045, "rot_max_deg": 0.45, "surf_mean_m": 0.02}),
-    "multiline/sine-x-0.2m-20": ("multiline", ["sine:x:0.2:20"], "multiline-sine", {"surf_p95_m": 0.03}),
-    "multiline/sine-x-0.2m-40": ("multiline", ["sine:x:0.2:40"], "multiline-sine40", {"surf_p95_m": 0.03}),
-    "multiline/sine-z-0.2m-20": ("multiline", ["sine:z:0.2:20"], "multiline-sine", {"surf_p95_m": 0.03}),
-    "multiline/sine-yaw-2deg-20": ("multiline", ["sine:yaw:2:20"], "multiline-sine", {"surf_p95_m": 0.03}),
-    "multiline/sine-z-0.2m-40": ("multiline", ["sine:z:0.2:40"], "multiline-sine40", {"surf_p95_m": 0.03}),
-    "multiline/sine-yaw-2deg-40": ("multiline", ["sine:yaw:2:40"], "multiline-sine40", {"surf_p95_m": 0.03}),
-    "circle/none": ("circle", [], "circle", {"pos_max_m": 0.005}),
-    "circle/linear-x-1m": ("circle", ["linear:x:1.0"], "circle", {"pos_max_m": 0.14, "rot_max_deg": 4.5}),
-    "circle/linear-z-1m": ("circle", ["linear:z:1.0"], "circle", {"pos_max_m": 0.14, "rot_max_deg": 4.5}),
-    "circle/linear-yaw-5deg": ("circle", ["linear:yaw:5"], "circle", {"pos_max_m": 0.14, "rot_max_deg": 4.5}),
-    "circle/sine-x-0.2m-12.5": ("circle", ["sine:x:0.2:12.5"], "circle-sine", {"surf_p95_m": 0.03}),
-    "circle/sine-z-0.2m-12.5": ("circle", ["sine:z:0.2:12.5"], "circle-sine", {"surf_p95_m": 0.03}),
-    "circle/sine-yaw-2deg-12.5": ("circle", ["sine:yaw:2:12.5"], "circle-sine", {"surf_p95_m": 0.03}),
-    "x/linear-x-0.5m-a": ("x", ["linear:x:0.5"], "x-a", {}),
-    "x/linear-x-0.5m-b": ("x", ["linear:x:0.5"], "x-b", {}),
+
+@dataclass(frozen=True)
+class Row:
+    """One benchmark row: a program and simulation seed, distortions, the tuned preset of its
+    shape (None: no preset was tuned for it), acceptance bounds of the default configuration."""
+
+    program: str
+    distortions: tuple[str, ...]
+    preset: str | None
+    bounds: dict = field(default_factory=dict)
+    seed: int = 0
+    params: str | None = None  # a preset the row runs instead of the default (x-a:paper)
+    expect_warning: str | None = None  # a warning the correction must give
+
+
+def _rw6(seed: int, metres: float = 0.5, degrees: float = 2.0) -> tuple[str, ...]:
+    return tuple(f"random-walk:{a}:{metres if a in 'xyz' else degrees}:{seed}"
+                 for a in ("x", "y", "z", "roll", "pitch", "yaw"))
+
+
+NONE_B = {"pos_max_m": 0.002}
+LIN_B = {"pos_max_m": 0.003, "rot_max_deg": 0.1}
+SINE_B = {"surf_p95_m": 0.028, "pos_max_m": 0.06}
+
+
+def _rows() -> dict[str, Row]:
+    rows: dict[str, Row] = {}
+    for prog, lin_preset in (("multiline", "multiline"), ("circle", "circle")):
+        rows[f"{prog}/none"] = Row(prog, (), lin_preset, NONE_B)
+        for d, name in (("linear:x:1.0", "linear-x-1m"), ("linear:z:1.0", "linear-z-1m"),
+                        ("linear:yaw:5", "linear-yaw-5deg")):
+            rows[f"{prog}/{name}"] = Row(prog, (d,), lin_preset, LIN_B)
+    for prog, wns in (("multiline", (20, 40)), ("circle", (12.5,))):
+        for wn in wns:
+            preset = {20: "multiline-sine", 40: "multiline-sine40", 12.5: "circle-sine"}[wn]
+            for axis, amp, unit in (("x", 0.2, "m"), ("z", 0.2, "m"), ("yaw", 2, "deg")):
+                rows[f"{prog}/sine-{axis}-{amp:g}{unit}-{wn:g}"] = Row(prog, (f"sine:{axis}:{amp}:{wn}",), preset, SINE_B)
+    rows["x/none"] = Row("x", (), "x-b", {})
+    rows["x/linear-x-0.5m-b"] = Row("x", ("linear:x:0.5",), "x-b", {"pos_max_m": 0.01})
+    # the paper's failure: two metascans that hardly overlap, almost no improvement, and the warning
+    rows["x/linear-x-0.5m-a-paper"] = Row("x", ("linear:x:0.5",), None, {"fails": 0.5}, params="x-a:paper",
+                                          expect_warning="linking them to the first")
+    for seed in (0, 1, 2):
+        for prog in ("multiline", "circle", "x"):
+            if seed:
+                rows[f"{prog}/none-seed{seed}"] = Row(prog, (), None, NONE_B if prog != "x" else {}, seed)
+            rw_b = {"pos_max_m": 0.03 if prog == "x" else 0.015, "rot_max_deg": 0.1, "p95_ratio": 1.05}
+            rows[f"{prog}/random-walk-seed{seed}"] = Row(prog, _rw6(seed), None, rw_b, seed)
+    # shapes no issue names: several kinds and axes at once; a slow walk under fast waves; rotations
+    # about the axes the table leaves out; a drift that turns round (a wave of one period)
+    mix = {
+        "mix-linear-sine-walk": ("linear:y:0.6", "sine:z:0.1:30", "random-walk:yaw:1:7"),
+        "mix-roll-pitch": ("sine:roll:1.5:25", "linear:pitch:3"),
+        "mix-slow-fast": ("random-walk:x:0.3:4", "sine:y:0.05:80", "sine:x:0.1:15"),
+        "turning-drift": ("sine:x:0.5:1", "sine:z:0.3:0.5"),
+    }
+    for prog in ("multiline", "circle", "x"):
+        for name, dists in mix.items():
+            rows[f"{prog}/{name}"] = Row(prog, dists, None, {})
+    return rows
+
+
+ROWS = _rows()
+GROUPS = {
+    "all": list(ROWS),
+    "table": [n for n, r in ROWS.items() if r.seed == 0 and "random-walk" not in n and not n.split("/")[1].startswith(
+        ("mix", "turning"))],
+    "random-walk": [n for n, r in ROWS.items() if "random-walk" in n or "none-seed" in n],
+    "mixtures": [n for n in ROWS if n.split("/")[1].startswith(("mix", "turning"))],
+    "quick": ["multiline/none", "multiline/linear-x-1m", "multiline/sine-z-0.2m-40", "multiline/random-walk-seed0",
+              "circle/sine-x-0.2m-12.5", "x/linear-x-0.5m-b"],
 }
-DEFAULT_ROWS = [r for r in ROWS if not r.startswith("x/")] + ["x/linear-x-0.5m-a", "x/linear-x-0.5m-b"]
-AIMS = {"multiline/linear-x-1m": {"pos_max_m": 0.01}, "circle/linear-x-1m": {"pos_max_m": 0.02}}
-TIME_TARGET_S = {"multiline/linear-x-1m": 600.0}
 
 
 def _run(*args: str) -> None:
@@ -109,146 +157,194 @@ def _cloud_errors(survey, truth, max_points: int = 300_000) -> dict[str, float]:
     return out
 
 
-def run_row(name: str, work: Path, prefix: int | None = None, overrides: dict | None = None, seed: int = 0) -> dict:
-    """One row in this process: distort, correct, measure. Returns a JSON-able dict."""
-    from eval.distort import distort, parse_spec
-    from eval.evaluation import load_truth
-    from slam.ctslam import SlamParams, correct, preset_params
-    from slam.io.survey_io import read_survey
-    from slam.types import Survey
+def _params(config: str | None):
+    from slam.ctslam import SlamParams, preset_params
 
-    program, dists, preset, _ = ROWS[name]
-    ds, cl = prepare(work, program, seed)
+    return SlamParams() if config in (None, "default") else preset_params(config)
+
+
+def run_row(name: str, work: Path, config: str | None = None) -> dict:
+    """One row in this process: distort, correct with ``config`` (None: the row's own, i.e. the
+    default or its ``params``), measure. Returns a JSON-able dict."""
+    from eval.distort import distort, parse_distortion
+    from eval.evaluation import load_truth
+    from slam.ctslam import correct
+    from slam.io.survey_io import read_survey
+
+    row = ROWS[name]
+    config = config or row.params or "default"
+    ds, cl = prepare(work, row.program, row.seed)
     survey = read_survey(cl)
-    scale = 1.0
-    if prefix is not None and prefix < len(survey):
-        idx = np.arange(prefix)
-        scale = (survey.profiles.stamps_s[prefix - 1] - survey.profiles.stamps_s[0]) / (
-            survey.profiles.stamps_s[-1] - survey.profiles.stamps_s[0])
-        survey = Survey(survey.profiles.select(idx), survey.trajectory.select(idx), survey.per_beam_poses)
-    specs = []
-    for d in dists:
-        kind, rest = d.split(":", 1)
-        s = parse_spec(kind, rest)
-        specs.append(s.model_copy(update={"amplitude": s.amplitude * scale}) if kind == "linear" else s)
-    truth, _ = load_truth(ds, with_scene=prefix is None)
+    truth, _ = load_truth(ds, with_scene=True)
     Tt = truth.trajectory.T_world_sensor[survey.profiles.profile_id]
+    specs = [parse_distortion(d) for d in row.distortions]
     inp = distort(survey, specs) if specs else survey
-    params = preset_params(preset)
-    if overrides:
-        params = SlamParams(**{**params.model_dump(), **overrides})
+    params = _params(config)
     t0 = time.perf_counter()
     res = correct(inp, params)
     wall = time.perf_counter() - t0
     pos, rot = _traj_errors(res.survey.trajectory.T_world_sensor, Tt)
     pos0, rot0 = _traj_errors(inp.trajectory.T_world_sensor, Tt)
     rep = res.report
-    its = rep.iterations
     out = {
-        "row": name, "seed": seed, "profiles": len(survey), "preset": preset, "wall_s": wall,
-        "input_pos_max_m": float(pos0.max()), "input_rot_max_deg": float(rot0.max()),
-        "pos_max_m": float(pos.max()), "pos_p95_m": float(np.percentile(pos, 95)), "pos_mean_m": float(pos.mean()),
-        "rot_max_deg": float(rot.max()), "stages_s": {k: round(v, 2) for k, v in rep.wall_s.items()},
-        "iterations": len(its), "converged": rep.converged,
-        "per_iteration_s": {k: float(np.mean([getattr(i, k) for i in its])) if its else 0.0
-                            for k in ("t_pairs_s", "t_assembly_s", "t_solve_s")},
-        "pairs": int(its[-1].pairs) if its else 0, "cg_iterations": [i.solver.get("iterations") for i in its],
-        "metascans": rep.n_metascans, "range_bias_m": rep.range_bias_m, "targets": rep.n_targets, "queries": rep.n_queries,
-        "unconstrained": rep.unconstrained, "warnings": rep.warnings,
+        "row": name, "config": config, "program": row.program, "seed": row.seed, "profiles": len(survey),
+        "wall_s": wall, "input_pos_max_m": float(pos0.max()), "input_rot_max_deg": float(rot0.max()),
+        "pos_max_m": float(pos.max()), "pos_p95_m": float(np.percentile(pos, 95)), "rot_max_deg": float(rot.max()),
+        "stages_s": {k: round(v, 2) for k, v in rep.wall_s.items()}, "iterations": len(rep.iterations),
+        "converged": rep.converged, "range_bias_m": rep.range_bias_m, "warnings": rep.warnings,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
-    if prefix is None:
-        out.update(_cloud_errors(res.survey, truth))
-        out.update({f"input_{k}": v for k, v in _cloud_errors(inp, truth).items()})
+    out.update(_cloud_errors(res.survey, truth))
+    out.update({f"input_{k}": v for k, v in _cloud_errors(inp, truth).items()})
     return out
 
 
-def _child(name: str, work: Path, prefix: int | None = None, seed: int = 0) -> dict:
-    args = [sys.executable, __file__, "--one", name, "--work", str(work), "--seed", str(seed)]
-    if prefix is not None:
-        args += ["--prefix", str(prefix)]
+def _child(name: str, work: Path, config: str | None) -> dict:
+    args = [sys.executable, __file__, "--one", name, "--work", str(work)]
+    if config:
+        args += ["--config", config]
     r = subprocess.run(args, capture_output=True, text=True)
     if r.returncode != 0:
-        return {"row": name, "error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
+        return {"row": name, "config": config, "error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def _check(name: str, res: dict) -> str:
+def _undistorted(name: str) -> str | None:
+    row = ROWS[name]
+    ref = f"{row.program}/none" + (f"-seed{row.seed}" if row.seed else "")
+    return ref if ref in ROWS else None
+
+
+def check(name: str, res: dict, results: dict[tuple[str, str], dict]) -> list[str]:
+    """The row's bounds against a result: ['pos_max_m<=0.003:ok', ...]."""
+    row = ROWS[name]
     marks = []
-    for key, bound in ROWS[name][3].items():
-        if key in res:
+    for key, bound in row.bounds.items():
+        if key == "fails":
+            ratio = res["pos_max_m"] / res["input_pos_max_m"]
+            marks.append(f"fails (out/in={ratio:.2f}>={bound:g}):{'ok' if ratio >= bound else 'MISSED'}")
+        elif key == "p95_ratio":
+            ref = results.get((_undistorted(name) or "", res.get("config", "")))
+            if ref is None or "surf_p95_m" not in ref:
+                marks.append("p95_ratio:no undistorted row")
+                continue
+            ratio = res["surf_p95_m"] / ref["surf_p95_m"]
+            marks.append(f"p95/none={ratio:.3f}<={bound:g}:{'ok' if ratio <= bound else 'MISSED'}")
+        elif key in res:
             marks.append(f"{key}<={bound:g}:{'ok' if res[key] <= bound else 'MISSED'}")
-    for key, bound in AIMS.get(name, {}).items():
-        if key in res:
-            marks.append(f"aim {key}<={bound:g}:{'ok' if res[key] <= bound else 'not yet'}")
-    if name in TIME_TARGET_S:
-        marks.append(f"wall<={TIME_TARGET_S[name]:g}s:{'ok' if res['wall_s'] <= TIME_TARGET_S[name] else 'MISSED'}"
-                     f" (aim 60 s: {'ok' if res['wall_s'] <= 60 else 'not yet'})")
-    return "  ".join(marks)
+    if row.expect_warning:
+        hit = any(row.expect_warning in w for w in res.get("warnings", []))
+        marks.append(f"warning '{row.expect_warning}':{'ok' if hit else 'MISSED'}")
+    return marks
+
+
+def _table(names: list[str], configs: list[str], results: dict[tuple[str, str], dict]) -> str:
+    head = (f"{'row':34s} {'config':18s} {'pos max m':>10s} {'rot max':>8s} {'surf p95':>9s} {'p95 in':>8s} "
+            f"{'wall s':>7s} {'RSS GB':>6s}  checks")
+    lines = [head, "-" * len(head)]
+    for name in names:
+        for config in configs:
+            res = results.get((name, config))
+            if res is None:
+                continue
+            if "error" in res:
+                lines.append(f"{name:34s} {config:18s} ERROR {res['error']}")
+                continue
+            marks = check(name, res, results) if config in ("default", ROWS[name].params) else []
+            lines.append(f"{name:34s} {config:18s} {res['pos_max_m']:10.4f} {res['rot_max_deg']:8.3f} "
+                         f"{res['surf_p95_m']:9.4f} {res['input_surf_p95_m']:8.4f} {res['wall_s']:7.1f} "
+                         f"{res['peak_rss_mb'] / 1024:6.2f}  {' '.join(marks)}")
+    return "\n".join(lines)
+
+
+def _speed_lines(names: list[str], results: dict[tuple[str, str], dict]) -> list[str]:
+    out = []
+    for name in names:
+        d = results.get((name, ROWS[name].params or "default"))
+        p = results.get((name, ROWS[name].preset or ""))
+        if d and p and "error" not in d and "error" not in p:
+            r = d["wall_s"] / p["wall_s"]
+            out.append(f"{name:34s} default {d['wall_s']:6.1f} s / preset {p['wall_s']:6.1f} s = {r:4.2f} "
+                       f"{'ok' if r <= 2.0 else 'MISSED'} (<= 2)")
+    return out
+
+
+def _scaling(work: Path) -> None:
+    """The default on the first 2k / 4k / 8k / all profiles of Multiline, linear x drift."""
+    from slam.ctslam import correct
+    from slam.io.survey_io import read_survey
+    from slam.types import Survey
+    from eval.distort import distort, parse_distortion
+
+    _, cl = prepare(work, "multiline")
+    full = read_survey(cl)
+    print(f"{'profiles':>9} {'wall s':>7} {'stages'}")
+    for n in (2000, 4000, 8000, len(full)):
+        idx = np.arange(min(n, len(full)))
+        s = Survey(full.profiles.select(idx), full.trajectory.select(idx), full.per_beam_poses)
+        s = distort(s, [parse_distortion(f"linear:x:{len(idx) / len(full):.4f}")])
+        t0 = time.perf_counter()
+        res = correct(s, _params("default"))
+        print(f"{len(idx):9d} {time.perf_counter() - t0:7.1f} {res.report.wall_s}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=Path(os.environ.get("CTBENCH_BENCH_WORK", "/tmp/ctbench-bench-ctslam")))
-    ap.add_argument("--rows", default=",".join(DEFAULT_ROWS), help="comma-separated row names (see --list)")
-    ap.add_argument("--scaling", action="store_true", help="only the 2k/4k/8k/all-profile scaling of Multiline")
-    ap.add_argument("--seed", type=int, default=0,
-                    help="simulation seed of the rows' datasets (scene, clocks, noise); 0 is the table's")
+    ap.add_argument("--rows", default="all", help="comma-separated row names or a group (see --list)")
+    ap.add_argument("--presets", action="store_true", help="also run each row's tuned preset (and compare wall times)")
+    ap.add_argument("--config", help="run this preset instead of the default (NAME or NAME:paper)")
+    ap.add_argument("--out", type=Path, help="JSON file for the results (default: WORK/bench_ctslam.json)")
+    ap.add_argument("--scaling", action="store_true", help="only the wall time of the default on 2k..12k profiles")
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--one", help=argparse.SUPPRESS)
-    ap.add_argument("--prefix", type=int, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.list:
-        for n, (p, d, pre, t) in ROWS.items():
-            print(f"{n:32s} {p:10s} {' '.join(d) or '-':24s} preset {pre:15s} targets {t}")
+        for g, names in GROUPS.items():
+            print(f"group {g}: {len(names)} rows")
+        for n, r in ROWS.items():
+            print(f"{n:34s} seed {r.seed} {' '.join(r.distortions) or '-':60s} preset {r.preset or '-':16s} {r.bounds}")
         return
     a.work.mkdir(parents=True, exist_ok=True)
     if a.one:
-        print(json.dumps(run_row(a.one, a.work, a.prefix, seed=a.seed), default=float))
+        print(json.dumps(run_row(a.one, a.work, a.config), default=float))
         return
-    results = []
     if a.scaling:
-        prepare(a.work, "multiline", a.seed)
-        print(f"{'profiles':>9} {'wall s':>7} {'reduce':>7} {'normals':>8} {'metasc.':>8} {'semi':>7} "
-              f"{'its':>4} {'pairs/it':>9} {'asm/it':>7} {'solve/it':>9} {'RSS MB':>7} {'pos max m':>10}")
-        for n in (2000, 4000, 8000, None):
-            r = _child("multiline/linear-x-1m", a.work, n, a.seed)
-            results.append(r)
-            if "error" in r:
-                print(n, r["error"])
-                continue
-            s, it = r["stages_s"], r["per_iteration_s"]
-            print(f"{r['profiles']:9d} {r['wall_s']:7.1f} {s.get('reduce', 0):7.1f} {s.get('normals', 0):8.1f} "
-                  f"{s.get('metascans', 0):8.1f} {s.get('semi_rigid', 0):7.1f} {r['iterations']:4d} "
-                  f"{it['t_pairs_s']:9.2f} {it['t_assembly_s']:7.2f} {it['t_solve_s']:9.2f} {r['peak_rss_mb']:7.0f} "
-                  f"{r['pos_max_m']:10.4f}")
-    else:
-        for name in a.rows.split(","):
-            if name not in ROWS:
-                raise SystemExit(f"unknown row {name!r}; see --list")
-            r = _child(name, a.work, seed=a.seed)
-            results.append(r)
-            if "error" in r:
-                print(f"{name}: ERROR {r['error']}")
-                continue
-            print(f"{name}: {r['profiles']} profiles, preset {r['preset']}, {r['wall_s']:.1f} s "
-                  f"({', '.join(f'{k} {v:.1f}' for k, v in r['stages_s'].items() if k != 'total')}), "
-                  f"{r['iterations']} it, peak {r['peak_rss_mb']:.0f} MB")
-            print(f"    trajectory: pos max {r['pos_max_m']:.4f} m (p95 {r['pos_p95_m']:.4f}; input {r['input_pos_max_m']:.3f})"
-                  f", rot max {r['rot_max_deg']:.3f} deg (input {r['input_rot_max_deg']:.2f})")
-            if "surf_mean_m" in r:
-                print(f"    cloud to truth surface: mean {r['surf_mean_m']:.4f} p95 {r['surf_p95_m']:.4f} "
-                      f"max {r['surf_max_m']:.3f} m (input mean {r['input_surf_mean_m']:.4f} p95 "
-                      f"{r['input_surf_p95_m']:.4f}); to truth points mean {r['point_mean_m']:.4f} m")
-            it = r["per_iteration_s"]
-            print(f"    per iteration: pairs {it['t_pairs_s']:.2f} s, assembly {it['t_assembly_s']:.2f} s, "
-                  f"solve {it['t_solve_s']:.2f} s (CG {r['cg_iterations']}); {r['pairs']} pairs")
-            if r["unconstrained"]:
-                print(f"    unconstrained: {len(r['unconstrained'])} stretch(es), e.g. {r['unconstrained'][0]}")
-            print(f"    {_check(name, r)}")
-    stem = ("bench_ctslam_scaling" if a.scaling else "bench_ctslam") + (f"_seed{a.seed}" if a.seed else "")
-    (a.work / f"{stem}.json").write_text(
-        json.dumps(results, indent=1, default=float))
+        _scaling(a.work)
+        return
+    names = GROUPS[a.rows] if a.rows in GROUPS else [n.strip() for n in a.rows.split(",") if n.strip()]
+    unknown = [n for n in names if n not in ROWS]
+    if unknown:
+        raise SystemExit(f"unknown row(s) {', '.join(unknown)}; see --list")
+    # a row with a p95 bound needs its undistorted row
+    for n in list(names):
+        ref = _undistorted(n)
+        if "p95_ratio" in ROWS[n].bounds and ref and ref not in names:
+            names.insert(0, ref)
+    results: dict[tuple[str, str], dict] = {}
+    configs: list[str] = []
+    for name in names:
+        row = ROWS[name]
+        todo = [a.config or row.params or "default"]
+        if a.presets and row.preset and not a.config:
+            todo.append(row.preset)
+        for config in todo:
+            if config not in configs:
+                configs.append(config)
+            t0 = time.perf_counter()
+            r = _child(name, a.work, None if config == "default" else config)
+            results[(name, config)] = r
+            msg = r.get("error") or (f"pos max {r['pos_max_m']:.4f} m, rot max {r['rot_max_deg']:.3f} deg, "
+                                     f"surf p95 {r['surf_p95_m']:.4f} m, {r['wall_s']:.0f} s")
+            print(f"[{time.perf_counter() - t0:5.0f} s] {name} ({config}): {msg}", flush=True)
+    print()
+    print(_table(names, configs, results))
+    if a.presets:
+        print()
+        print("\n".join(_speed_lines(names, results)))
+    out = a.out or a.work / "bench_ctslam.json"
+    out.write_text(json.dumps([{"key": list(k), **v} for k, v in results.items()], indent=1, default=float))
+    print(f"\nresults: {out}")
 
 
 if __name__ == "__main__":

@@ -81,6 +81,8 @@ class IterationStats:
     solver: dict
     range_bias_m: float = 0.0
     normals_renewed: bool = False
+    sigmas: dict = field(default_factory=dict)
+    vce: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -100,6 +102,7 @@ class SlamReport:
     converged: bool = False
     unconstrained: list[dict] = field(default_factory=list)
     input_jumps: list[int] = field(default_factory=list)
+    metascan_check: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     wall_s: dict = field(default_factory=dict)
 
@@ -198,6 +201,30 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
     return np.einsum("nij,njk->nik", E, T)
 
 
+def _consistency(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, tgt_idx: np.ndarray, q_idx: np.ndarray,
+                 params: SlamParams) -> float:
+    """How well the surfaces agree at trajectory T: the mean over the queries of the squared
+    point-to-plane distance to their nearest allowed-past target within d_max whose normal agrees,
+    capped at d_max^2 (also for queries without such a target), m^2. Lower is better."""
+    X = world_points(T, ps)
+    d_max = params.d_max_m
+    forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], params.td_s / FOREST_BLOCKS_PER_TD)
+    d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.td_s, d_max, params.workers)
+    ok = j >= 0
+    e2 = np.full(len(q_idx), d_max**2)
+    if ok.any():
+        qi, tj = q_idx[ok], tgt_idx[j[ok]]
+        if n_sensor is not None:
+            nq = np.einsum("pij,pj->pi", T[ps.profile[qi], :3, :3], n_sensor[qi])
+            nt = np.einsum("pij,pj->pi", T[ps.profile[tj], :3, :3], n_sensor[tj])
+            agree = np.abs(np.einsum("pi,pi->p", nq, nt)) >= np.cos(np.deg2rad(params.normal_max_angle_deg))
+            e = np.einsum("pi,pi->p", nt, X[qi] - X[tj])
+            e2[np.nonzero(ok)[0][agree]] = np.minimum(e[agree] ** 2, d_max**2)
+        else:
+            e2[ok] = np.minimum(d[ok] ** 2, d_max**2)
+    return float(e2.mean())
+
+
 def _sensor_normals(X: np.ndarray, T: np.ndarray, ps: PointSet, params: SlamParams):
     """Surface normals of the points X (P, 3; world, placed by the poses T (N, 4, 4)) and their
     neighbourhood means, both in each point's own sensor frame (they move with its profile).
@@ -225,6 +252,20 @@ def _with_range_offset(ps: PointSet, unit: np.ndarray, xyz0: np.ndarray, bias_m:
 
 
 def correct(survey: Survey, params: SlamParams, progress: Progress | None = None) -> SlamResult:
+    """Continuous-time SLAM of a survey (see the module doc and :func:`_correct`).
+
+    Dense linear algebra runs on one BLAS thread: the dense blocks here are small (6x6, 3x3, the
+    coarse preconditioner), where OpenBLAS' threads cost more than they bring (a 366 x 366
+    Cholesky factorisation: 5 ms on one thread, 140 ms on two threads of a busy 2-core machine),
+    and the kd-tree queries already use every core.
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _correct(survey, params, progress)
+
+
+def _correct(survey: Survey, params: SlamParams, progress: Progress | None = None) -> SlamResult:
     """Continuous-time SLAM of a survey (see the module doc).
 
     Parameters
@@ -259,7 +300,10 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     q_idx = per_profile_subset(ps, params.queries_per_profile)
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
-    used = np.union1d(tgt_idx, q_idx)
+    used_mask = np.zeros(len(ps), dtype=bool)
+    used_mask[tgt_idx] = True
+    used_mask[q_idx] = True
+    used = np.nonzero(used_mask)[0]  # (sorted, as np.union1d but without its sort)
     # the input's turn rate per profile, deg/s (where the scanner hardly turns, a point's
     # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
     turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
@@ -304,8 +348,18 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         report.warnings.append(msg)
 
     t0 = time.perf_counter()
-    T = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, params.metascan_d_max_factors,
-                        params.sequential, report, progress, jumps)
+    T_meta = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, params.metascan_d_max_factors,
+                             params.sequential, report, progress, jumps)
+    if params.metascan_check and T_meta is not T:
+        # keep the metascan correction only if it makes the surfaces agree better at the fine scale:
+        # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
+        before = _consistency(T, ps, n_sensor, tgt_idx, q_idx, params)
+        after = _consistency(T_meta, ps, n_sensor, tgt_idx, q_idx, params)
+        report.metascan_check = {"before": before, "after": after, "kept": after < before}
+        if after < before:
+            T = T_meta
+    else:
+        T = T_meta
     report.wall_s["metascans"] = time.perf_counter() - t0
 
     t_semi = time.perf_counter()
@@ -319,6 +373,12 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
     origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
     use_means = params.pair_means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
+    sig = {"pair": params.pair_sigma_m, "vel_m": params.smooth_sigma_m, "vel_rad": params.smooth_sigma_rad,
+           "acc_m": params.accel_sigma_m, "acc_rad": params.accel_sigma_rad}
+    use_accel = params.accel_sigma_m > 0 and params.accel_sigma_rad > 0
+    floors = {"vel_m": params.vce_vel_min_m, "vel_rad": params.vce_vel_min_rad, "acc_m": params.vce_accel_min_m,
+              "acc_rad": params.vce_accel_min_rad, "pair": 1e-4}
+    probe_rng = np.random.default_rng(params.seed + 7)
     cos_normal = float(np.cos(np.deg2rad(params.normal_max_angle_deg)))
     sin_tangent = float(np.sin(np.deg2rad(params.tangent_max_angle_deg)))
     for it in range(params.iterations):
@@ -400,7 +460,7 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         # the pairs' weight: 1 / pair_sigma^2, fixed. (Estimating sigma from the residuals, as LUM
         # does per edge, would turn a large misalignment into a large sigma and let the
         # smoothness term win exactly when the data have the most to say.)
-        sigma = params.pair_sigma_m
+        sigma = sig["pair"]
         w = 1.0 / sigma**2
         if use_means:
             Xq, Xt = _means(X, T, qi, pi, cen_offset), _means(X, T, tj, pj, cen_offset)
@@ -413,13 +473,11 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             Dr = X[pq] - world_points(T, origins.subset(pq))
             Dr /= np.linalg.norm(Dr, axis=1)[:, None]
             C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[:len(qi)], Dr[len(qi):], pi, pj, w, N, params.metric, nq)
-        diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, params.smooth_sigma_m,
-                                                 params.smooth_sigma_rad, jumps)
+        diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, sig["vel_m"], sig["vel_rad"], jumps)
         diag = diag_d + diag_s
         sub2 = None
-        if params.accel_sigma_m > 0 and params.accel_sigma_rad > 0:
-            diag_a, sub_a, sub2, rhs_a, _ = accel_terms(T, T_input, stamps_rel, params.accel_sigma_m,
-                                                        params.accel_sigma_rad, jumps)
+        if use_accel:
+            diag_a, sub_a, sub2, rhs_a, _ = accel_terms(T, T_input, stamps_rel, sig["acc_m"], sig["acc_rad"], jumps)
             diag, sub, rhs_s = diag + diag_a, sub + sub_a, rhs_s + rhs_a
         if params.damping_m > 0:
             # Levenberg-Marquardt damping of the step, in the sensor's own terms (its displacement
@@ -435,15 +493,21 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
         A, b = assemble(parts)
         t_asm = time.perf_counter() - t0
+        do_vce = params.vce and it >= params.vce_from
+        nprobe = params.vce_probes if do_vce else 0
+        probes = probe_rng.choice([-1.0, 1.0], size=(len(b), nprobe)) if nprobe else np.zeros((len(b), 0))
         if params.estimate_range_bias:
             # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
             # with A x1 = b and A y = C solved with one preconditioner
             prior = 1.0 / params.range_bias_prior_m**2
             damp = 1.0 / params.damping_m**2 if params.damping_m > 0 else 0.0
             Cf = C_b[1:].ravel()
-            xy, sinfo = solve_system(A, np.stack([b, Cf], axis=1), parts, params.solver, params.cg_tol,
-                                     params.cg_maxiter, params.coarse_profiles)
+            rhs = np.column_stack([b, Cf, probes])
+            tols = np.array([params.cg_tol, params.cg_tol] + [params.vce_tol] * nprobe)
+            xy, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol,
+                                     params.cg_maxiter, params.coarse_profiles, rhs_tol=tols)
             x1, y = xy[:, 0], xy[:, 1]
+            Yp = xy[:, 2:]
             schur = h_b + prior + damp - Cf @ y
             if schur > 4.0 * prior:
                 beta = float((-e_b - prior * bias - Cf @ x1) / schur)
@@ -456,8 +520,37 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
             bias += beta
         else:
             beta = 0.0
-            x, sinfo = solve_system(A, b, parts, params.solver, params.cg_tol, params.cg_maxiter,
-                                    params.coarse_profiles)
+            rhs = np.column_stack([b, probes])
+            tols = np.array([params.cg_tol] + [params.vce_tol] * nprobe)
+            xs, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol, params.cg_maxiter,
+                                     params.coarse_profiles, rhs_tol=tols)
+            x, Yp = xs[:, 0], xs[:, 1:]
+        vce_info = {}
+        sig_used = dict(sig)
+        if do_vce and params.metric == "plane":
+            from slam.ctslam.vce import PriorJacobians, estimate_components
+
+            t_v = time.perf_counter()
+            xN = np.zeros((N, 6))
+            xN[1:] = x.reshape(N - 1, 6)
+            Zp = np.zeros((N, 6, nprobe))
+            Zp[1:] = probes.reshape(N - 1, 6, nprobe)
+            Yn = np.zeros((N, 6, nprobe))
+            Yn[1:] = Yp.reshape(N - 1, 6, nprobe)
+            u = 0.5 * (Xq + Xt)
+            pJ = np.concatenate([nq, geo.cross(u, nq)], axis=1)
+            e_pairs = np.einsum("pi,pi->p", nq, Xq - Xt)
+            pri = PriorJacobians.at(T, T_input, stamps_rel, jumps)
+            est = estimate_components(pJ, e_pairs, pi, pj, xN, Zp, Yn, pri, sig, use_accel)
+            if params.vce_lever_m > 0:
+                from slam.ctslam.vce import tie_rotations
+
+                est = tie_rotations(est, params.vce_lever_m)
+            for g, ge in est.items():
+                if g in params.vce_groups:
+                    sig[g] = max(ge.sigma_new, floors[g])
+            vce_info = {g: ge.as_dict() for g, ge in est.items()}
+            vce_info["t_s"] = time.perf_counter() - t_v
         t1 = time.perf_counter()
         delta = np.zeros((N, 6))
         delta[1:] = x.reshape(N - 1, 6)
@@ -466,7 +559,8 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         mdt, mdr, xdt = _motion_stats(delta, T)
         pairs_per_profile = (np.bincount(pi, minlength=N) + np.bincount(pj, minlength=N)).astype(float)
         st = IterationStats(it, int(len(qi)), int(len(off_ij)), mdt, mdr, xdt, float(np.sqrt(np.mean(d[ok] ** 2))),
-                            sigma, t_pairs, t_asm, t_solve, sinfo, bias, renew)
+                            sigma, t_pairs, t_asm, t_solve, sinfo, bias, renew,
+                            sig_used, vce_info)
         report.iterations.append(st)
         log.info("ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
                  "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)", it, len(qi), mdt, mdr, st.rms_pair_m, sigma,

@@ -69,6 +69,8 @@ class SlamParams(BaseModel):
     metascan_every_iteration: bool = Field(
         False, description="re-run the metascan LUM (at d_max) before every semi-rigid iteration"
     )
+    metascan_check: bool = Field(False, description="keep the metascan stage's correction only if it makes the "
+                                 "surfaces agree better at the fine d_max (correct._consistency)")
     min_pairs: int = Field(30, ge=3, description="closest-point pairs an edge of the metascan graph needs")
     min_overlap: float = Field(
         0.3, ge=0, le=1,
@@ -190,6 +192,18 @@ class SlamParams(BaseModel):
         20.0, ge=0,
         description="a stretch of trajectory with fewer point pairs per second (over td) is reported unconstrained",
     )
+    vce: bool = Field(False, description="estimate the pair and prior variances from the solve (slam.ctslam.vce)")
+    vce_probes: int = Field(4, ge=1, description="Hutchinson probes of the trace estimates")
+    vce_groups: tuple[str, ...] = Field(("pair", "vel_m", "vel_rad", "acc_m", "acc_rad"),
+                                        description="the variance groups VCE re-estimates")
+    vce_lever_m: float = Field(0.0, ge=0, description="estimate translation and rotation of each prior order as "
+                               "one group, sigma_rad = sigma_m / lever (0: apart)")
+    vce_tol: float = Field(1e-6, gt=0, description="relative residual of the probe solves")
+    vce_from: int = Field(0, ge=0, description="first semi-rigid iteration whose solve re-estimates the variances")
+    vce_accel_min_m: float = Field(1e-6, gt=0, description="smallest second-order sigma VCE may choose, m/s^1.5")
+    vce_accel_min_rad: float = Field(1e-6, gt=0, description="... rad/s^1.5")
+    vce_vel_min_m: float = Field(1e-5, gt=0, description="smallest first-order sigma VCE may choose, m/sqrt(s)")
+    vce_vel_min_rad: float = Field(1e-6, gt=0, description="... rad/sqrt(s)")
     solver: Literal["cg", "splu"] = Field("cg", description="semi-rigid solver: preconditioned CG or sparse LU")
     cg_tol: float = Field(1e-6, gt=0, description="relative residual of the conjugate-gradient solve")
     cg_maxiter: int = Field(400, ge=1)

@@ -412,28 +412,86 @@ class TwoLevelPreconditioner:
         self.shape = A.shape
 
     def restrict(self, r: np.ndarray) -> np.ndarray:
-        r6 = r.reshape(self.n, 6)
-        out = np.zeros((self.K, 6))
-        for c in range(6):
+        """P^T r for r (6n,) or (6n, m)."""
+        m = r.shape[1] if r.ndim == 2 else 1
+        r6 = r.reshape(self.n, 6 * m)
+        out = np.zeros((self.K, 6 * m))
+        for c in range(6 * m):  # a loop over the 6 (times m) components, not over profiles
             out[:, c] = (np.bincount(self.k0, weights=(1 - self.a) * r6[:, c], minlength=self.K)
                          + np.bincount(self.k0 + 1, weights=self.a * r6[:, c], minlength=self.K))
-        return out.ravel()
+        return out.reshape((6 * self.K, m) if r.ndim == 2 else (6 * self.K,))
 
     def prolong(self, y: np.ndarray) -> np.ndarray:
-        y6 = y.reshape(self.K, 6)
-        return (y6[self.k0] * (1 - self.a)[:, None] + y6[self.k0 + 1] * self.a[:, None]).ravel()
+        """P y for y (6K,) or (6K, m)."""
+        m = y.shape[1] if y.ndim == 2 else 1
+        y6 = y.reshape(self.K, 6 * m)
+        out = y6[self.k0] * (1 - self.a)[:, None] + y6[self.k0 + 1] * self.a[:, None]
+        return out.reshape((6 * self.n, m) if y.ndim == 2 else (6 * self.n,))
 
     def solve(self, r: np.ndarray) -> np.ndarray:
         return self.band.solve(r) + self.prolong(sla.cho_solve(self.cf, self.restrict(r), check_finite=False))
 
 
+def block_pcg(A, B: np.ndarray, precond, tol: np.ndarray, maxiter: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Preconditioned conjugate gradients for several right-hand sides at once.
+
+    Each column of B (n, m) runs its own CG recursion (its own step lengths), but the products
+    with A and the preconditioner are done for all active columns together: one sparse
+    matrix-times-block and one banded solve per iteration instead of m of each.
+
+    Parameters
+    ----------
+    A : (n, n) SPD matrix (anything with ``@`` on (n, m) blocks).
+    B : (n, m) right-hand sides.
+    precond : function (n, k) -> (n, k), an SPD approximation of A^-1.
+    tol : (m,) relative residual at which each column stops.
+    maxiter : iterations at most.
+
+    Returns
+    -------
+    X (n, m), iterations per column (m,), converged flags (m,).
+    """
+    n, m = B.shape
+    X = np.zeros((n, m))
+    R = B.astype(float, copy=True)
+    bnorm = np.linalg.norm(B, axis=0)
+    target = tol * np.where(bnorm > 0, bnorm, 1.0)
+    active = bnorm > 0
+    its = np.zeros(m, dtype=np.int64)
+    conv = ~active
+    Pd = np.zeros((n, m))
+    rz = np.zeros(m)
+    for _ in range(maxiter):
+        idx = np.nonzero(active)[0]
+        if len(idx) == 0:
+            break
+        Z = precond(R[:, idx]).reshape(n, len(idx))
+        rz_new = np.einsum("ij,ij->j", R[:, idx], Z)
+        first = its[idx] == 0
+        beta = np.where(first, 0.0, rz_new / np.where(rz[idx] != 0, rz[idx], 1.0))
+        Pd[:, idx] = Z + Pd[:, idx] * beta[None, :]
+        rz[idx] = rz_new
+        Q = A @ Pd[:, idx]
+        pq = np.einsum("ij,ij->j", Pd[:, idx], Q)
+        alpha = rz_new / np.where(pq > 0, pq, 1.0)
+        X[:, idx] += Pd[:, idx] * alpha[None, :]
+        R[:, idx] -= Q * alpha[None, :]
+        its[idx] += 1
+        done = np.linalg.norm(R[:, idx], axis=0) <= target[idx]
+        conv[idx[done]] = True
+        active[idx[done]] = False
+        active[idx[pq <= 0]] = False  # breakdown: A not SPD along that direction (or an exact solve)
+    return X, its, conv
+
+
 def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: str, tol: float,
-                 maxiter: int, coarse_spacing: int = 0) -> tuple[np.ndarray, dict]:
+                 maxiter: int, coarse_spacing: int = 0, rhs_tol: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
     """Solve A x = b (b (n,) or (n, m): several right-hand sides, one factorisation); returns x
     (shaped like b) and solver information (method, iterations, residual, times).
 
     ``cg`` uses the band preconditioner, plus the coarse space of :class:`TwoLevelPreconditioner`
-    when ``coarse_spacing`` > 0 (a knot every that many profiles).
+    when ``coarse_spacing`` > 0 (a knot every that many profiles); the columns of b are solved
+    together (:func:`block_pcg`), each to ``tol`` or to its own entry of ``rhs_tol`` (m,).
     """
     info: dict = {"method": method}
     t0 = time.perf_counter()
@@ -452,25 +510,14 @@ def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: st
         else:
             P = BandPreconditioner(parts.diag[1:], parts.sub[1:], sub2)
         info["factor_s"] = time.perf_counter() - t0
-        Mop = spla.LinearOperator(A.shape, matvec=P.solve, dtype=float)
-        count = [0]
-
-        def cb(_xk):
-            count[0] += 1
-
         cols = b[:, None] if b.ndim == 1 else b
-        xs, its, conv = [], [], True
-        for c in range(cols.shape[1]):  # one CG per right-hand side, one preconditioner for all
-            count[0] = 0
-            xc, code = spla.cg(A, cols[:, c], rtol=tol, atol=0.0, maxiter=maxiter, M=Mop, callback=cb)
-            xs.append(xc)
-            its.append(count[0])
-            conv &= code == 0
-        x = xs[0] if b.ndim == 1 else np.stack(xs, axis=1)
-        info["iterations"] = its[0]
+        tols = np.full(cols.shape[1], tol) if rhs_tol is None else np.asarray(rhs_tol, dtype=float)
+        X, its, conv = block_pcg(A, cols, P.solve, tols, maxiter)
+        x = X[:, 0] if b.ndim == 1 else X
+        info["iterations"] = int(its[0])
         if len(its) > 1:
-            info["iterations_per_rhs"] = its
-        info["converged"] = bool(conv)
+            info["iterations_per_rhs"] = [int(i) for i in its]
+        info["converged"] = bool(np.all(conv))
     else:
         raise SlamError(f"unknown semi-rigid solver {method!r}; use 'cg' or 'splu'")
     res = np.linalg.norm(A @ x - b) / max(np.linalg.norm(b), 1e-300)  # (Frobenius over columns)

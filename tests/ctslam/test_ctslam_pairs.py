@@ -188,3 +188,22 @@ def test_profile_tangents_follow_straight_lines_only():
     np.testing.assert_allclose(np.abs(tan[1:5] @ [0.6, 0.8, 0]), 1.0)  # inside the straight part
     assert np.all(np.isnan(tan[[0, 5, 8, 9, 10]]))  # line ends, the corner, a profile of two points
     np.testing.assert_allclose(np.abs(tan[6:8] @ [-0.8, 0.6, 0]), 1.0)  # along the second leg
+
+
+def test_closed_form_3x3_eigen_matches_lapack():
+    from slam.ctslam.normals import symmetric3_smallest
+
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(500, 20, 3)) * np.array([1.0, 0.3, 0.01])
+    R = np.linalg.qr(rng.normal(size=(500, 3, 3)))[0]
+    pts = np.einsum("pij,pkj->pki", R, pts)
+    d = pts - pts.mean(axis=1, keepdims=True)
+    C = np.einsum("pki,pkj->pij", d, d) / 20
+    lam, vec = np.linalg.eigh(C)
+    l, v = symmetric3_smallest(C[:, 0, 0], C[:, 1, 1], C[:, 2, 2], C[:, 0, 1], C[:, 0, 2], C[:, 1, 2])
+    np.testing.assert_allclose(l, lam, atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.einsum("pi,pi->p", v, vec[:, :, 0])), 1.0, atol=1e-9)
+    # a multiple of the identity has no preferred direction: a unit vector all the same
+    l, v = symmetric3_smallest(*(np.array([2.0]),) * 3, *(np.array([0.0]),) * 3)
+    np.testing.assert_allclose(l, [[2.0, 2.0, 2.0]])
+    np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0)
