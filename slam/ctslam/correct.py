@@ -49,7 +49,7 @@ from slam.ctslam.metascans import build_metascans, metascan_windows, spread_corr
 from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, per_profile_subset, reduce_points,
                                profile_tangents, query_past_by_orientation, world_points)
 from slam.ctslam.params import SlamParams
-from slam.ctslam.semirigid import (SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
+from slam.ctslam.semirigid import (KnotMap, SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
                                    smoothness_terms, solve_system, accel_terms)
 from slam.errors import SlamError
 from slam.types import Survey, Trajectory
@@ -379,6 +379,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     floors = {"vel_m": params.vce_vel_min_m, "vel_rad": params.vce_vel_min_rad, "acc_m": params.vce_accel_min_m,
               "acc_rad": params.vce_accel_min_rad, "pair": 1e-4}
     probe_rng = np.random.default_rng(params.seed + 7)
+    knots = KnotMap.build(stamps_rel, params.knot_s) if params.knot_s > 0 else None
     cos_normal = float(np.cos(np.deg2rad(params.normal_max_angle_deg)))
     sin_tangent = float(np.sin(np.deg2rad(params.tangent_max_angle_deg)))
     for it in range(params.iterations):
@@ -495,22 +496,29 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         t_asm = time.perf_counter() - t0
         do_vce = params.vce and it >= params.vce_from
         nprobe = params.vce_probes if do_vce else 0
-        probes = probe_rng.choice([-1.0, 1.0], size=(len(b), nprobe)) if nprobe else np.zeros((len(b), 0))
+        if knots is not None:
+            # the unknowns are the knots' steps; every profile's step is interpolated between them
+            A_s, b_s, parts_s = knots.reduce(A, b)
+            coarse_s = max(2, int(round(params.coarse_profiles / knots.per_knot))) if params.coarse_profiles else 0
+        else:
+            A_s, b_s, parts_s, coarse_s = A, b, parts, params.coarse_profiles
+        probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
         if params.estimate_range_bias:
             # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
             # with A x1 = b and A y = C solved with one preconditioner
             prior = 1.0 / params.range_bias_prior_m**2
             damp = 1.0 / params.damping_m**2 if params.damping_m > 0 else 0.0
             Cf = C_b[1:].ravel()
-            rhs = np.column_stack([b, Cf, probes])
+            Cf_s = Cf if knots is None else knots.P.T @ Cf
+            rhs = np.column_stack([b_s, Cf_s, probes])
             tols = np.array([params.cg_tol, params.cg_tol] + [params.vce_tol] * nprobe)
-            xy, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol,
-                                     params.cg_maxiter, params.coarse_profiles, rhs_tol=tols)
+            xy, sinfo = solve_system(A_s, rhs, parts_s, params.solver, params.cg_tol,
+                                     params.cg_maxiter, coarse_s, rhs_tol=tols)
             x1, y = xy[:, 0], xy[:, 1]
             Yp = xy[:, 2:]
-            schur = h_b + prior + damp - Cf @ y
+            schur = h_b + prior + damp - Cf_s @ y
             if schur > 4.0 * prior:
-                beta = float((-e_b - prior * bias - Cf @ x1) / schur)
+                beta = float((-e_b - prior * bias - Cf_s @ x1) / schur)
                 # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
                 # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
                 beta = float(np.clip(bias + beta, -bias_lim, bias_lim) - bias)
@@ -520,11 +528,13 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             bias += beta
         else:
             beta = 0.0
-            rhs = np.column_stack([b, probes])
+            rhs = np.column_stack([b_s, probes])
             tols = np.array([params.cg_tol] + [params.vce_tol] * nprobe)
-            xs, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol, params.cg_maxiter,
-                                     params.coarse_profiles, rhs_tol=tols)
+            xs, sinfo = solve_system(A_s, rhs, parts_s, params.solver, params.cg_tol, params.cg_maxiter,
+                                     coarse_s, rhs_tol=tols)
             x, Yp = xs[:, 0], xs[:, 1:]
+        if knots is not None:
+            x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
         vce_info = {}
         sig_used = dict(sig)
         if do_vce and params.metric == "plane":

@@ -204,6 +204,8 @@ class SlamParams(BaseModel):
     vce_accel_min_rad: float = Field(1e-6, gt=0, description="... rad/s^1.5")
     vce_vel_min_m: float = Field(1e-5, gt=0, description="smallest first-order sigma VCE may choose, m/sqrt(s)")
     vce_vel_min_rad: float = Field(1e-6, gt=0, description="... rad/sqrt(s)")
+    knot_s: float = Field(0.0, ge=0, description="semi-rigid unknowns at knots this far apart, the profiles' steps "
+                          "interpolated linearly between them (0: every profile), s")
     solver: Literal["cg", "splu"] = Field("cg", description="semi-rigid solver: preconditioned CG or sparse LU")
     cg_tol: float = Field(1e-6, gt=0, description="relative residual of the conjugate-gradient solve")
     cg_maxiter: int = Field(400, ge=1)

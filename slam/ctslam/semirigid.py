@@ -525,3 +525,59 @@ def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: st
     info["solve_s"] = time.perf_counter() - t0
     info["nnz"] = int(A.nnz)
     return x, info
+
+
+@dataclass(frozen=True)
+class KnotMap:
+    """Profile steps from knot steps: the correction of every profile interpolated linearly in time
+    between knots ``knot_s`` apart (knot 0 at the first profile, fixed like it).
+
+    P : (6 (N-1), 6 (K-1)) sparse map from the free knots' steps to the free profiles' steps.
+    K : number of knots. per_knot : mean profiles per knot interval.
+    """
+
+    P: sp.csr_matrix
+    K: int
+    per_knot: float
+
+    @classmethod
+    def build(cls, stamps_s: np.ndarray, knot_s: float) -> "KnotMap":
+        t = np.asarray(stamps_s, dtype=float) - float(stamps_s[0])
+        N = len(t)
+        K = max(2, int(np.ceil(t[-1] / knot_s - 1e-9)) + 1)
+        f = t / knot_s
+        k0 = np.minimum(np.floor(f).astype(np.int64), K - 2)
+        a = f - k0
+        i = np.arange(1, N)  # free profiles
+        rows, cols, vals = [], [], []
+        for c in range(6):  # a loop over the 6 components, not over profiles
+            left = k0[i] >= 1  # knot 0 is fixed: no column
+            rows += [6 * (i[left] - 1) + c, 6 * (i - 1) + c]
+            cols += [6 * (k0[i][left] - 1) + c, 6 * k0[i] + c]
+            vals += [1.0 - a[i][left], a[i]]
+        P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(6 * (N - 1), 6 * (K - 1)))
+        return cls(P, K, (N - 1) / max(K - 1, 1))
+
+    def reduce(self, A: sp.spmatrix, b: np.ndarray) -> tuple[sp.bsr_matrix, np.ndarray, SystemParts]:
+        """The knot system P^T A P, P^T b (b (n,) or (n, m)) and its band blocks for the preconditioner
+        (a SystemParts whose entry 0 stands for the fixed knot)."""
+        Ak = (self.P.T @ (A.tocsr() @ self.P)).tobsr(blocksize=(6, 6))
+        Ak.sort_indices()
+        n = self.K - 1
+        rows = np.repeat(np.arange(n), np.diff(Ak.indptr))
+        cols = Ak.indices
+        diag = np.zeros((self.K, 6, 6))
+        sub = np.zeros((self.K - 1, 6, 6))
+        sub2 = np.zeros((max(self.K - 2, 0), 6, 6))
+        for off, out in ((0, diag), (1, sub), (2, sub2)):
+            sel = np.nonzero(rows - cols == off)[0]
+            # free knot f is entry f + 1; block (f, f - off) goes to out[f - off + 1] (sub: (i+1, i) at i)
+            out[cols[sel] + 1] = Ak.data[sel]
+        parts = SystemParts(diag, sub, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 6, 6)), np.zeros((self.K, 6)),
+                            sub2)
+        return Ak, self.P.T @ b, parts
+
+    def expand(self, x: np.ndarray) -> np.ndarray:
+        """Profile steps (6 (N-1),) or (6 (N-1), m) from knot steps."""
+        return self.P @ x
