@@ -158,9 +158,9 @@ def _cloud_errors(survey, truth, max_points: int = 300_000) -> dict[str, float]:
 
 
 def _params(config: str | None):
-    from slam.ctslam import SlamParams, preset_params
+    from slam.ctslam import SlamParams, load_preset
 
-    return SlamParams() if config in (None, "default") else preset_params(config)
+    return SlamParams() if config in (None, "default") else load_preset(config)
 
 
 def run_row(name: str, work: Path, config: str | None = None) -> dict:

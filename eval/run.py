@@ -5,7 +5,9 @@ Each stage writes its own subfolder of the run folder (``dataset/``, ``cloud/``,
 of the configuration it depends on. A stage whose folder carries the marker of the same
 configuration is skipped, so re-running a run (or resuming an interrupted one) only does what is
 missing; a folder without a marker (or with another configuration) is rebuilt, and so is every
-stage after a rebuilt one (its input changed).
+stage after a rebuilt one (its input changed). A run with a ``variant`` name (``ctbench table``
+runs the default and a tuned preset on the same data) writes its correction and evaluation to
+``corrected-VARIANT/`` and ``eval-VARIANT/`` and reuses the stages before them.
 """
 
 from __future__ import annotations
@@ -25,8 +27,6 @@ log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float], None]
 STAGES = ("dataset", "cloud", "distorted", "corrected", "eval")
-#: preset used when a run names none: the paper's Table 1 row group of the program
-DEFAULT_PRESET = {"circle": "circle", "multiline": "multiline", "x": "x-b"}
 
 
 @dataclass(frozen=True)
@@ -48,26 +48,21 @@ class RunResult:
 
 
 def slam_params_for(spec: RunSpec):
-    """The SLAM parameters of a run: its preset (or the program's) with the ``slam`` overrides."""
+    """The SLAM parameters of a run: the default configuration, or the preset the run names, with
+    the run's ``slam`` overrides (dotted keys). Nothing here looks at the distortion: the
+    correction configures itself from the survey."""
     from pydantic import ValidationError
 
-    from slam.ctslam.params import SlamParams, preset_params
+    from slam.ctslam import SlamParams, load_preset
+    from slam.ctslam.presets import validation_message
 
-    name = spec.preset or DEFAULT_PRESET[spec.program]
-    if spec.preset is None and spec.program in ("multiline", "circle"):
-        # a sinusoid needs the softer smoothness of the *-sine presets; Multiline's 6-s waves
-        # (wavenumber about 40) the first-order one and the pair search by orientation
-        wn = [d.wavenumber for d in _distortion_specs(spec.distortions) if d.kind == "sine"]
-        if wn:
-            name = f"{spec.program}-sine" + ("40" if spec.program == "multiline" and max(wn) >= 30 else "")
-    base = preset_params(name)
+    base = load_preset(spec.preset) if spec.preset else SlamParams()
     if not spec.slam:
         return base
     try:
-        return SlamParams(**{**base.model_dump(), **spec.slam})
+        return base.with_overrides(dict(spec.slam))
     except ValidationError as e:
-        first = e.errors()[0]
-        raise InputError(f"SLAM option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        raise InputError(f"SLAM option {validation_message(e)}") from None
 
 
 def _done(folder: Path, h: str) -> bool:
@@ -95,7 +90,8 @@ def _strip_input(metrics: dict) -> tuple[dict, dict]:
     return inp, est
 
 
-def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: Progress | None = None) -> RunResult:
+def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: Progress | None = None,
+                 variant: str | None = None) -> RunResult:
     """Run every stage of ``spec`` into ``out`` (see the module docstring).
 
     Parameters
@@ -105,6 +101,7 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
         (its output would be byte-identical); one holding another configuration is replaced only
         with ``force``; one without a marker (an interrupted stage) is rebuilt.
     progress : callback (stage, fraction).
+    variant : name of the correction and evaluation folders' suffix (see the module doc).
     """
     from eval.commands.cloud import run_cloud
     from eval.commands.simulate import build_sim_config
@@ -163,10 +160,11 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
         current = stage("distorted", spec.section("distorted"), lambda f: _distort(cloud, f, spec.distortions))
     uncorrected = current
 
+    suffix = f"-{variant}" if variant else ""
     # corrected
     corrected = None
     if params is not None:
-        corrected = stage("corrected", {**spec.section("corrected"), "params": params.model_dump(mode="json")},
+        corrected = stage(f"corrected{suffix}", {**spec.section("corrected"), "params": params.model_dump(mode="json")},
                           lambda f: _correct(uncorrected, f, params, cb("correct")))
 
     # eval
@@ -174,17 +172,18 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
     light = spec.evaluation == "metrics"
     ev_opts = EvaluateOptions(figures=not light, map_quality=not light,
                               **({"surface_max_points": 100_000} if light else {}))
-    rrd = (out / "eval" / "recording.rrd") if spec.rrd and not light else None
+    ev_dir = out / f"eval{suffix}"
+    rrd = (ev_dir / "recording.rrd") if spec.rrd and not light else None
     estimate = corrected if corrected is not None else uncorrected
-    stage("eval", ev_section, lambda f: evaluate_dirs(
+    stage(f"eval{suffix}", ev_section, lambda f: evaluate_dirs(
         estimate, f, truth_dir=dataset, input_dir=uncorrected if corrected is not None else None, rrd=rrd,
         force=True, options=ev_opts, title=_title(spec), progress=cb("evaluate")))
-    metrics = read_json(out / "eval" / "metrics.json")
+    metrics = read_json(ev_dir / "metrics.json")
     m_in, m_est = _strip_input(metrics)
     if corrected is None:
         m_in, m_est = m_est, {}
-    write_json(out / "run.json", {"spec": spec.model_dump(mode="json"), "stages_run": ran, "wall_s": wall})
-    report = out / "eval" / "report.md"
+    write_json(out / f"run{suffix}.json", {"spec": spec.model_dump(mode="json"), "stages_run": ran, "wall_s": wall})
+    report = ev_dir / "report.md"
     return RunResult(out_dir=out, spec=spec, metrics_input=m_in, metrics_corrected=m_est, stages_run=tuple(ran),
                      wall_s=wall, report=report if report.exists() else None,
                      rrd=rrd if rrd is not None and rrd.exists() else None)

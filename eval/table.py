@@ -1,7 +1,9 @@
 """The paper's Table 1, rerun: every row simulated, distorted, corrected and scored.
 
-Paper figures (Koch et al. 2017, section 4.2 and Table 1, as DESIGN.md quotes them) are printed
-beside ours. Entries the paper does not give are ``None``.
+Every row is corrected with the default configuration (which configures itself from the survey)
+and, on the same data, with the tuned preset of its row group (``corrected-PRESET/``,
+``eval-PRESET/``). Paper figures (Koch et al. 2017, section 4.2 and Table 1, as DESIGN.md quotes
+them) are printed beside both. Entries the paper does not give are ``None``.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Callable
 
 from eval.runspec import RunSpec
 from slam.errors import InputError
+from slam.io.outdir import read_json
 
 
 @dataclass(frozen=True)
@@ -25,7 +28,7 @@ class TableRow:
     row_id: str
     program: str
     distortion: str | None  # e.g. "linear:x:1.0"
-    preset: str
+    preset: str  # the tuned preset of the row group
     paper_profiles: int
     paper_k: int
     paper_l: int
@@ -68,17 +71,19 @@ class TableResult:
     csv: Path | None = None
 
 
-def row_spec(row: TableRow, quick: bool = False, seed: int = 0) -> RunSpec:
-    """The RunSpec of one Table 1 row (quick: short program, few SLAM iterations, and metascans
-    shrunk with the program so that they keep their share of the trajectory)."""
-    from slam.ctslam.params import preset_params
+def row_spec(row: TableRow, quick: bool = False, seed: int = 0, preset: str | None = None) -> RunSpec:
+    """The RunSpec of one Table 1 row, corrected with ``preset`` (None: the default configuration).
+    quick: short program, few SLAM iterations, and metascans shrunk with the program so that they
+    keep their share of the trajectory."""
+    from slam.ctslam import SlamParams, load_preset
 
     slam: dict = {}
     ts = QUICK_TIME_SCALE[row.program] if quick else 1.0
     if quick:
-        p = preset_params(row.preset)
-        slam = {"iterations": 2, "k": max(2, round(p.k * ts)), "l": max(2, round(p.l * ts))}
-    return RunSpec(program=row.program, distortions=(row.distortion,) if row.distortion else (), preset=row.preset,
+        p = load_preset(preset) if preset else SlamParams()
+        slam = {"solver.iterations": 2, "metascans.k": max(2, round(p.metascans.k * ts)),
+                "metascans.l": max(2, round(p.metascans.l * ts))}
+    return RunSpec(program=row.program, distortions=(row.distortion,) if row.distortion else (), preset=preset,
                    seed=seed, time_scale=ts, slam=slam, rrd=False)
 
 
@@ -94,8 +99,10 @@ def select_rows(names: str | None) -> list[TableRow]:
 
 
 def run_table(out: Path | str, quick: bool = False, rows: list[TableRow] | None = None, seed: int = 0,
-              force: bool = False, progress: Callable[[str, float], None] | None = None) -> TableResult:
-    """Run every row into ``out/rows/<row_id>`` and write table.md and table.csv."""
+              force: bool = False, progress: Callable[[str, float], None] | None = None,
+              presets: bool = True) -> TableResult:
+    """Run every row into ``out/rows/<row_id>`` (the default, and with ``presets`` the row's tuned
+    preset on the same data) and write table.md and table.csv."""
     from eval.run import run_pipeline, slam_params_for
 
     out = Path(out)
@@ -104,29 +111,39 @@ def run_table(out: Path | str, quick: bool = False, rows: list[TableRow] | None 
     out.mkdir(parents=True, exist_ok=True)
     results = []
     for i, row in enumerate(rows or TABLE1):
-        spec = row_spec(row, quick, seed)
-        t0 = time.perf_counter()
-        res = run_pipeline(spec, out / "rows" / row.row_id, force=force,
-                           progress=(lambda s, f, i=i: progress(f"row {i + 1}:{s}", f)) if progress else None)
-        wall = time.perf_counter() - t0
-        params = slam_params_for(spec)
-        m = res.metrics_corrected
-        inp = res.metrics_input
-        results.append({
-            "row": row.row_id, "program": row.program, "distortion": row.distortion or "none",
-            "profiles": m.get("evaluation.profiles"), "k": params.k, "l": params.l, "iterations": params.iterations,
-            "wall_s": round(sum(res.wall_s.values()) if res.wall_s else wall, 1),
-            "correct_s": res.wall_s.get("corrected"),
-            "traj_max_in_m": inp.get("trajectory.position_error_max_m"),
-            "traj_max_m": m.get("trajectory.position_error_max_m"),
-            "orient_max_deg": m.get("trajectory.orientation_error_max_deg"),
-            "cloud_max_m": m.get("cloud.c2c_max_m"), "cloud_p95_m": m.get("cloud.c2c_p95_m"),
+        entry = {"row": row.row_id, "program": row.program, "distortion": row.distortion or "none",
+                 "preset": row.preset if presets else None}
+        for tag, preset in (("default", None), ("preset", row.preset if presets else None)):
+            if tag == "preset" and preset is None:
+                continue
+            spec = row_spec(row, quick, seed, preset)
+            t0 = time.perf_counter()
+            res = run_pipeline(spec, out / "rows" / row.row_id, force=force, variant=preset,
+                               progress=(lambda s, f, i=i, tag=tag: progress(f"row {i + 1} {tag}:{s}", f))
+                               if progress else None)
+            wall = time.perf_counter() - t0
+            params = slam_params_for(spec)
+            m, inp = res.metrics_corrected, res.metrics_input
+            entry.setdefault("profiles", m.get("evaluation.profiles"))
+            entry.setdefault("traj_max_in_m", inp.get("trajectory.position_error_max_m"))
+            entry.update({
+                f"{tag}_k": params.metascans.k, f"{tag}_l": params.metascans.l,
+                f"{tag}_iterations": len(read_json(res.out_dir / f"corrected{'-' + preset if preset else ''}"
+                                                   / "slam.json").get("iterations", [])),
+                f"{tag}_correct_s": res.wall_s.get(f"corrected{'-' + preset if preset else ''}"),
+                f"{tag}_wall_s": round(sum(res.wall_s.values()) if res.wall_s else wall, 1),
+                f"{tag}_traj_max_m": m.get("trajectory.position_error_max_m"),
+                f"{tag}_orient_max_deg": m.get("trajectory.orientation_error_max_deg"),
+                f"{tag}_cloud_max_m": m.get("cloud.c2c_max_m"), f"{tag}_cloud_p95_m": m.get("cloud.c2c_p95_m"),
+            })
+        entry.update({
             "paper_profiles": row.paper_profiles, "paper_k": row.paper_k, "paper_l": row.paper_l,
             "paper_iterations": row.paper_iterations, "paper_minutes": row.paper_minutes,
             "paper_traj_max_m": row.paper_traj_max_m, "paper_orient_max_deg": row.paper_orient_max_deg,
             "paper_cloud_max_m": row.paper_cloud_max_m, "paper_cloud_most_m": row.paper_cloud_most_m,
             "paper_note": row.paper_note,
         })
+        results.append(entry)
     md = out / "table.md"
     cs = out / "table.csv"
     _atomic_text(md, format_markdown(results, quick))
@@ -149,27 +166,40 @@ def _f(v, digits=3) -> str:
 
 
 def format_markdown(rows: list[dict], quick: bool = False) -> str:
-    head = ("| row | profiles | distortion | k / l / it. | wall [s] | traj. max in → out [m] | orient. max [°] | "
-            "cloud max [m] | cloud p95 [m] | paper: profiles, k / l / it., min | paper: traj. max [m], orient. [°], "
-            "cloud max [m] (most below) |")
+    with_presets = any(r.get("preset") for r in rows)
+    head = ("| row | profiles | distortion | paper: k / l / it., min | paper: traj. max [m], orient. [°], cloud max "
+            "[m] (most below) | traj. max in [m] | default: traj. max [m], orient. [°], cloud p95 / max [m], it., "
+            "correct [s] |")
+    cols = 7
+    if with_presets:
+        head += " tuned preset: name, traj. max [m], orient. [°], cloud p95 / max [m], it., correct [s] |"
+        cols += 1
     lines = ["# Table 1 of Koch et al. (2017), rerun with ctbench", ""]
     if quick:
         lines += ["*Quick smoke version: short programs and 2 SLAM iterations; the numbers are not comparable "
                   "with the paper's.*", ""]
-    lines += [head, "|" + "---|" * 11]
+    lines += [head, "|" + "---|" * cols]
+
+    def ours(r: dict, tag: str) -> str:
+        return (f"{_f(r.get(f'{tag}_traj_max_m'))}, {_f(r.get(f'{tag}_orient_max_deg'), 2)}, "
+                f"{_f(r.get(f'{tag}_cloud_p95_m'))} / {_f(r.get(f'{tag}_cloud_max_m'))}, {_f(r.get(f'{tag}_iterations'))}, "
+                f"{_f(r.get(f'{tag}_correct_s'), 1)}")
+
     for r in rows:
         paper_res = ", ".join([_f(r["paper_traj_max_m"]), _f(r["paper_orient_max_deg"], 2), _f(r["paper_cloud_max_m"])])
         if r["paper_cloud_most_m"] is not None:
             paper_res += f" (< {r['paper_cloud_most_m']})"
         if r["paper_note"]:
             paper_res += f"; {r['paper_note']}"
-        lines.append(
-            f"| {r['row']} | {_f(r['profiles'])} | {r['distortion']} | {r['k']} / {r['l']} / {r['iterations']} | "
-            f"{_f(r['wall_s'], 1)} | {_f(r['traj_max_in_m'])} → {_f(r['traj_max_m'])} | {_f(r['orient_max_deg'], 2)} | "
-            f"{_f(r['cloud_max_m'])} | {_f(r['cloud_p95_m'])} | {r['paper_profiles']:,}, {r['paper_k']} / {r['paper_l']} / "
-            f"{r['paper_iterations']}, {r['paper_minutes']:g} | {paper_res} |")
-    lines += ["", "Ours: errors against the simulated truth (trajectory per profile, cloud C2C to the truth points). "
-              "Paper: against its reference cloud (the corrected undistorted recording), on real data; its run "
+        line = (f"| {r['row']} | {_f(r['profiles'])} | {r['distortion']} | {r['paper_k']} / {r['paper_l']} / "
+                f"{r['paper_iterations']}, {r['paper_minutes']:g} | {paper_res} | {_f(r['traj_max_in_m'])} | "
+                f"{ours(r, 'default')} |")
+        if with_presets:
+            line += f" {r['preset']}: {ours(r, 'preset')} |" if r.get("preset") else " — |"
+        lines.append(line)
+    lines += ["", "Ours: errors against the simulated truth (trajectory per profile, cloud C2C to the truth points); "
+              "the default configuration configures itself from the survey, the tuned presets were tuned on these "
+              "rows. Paper: against its reference cloud (the corrected undistorted recording), on real data; its run "
               "times are for 3DTK on the authors' machine.", ""]
     return "\n".join(lines)
 

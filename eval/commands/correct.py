@@ -18,35 +18,45 @@ from pydantic import ValidationError
 from eval.commands._common import echo, parse_key_values
 from slam.errors import InputError
 
-OPTION_NAMES = {"k": "--k", "l": "--l", "td_s": "--td", "d_max_m": "--d-max", "iterations": "--iterations",
-                "voxel_m": "--voxel"}
-
-
-@dataclass(frozen=True)
-class CorrectRun:
-    out_dir: Path
-    result: Any  # slam.ctslam.SlamResult
+OPTION_NAMES = {"metascans.k": "--k", "metascans.l": "--l", "pairs.td_s": "--td", "pairs.d_max_m": "--d-max",
+                "solver.iterations": "--iterations", "points.voxel_m": "--voxel"}
 
 
 def build_params(preset: str | None = None, k: int | None = None, l: int | None = None, td: float | None = None,
                  d_max: float | None = None, iterations: int | None = None, voxel: float | None = None,
                  params: list[str] | dict | None = None):
-    """SlamParams from a preset (default: our defaults) and explicit options; errors name the option."""
-    from slam.ctslam import SlamParams, preset_params
+    """SlamParams from a preset (default: the default configuration) and explicit options; errors
+    name the option."""
+    from pydantic import ValidationError
 
-    base = preset_params(preset) if preset else SlamParams()
+    from slam.ctslam import SlamParams, load_preset
+    from slam.ctslam.presets import validation_message
+
+    base = load_preset(preset) if preset else SlamParams()
     over: dict[str, Any] = dict(params) if isinstance(params, dict) else parse_key_values(params or [], "--param")
-    for key, val in (("k", k), ("l", l), ("td_s", td), ("d_max_m", d_max), ("iterations", iterations),
-                     ("voxel_m", voxel)):
+    over = {key: _listed(v) for key, v in over.items()}
+    for key, val in (("metascans.k", k), ("metascans.l", l), ("pairs.td_s", td), ("pairs.d_max_m", d_max),
+                     ("solver.iterations", iterations), ("points.voxel_m", voxel)):
         if val is not None:
             over[key] = val
     try:
-        return SlamParams(**{**base.model_dump(), **over})
+        return base.with_overrides(over)
     except ValidationError as e:
         first = e.errors()[0]
         loc = ".".join(str(x) for x in first["loc"])
         name = OPTION_NAMES.get(loc, f"--param {loc}" if loc else "parameters")
-        raise InputError(f"{name}: {first['msg'].removeprefix('Value error, ')}") from None
+        msg = validation_message(e)
+        raise InputError(f"{name}: {msg.split(': ', 1)[1] if loc else msg}") from None
+
+
+def _listed(v: Any) -> Any:
+    """``"2,1.5,1"`` (a list option given on the command line) as [2.0, 1.5, 1.0]."""
+    if isinstance(v, str) and "," in v:
+        try:
+            return [float(x) for x in v.split(",")]
+        except ValueError:
+            return v
+    return v
 
 
 def run_correct(inp: Path | str, out: Path | str, params, force: bool = False, progress=None) -> CorrectRun:
@@ -70,9 +80,9 @@ def register(app: typer.Typer) -> None:
         inp: Path = typer.Argument(..., metavar="IN", help="Survey folder (trajectory.tum + cloud.ply)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
         preset: Optional[str] = typer.Option(
-            None, "--preset", help="circle, multiline, multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine "
-            "(our values) or NAME:paper "
-            "(Table 1: k, l, iterations as published)."),
+            None, "--preset", help="A tuned preset instead of the default configuration: circle, multiline, "
+            "multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine, NAME:paper (Table 1: k, l, "
+            "iterations as published) or a .toml file of overrides."),
         k: Optional[int] = typer.Option(None, "--k", help="A metascan every k profiles."),
         l: Optional[int] = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),
         td: Optional[float] = typer.Option(None, "--td", help="Pairs only between points at least td seconds apart."),
@@ -80,7 +90,7 @@ def register(app: typer.Typer) -> None:
         iterations: Optional[int] = typer.Option(None, "--iterations", help="Semi-rigid iterations at most."),
         voxel: Optional[float] = typer.Option(None, "--voxel", help="Point reduction voxel, m."),
         param: Optional[list[str]] = typer.Option(
-            None, "--param", help="Any SlamParams field KEY=VALUE (repeatable), e.g. metric=point."),
+            None, "--param", help="Any parameter as a dotted KEY=VALUE (repeatable), e.g. pairs.metric=point."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:
         """Continuous-time SLAM (the paper's): metascans + LUM, then semi-rigid iterations."""
@@ -112,7 +122,7 @@ def register(app: typer.Typer) -> None:
              f"iteration(s){' (converged)' if rep.converged else ''}"
              + (f", last: {last.pairs} pairs, mean change {last.mean_dt_m:.2e} m" if last else "")
              + f"; {rep.wall_s.get('total', 0.0):.1f} s")
-        if params.estimate_range_bias and its:
+        if params.range_offset.estimate and its:
             echo(f"  range offset of the scanner: {1000 * rep.range_bias_m:+.1f} mm (removed from the corrected cloud)")
         for w in rep.warnings:
             echo(f"  warning: {w}")

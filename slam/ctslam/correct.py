@@ -175,13 +175,13 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
                     stamps_rel: np.ndarray, params: SlamParams, factors: tuple[float, ...], sequential: bool,
                     report: SlamReport, progress: Progress | None, jumps: np.ndarray | None = None) -> np.ndarray:
     """Register the metascans at trajectory T; returns the corrected trajectory."""
-    windows = metascan_windows(len(T), params.k, params.l)
+    windows = metascan_windows(len(T), params.metascans.k, params.metascans.l)
     report.n_metascans = len(windows)
-    if len(windows) < 2 or params.metascan_iterations == 0:
+    if len(windows) < 2 or params.metascans.iterations == 0:
         return T
     X = world_points(T, ps)
     nW = None if n_sensor is None else np.einsum("pij,pj->pi", T[ps.profile, :3, :3], n_sensor)
-    scans = build_metascans(X, ps, windows, stamps_rel, params.voxel_m, nW, members)
+    scans = build_metascans(X, ps, windows, stamps_rel, params.points.voxel_m, nW, members)
     rep_cut = None
     if jumps is not None and np.any(jumps):
         # a link between representatives crosses a jump if any profile link between them does
@@ -207,9 +207,9 @@ def _consistency(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, tgt_i
     point-to-plane distance to their nearest allowed-past target within d_max whose normal agrees,
     capped at d_max^2 (also for queries without such a target), m^2. Lower is better."""
     X = world_points(T, ps)
-    d_max = params.d_max_m
-    forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], params.td_s / FOREST_BLOCKS_PER_TD)
-    d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.td_s, d_max, params.workers)
+    d_max = params.pairs.d_max_m
+    forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], params.pairs.td_s / FOREST_BLOCKS_PER_TD)
+    d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.pairs.td_s, d_max, params.workers)
     ok = j >= 0
     e2 = np.full(len(q_idx), d_max**2)
     if ok.any():
@@ -217,7 +217,7 @@ def _consistency(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, tgt_i
         if n_sensor is not None:
             nq = np.einsum("pij,pj->pi", T[ps.profile[qi], :3, :3], n_sensor[qi])
             nt = np.einsum("pij,pj->pi", T[ps.profile[tj], :3, :3], n_sensor[tj])
-            agree = np.abs(np.einsum("pi,pi->p", nq, nt)) >= np.cos(np.deg2rad(params.normal_max_angle_deg))
+            agree = np.abs(np.einsum("pi,pi->p", nq, nt)) >= np.cos(np.deg2rad(params.normals.max_angle_deg))
             e = np.einsum("pi,pi->p", nt, X[qi] - X[tj])
             e2[np.nonzero(ok)[0][agree]] = np.minimum(e[agree] ** 2, d_max**2)
         else:
@@ -230,14 +230,14 @@ def _sensor_normals(X: np.ndarray, T: np.ndarray, ps: PointSet, params: SlamPara
     neighbourhood means, both in each point's own sensor frame (they move with its profile).
 
     Returns (P, 3) unit normals, (P,) bool planar neighbourhood, and (P, 3) offsets of the means
-    from the points (None unless ``params.pair_means``).
+    from the points (None unless ``params.pairs.means``).
     """
-    n_w, planar, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normal_radius_m,
-                                          k=params.normal_neighbours, window_s=params.normal_window_s,
+    n_w, planar, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normals.radius_m,
+                                          k=params.normals.neighbours, window_s=params.normals.window_s,
                                           workers=params.workers, return_centroids=True)
     R = T[ps.profile, :3, :3]
     n_sensor = np.einsum("pji,pj->pi", R, n_w)
-    cen_offset = np.einsum("pji,pj->pi", R, cen_w - X) if params.pair_means else None
+    cen_offset = np.einsum("pji,pj->pi", R, cen_w - X) if params.pairs.means else None
     return n_sensor, planar, cen_offset
 
 
@@ -287,7 +287,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     report = SlamReport(params=params.model_dump(mode="json"), n_profiles=N, n_points=0, n_queries=0, n_metascans=0)
 
     t0 = time.perf_counter()
-    ps = reduce_points(P, params.voxel_m, survey.per_beam_poses, params.edge_filter_m)
+    ps = reduce_points(P, params.points.voxel_m, survey.per_beam_poses, params.points.edge_filter_m)
     if len(ps) == 0:
         raise SlamError("the survey has no valid points")
     T_in = survey.trajectory.T_world_sensor
@@ -296,8 +296,8 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     T = np.einsum("ij,njk->nik", _translate(-c), T_in)
     T_input = T.copy()
     # pair targets: one point per voxel per short time block; queries: a few per profile
-    tgt_idx = block_voxel_subset(ps, X0, params.target_voxel_m, params.target_block_s)
-    q_idx = per_profile_subset(ps, params.queries_per_profile)
+    tgt_idx = block_voxel_subset(ps, X0, params.points.target_voxel_m, params.points.target_block_s)
+    q_idx = per_profile_subset(ps, params.points.queries_per_profile)
     n_reduced = len(ps)
     # from here on only the points that are targets or queries (every iteration re-projects them)
     used_mask = np.zeros(len(ps), dtype=bool)
@@ -308,23 +308,23 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
     turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
     turn_deg_s = np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
-    if params.target_min_turn_deg_s > 0:
-        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > params.target_min_turn_deg_s]
+    if params.pairs.target_min_turn_deg_s > 0:
+        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > params.pairs.target_min_turn_deg_s]
         if len(tgt_idx) == 0:
-            raise SlamError(f"target_min_turn_deg_s={params.target_min_turn_deg_s:g}: the input trajectory never turns "
+            raise SlamError(f"pairs.target_min_turn_deg_s={params.pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
                             f"faster than that, so no point can be a pair target (lower it or set it to 0)")
         # (the points dropped as targets stay in the neighbourhoods of the normals)
     tangents = None
-    if params.pair_by_orientation and params.tangent_max_angle_deg > 0:
+    if params.pairs.by_orientation and params.pairs.tangent_max_angle_deg > 0:
         tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
-        if params.tangent_max_turn_deg_s > 0:
+        if params.pairs.tangent_max_turn_deg_s > 0:
             # the scan-line test only where the scanner hardly turns
-            tangents[(turn_deg_s > params.tangent_max_turn_deg_s)[ps.profile[used]]] = np.nan
+            tangents[(turn_deg_s > params.pairs.tangent_max_turn_deg_s)[ps.profile[used]]] = np.nan
     ps, X0 = ps.subset(used), X0[used]
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0
     n_sensor = None
-    if params.metric == "plane":
+    if params.pairs.metric == "plane":
         t0 = time.perf_counter()
         # neighbourhoods from the same points (one per voxel per 0.2 s block: dense over a second);
         # targets and queries both need one (the pair's normals must agree)
@@ -334,12 +334,12 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         report.wall_s["normals"] = time.perf_counter() - t0
         if len(tgt_idx) == 0:
             raise SlamError("no point has a planar neighbourhood: the point-to-plane metric cannot work "
-                            "(use metric='point')")
+                            "(use pairs.metric='point')")
     is_tgt = np.zeros(len(ps), dtype=bool)
     is_tgt[tgt_idx] = True
     report.n_points, report.n_targets, report.n_queries = n_reduced, len(tgt_idx), len(q_idx)
 
-    jumps = input_jumps(T_input, params.jump_m, params.jump_rad)
+    jumps = input_jumps(T_input, params.prior.jump_m, params.prior.jump_rad)
     report.input_jumps = [int(i) for i in np.nonzero(jumps)[0]]
     if report.input_jumps:
         msg = (f"the input trajectory jumps between {len(report.input_jumps)} pair(s) of consecutive profiles "
@@ -348,9 +348,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         report.warnings.append(msg)
 
     t0 = time.perf_counter()
-    T_meta = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, params.metascan_d_max_factors,
-                             params.sequential, report, progress, jumps)
-    if params.metascan_check and T_meta is not T:
+    T_meta = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, params.metascans.d_max_factors,
+                             params.metascans.sequential, report, progress, jumps)
+    if params.metascans.check and T_meta is not T:
         # keep the metascan correction only if it makes the surfaces agree better at the fine scale:
         # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
         before = _consistency(T, ps, n_sensor, tgt_idx, q_idx, params)
@@ -363,33 +363,29 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     report.wall_s["metascans"] = time.perf_counter() - t0
 
     t_semi = time.perf_counter()
-    block_s = params.td_s / FOREST_BLOCKS_PER_TD
+    block_s = params.pairs.td_s / FOREST_BLOCKS_PER_TD
     # the range offset (scanner bias): the points move along their rays, ps0 keeps the measured ones
     bias = 0.0
     ps0 = ps
     xyz0 = ps.xyz_sensor_m
     unit = xyz0 / np.linalg.norm(xyz0, axis=1)[:, None]
-    bias_lim = 3.0 * params.range_bias_prior_m
+    bias_lim = 3.0 * params.range_offset.prior_m
     origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
-    use_means = params.pair_means and n_sensor is not None
+    use_means = params.pairs.means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
-    sig = {"pair": params.pair_sigma_m, "vel_m": params.smooth_sigma_m, "vel_rad": params.smooth_sigma_rad,
-           "acc_m": params.accel_sigma_m, "acc_rad": params.accel_sigma_rad}
-    use_accel = params.accel_sigma_m > 0 and params.accel_sigma_rad > 0
-    floors = {"vel_m": params.vce_vel_min_m, "vel_rad": params.vce_vel_min_rad, "acc_m": params.vce_accel_min_m,
-              "acc_rad": params.vce_accel_min_rad, "pair": 1e-4}
+    sig = {"pair": params.pairs.sigma_m, "vel_m": params.prior.vel_sigma_m, "vel_rad": params.prior.vel_sigma_rad,
+           "acc_m": params.prior.acc_sigma_m, "acc_rad": params.prior.acc_sigma_rad}
+    use_accel = params.prior.acc_sigma_m > 0 and params.prior.acc_sigma_rad > 0
+    floors = {"vel_m": params.prior.vel_min_m, "vel_rad": params.prior.vel_min_rad, "acc_m": params.prior.acc_min_m,
+              "acc_rad": params.prior.acc_min_rad, "pair": 1e-4}
     probe_rng = np.random.default_rng(params.seed + 7)
-    cos_normal = float(np.cos(np.deg2rad(params.normal_max_angle_deg)))
-    sin_tangent = float(np.sin(np.deg2rad(params.tangent_max_angle_deg)))
-    for it in range(params.iterations):
-        if params.metascan_every_iteration and it > 0:
-            t0 = time.perf_counter()
-            T = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, (1.0,), False, report, None, jumps)
-            report.wall_s["metascans"] += time.perf_counter() - t0
+    cos_normal = float(np.cos(np.deg2rad(params.normals.max_angle_deg)))
+    sin_tangent = float(np.sin(np.deg2rad(params.pairs.tangent_max_angle_deg)))
+    for it in range(params.solver.iterations):
         t0 = time.perf_counter()
         ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
-        r0, r_every = params.renormal_iteration, params.renormal_every
+        r0, r_every = params.normals.renew_iteration, params.normals.renew_every
         renew = (r0 > 0 and n_sensor is not None
                 and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0)))
         if renew:
@@ -398,26 +394,26 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             # trajectory is closer, and with renormal_every closer again every few iterations.
             # The planar selection of targets and queries is kept.
             n_sensor, _, cen_offset = _sensor_normals(X, T, ps, params)
-        f = params.semi_rigid_d_max_factors
-        d_max = params.d_max_m * f[min(it, len(f) - 1)]
-        if params.pair_by_orientation and n_sensor is not None:
+        f = params.pairs.d_max_factors
+        d_max = params.pairs.d_max_m * f[min(it, len(f) - 1)]
+        if params.pairs.by_orientation and n_sensor is not None:
             R = T[ps.profile, :3, :3]
             n_world = np.einsum("pij,pj->pi", R, n_sensor)
             tan_w = None if tangents is None else np.einsum("pij,pj->pi", R, tangents)
-            d, j, agree = query_past_by_orientation(X, ps.t_s, n_world, tgt_idx, q_idx, block_s, params.td_s, d_max,
+            d, j, agree = query_past_by_orientation(X, ps.t_s, n_world, tgt_idx, q_idx, block_s, params.pairs.td_s, d_max,
                                                     cos_normal, params.workers, tan_w, sin_tangent,
-                                                    params.tangent_all_targets)
+                                                    params.pairs.tangent_all_targets)
         else:
             agree = None
             forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
-            d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.td_s, d_max, params.workers)
+            d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.pairs.td_s, d_max, params.workers)
             j = np.where(j >= 0, tgt_idx[np.maximum(j, 0)], -1)
         ok = j >= 0
-        if params.anchor_s > 0:
+        if params.pairs.anchor_s > 0:
             # the first stretch has no past: its queries also pair with the future (everything from
             # anchor_s + td on), so that the map is tied to the first profiles, which fix the frame
-            early = np.nonzero(ps.t_s[q_idx] < params.anchor_s)[0]
-            late = tgt_idx[ps.t_s[tgt_idx] >= params.anchor_s + params.td_s]
+            early = np.nonzero(ps.t_s[q_idx] < params.pairs.anchor_s)[0]
+            late = tgt_idx[ps.t_s[tgt_idx] >= params.pairs.anchor_s + params.pairs.td_s]
             if len(early) and len(late):
                 tree = cKDTree(X[late], leafsize=16, balanced_tree=False, compact_nodes=False)
                 de, je = tree.query(X[q_idx[early]], k=1, distance_upper_bound=d_max, workers=params.workers)
@@ -442,9 +438,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             if agree is not None:
                 agrees = np.concatenate([agree >= 1, agrees])
             ok &= agrees
-        if params.trim > 0 and f[min(it, len(f) - 1)] <= 1.0 and ok.any():
+        if params.pairs.trim > 0 and f[min(it, len(f) - 1)] <= 1.0 and ok.any():
             # (not in the coarse iterations: there the far pairs carry the large corrections)
-            ok &= d <= params.trim * np.median(d[ok])
+            ok &= d <= params.pairs.trim * np.median(d[ok])
         qi, tj = q_idx_all[ok], j[ok]
         pi, pj = ps.profile[qi], ps.profile[tj]
         t_pairs = time.perf_counter() - t0
@@ -455,7 +451,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             break
         t0 = time.perf_counter()
         nq = None
-        if params.metric == "plane":
+        if params.pairs.metric == "plane":
             nq = np.einsum("pij,pj->pi", T[pj, :3, :3], n_sensor[tj])
         # the pairs' weight: 1 / pair_sigma^2, fixed. (Estimating sigma from the residuals, as LUM
         # does per edge, would turn a large misalignment into a large sigma and let the
@@ -466,20 +462,20 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             Xq, Xt = _means(X, T, qi, pi, cen_offset), _means(X, T, tj, pj, cen_offset)
         else:
             Xq, Xt = X[qi], X[tj]
-        diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.metric, nq)
-        if params.estimate_range_bias:
+        diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.pairs.metric, nq)
+        if params.range_offset.estimate:
             # unit rays, sensor origin to point, of the pairs' two points
             pq = np.concatenate([qi, tj])
             Dr = X[pq] - world_points(T, origins.subset(pq))
             Dr /= np.linalg.norm(Dr, axis=1)[:, None]
-            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[:len(qi)], Dr[len(qi):], pi, pj, w, N, params.metric, nq)
+            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[:len(qi)], Dr[len(qi):], pi, pj, w, N, params.pairs.metric, nq)
         diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, sig["vel_m"], sig["vel_rad"], jumps)
         diag = diag_d + diag_s
         sub2 = None
         if use_accel:
             diag_a, sub_a, sub2, rhs_a, _ = accel_terms(T, T_input, stamps_rel, sig["acc_m"], sig["acc_rad"], jumps)
             diag, sub, rhs_s = diag + diag_a, sub + sub_a, rhs_s + rhs_a
-        if params.damping_m > 0:
+        if params.solver.damping_m > 0:
             # Levenberg-Marquardt damping of the step, in the sensor's own terms (its displacement
             # d + w x t and its rotation w): directions the data barely see (e.g. the whole map
             # moving against the first profile) cannot jump on a few wrong pairs; at convergence
@@ -488,24 +484,24 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             J[:, :3, :3] = np.eye(3)
             J[:, :3, 3:] = -geo.skew(T[:, :3, 3])
             J[:, 3:, 3:] = np.eye(3)
-            lam = np.concatenate([np.full(3, 1 / params.damping_m**2), np.full(3, 1 / params.damping_rad**2)])
+            lam = np.concatenate([np.full(3, 1 / params.solver.damping_m**2), np.full(3, 1 / params.solver.damping_rad**2)])
             diag = diag + np.einsum("nki,k,nkj->nij", J, lam, J)
         parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
         A, b = assemble(parts)
         t_asm = time.perf_counter() - t0
-        do_vce = params.vce and it >= params.vce_from
-        nprobe = params.vce_probes if do_vce else 0
+        do_vce = params.prior.estimate and it >= params.prior.estimate_from
+        nprobe = params.prior.probes if do_vce else 0
         probes = probe_rng.choice([-1.0, 1.0], size=(len(b), nprobe)) if nprobe else np.zeros((len(b), 0))
-        if params.estimate_range_bias:
+        if params.range_offset.estimate:
             # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
             # with A x1 = b and A y = C solved with one preconditioner
-            prior = 1.0 / params.range_bias_prior_m**2
-            damp = 1.0 / params.damping_m**2 if params.damping_m > 0 else 0.0
+            prior = 1.0 / params.range_offset.prior_m**2
+            damp = 1.0 / params.solver.damping_m**2 if params.solver.damping_m > 0 else 0.0
             Cf = C_b[1:].ravel()
             rhs = np.column_stack([b, Cf, probes])
-            tols = np.array([params.cg_tol, params.cg_tol] + [params.vce_tol] * nprobe)
-            xy, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol,
-                                     params.cg_maxiter, params.coarse_profiles, rhs_tol=tols)
+            tols = np.array([params.solver.cg_tol, params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
+            xy, sinfo = solve_system(A, rhs, parts, params.solver.method, params.solver.cg_tol,
+                                     params.solver.cg_maxiter, params.solver.coarse_profiles, rhs_tol=tols)
             x1, y = xy[:, 0], xy[:, 1]
             Yp = xy[:, 2:]
             schur = h_b + prior + damp - Cf @ y
@@ -521,13 +517,13 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         else:
             beta = 0.0
             rhs = np.column_stack([b, probes])
-            tols = np.array([params.cg_tol] + [params.vce_tol] * nprobe)
-            xs, sinfo = solve_system(A, rhs, parts, params.solver, params.cg_tol, params.cg_maxiter,
-                                     params.coarse_profiles, rhs_tol=tols)
+            tols = np.array([params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
+            xs, sinfo = solve_system(A, rhs, parts, params.solver.method, params.solver.cg_tol, params.solver.cg_maxiter,
+                                     params.solver.coarse_profiles, rhs_tol=tols)
             x, Yp = xs[:, 0], xs[:, 1:]
         vce_info = {}
         sig_used = dict(sig)
-        if do_vce and params.metric == "plane":
+        if do_vce and params.pairs.metric == "plane":
             from slam.ctslam.vce import PriorJacobians, estimate_components
 
             t_v = time.perf_counter()
@@ -542,12 +538,12 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             e_pairs = np.einsum("pi,pi->p", nq, Xq - Xt)
             pri = PriorJacobians.at(T, T_input, stamps_rel, jumps)
             est = estimate_components(pJ, e_pairs, pi, pj, xN, Zp, Yn, pri, sig, use_accel)
-            if params.vce_lever_m > 0:
+            if params.prior.lever_m > 0:
                 from slam.ctslam.vce import tie_rotations
 
-                est = tie_rotations(est, params.vce_lever_m)
+                est = tie_rotations(est, params.prior.lever_m)
             for g, ge in est.items():
-                if g in params.vce_groups:
+                if g in params.prior.groups:
                     sig[g] = max(ge.sigma_new, floors[g])
             vce_info = {g: ge.as_dict() for g, ge in est.items()}
             vce_info["t_s"] = time.perf_counter() - t_v
@@ -566,15 +562,15 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
                  "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)", it, len(qi), mdt, mdr, st.rms_pair_m, sigma,
                  t_pairs, t_asm, t_solve, sinfo.get("iterations"))
         if progress is not None:
-            progress(it + 1, params.iterations, "semi-rigid")
-        if (mdt < params.convergence_m and mdr < params.convergence_rad and abs(beta) < params.convergence_m
+            progress(it + 1, params.solver.iterations, "semi-rigid")
+        if (mdt < params.solver.convergence_m and mdr < params.solver.convergence_rad and abs(beta) < params.solver.convergence_m
                 and it >= len(f) - 1):
             report.converged = True
             break
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi
 
-    report.unconstrained = unconstrained_stretches(pairs_per_profile, stamps_rel, params.td_s, params.min_pairs_per_s)
-    if report.unconstrained and params.iterations > 0:
+    report.unconstrained = unconstrained_stretches(pairs_per_profile, stamps_rel, params.pairs.td_s, params.min_pairs_per_s)
+    if report.unconstrained and params.solver.iterations > 0:
         n_bad = sum(u["last_profile"] - u["first_profile"] + 1 for u in report.unconstrained)
         msg = (f"{n_bad} of {N} profiles in {len(report.unconstrained)} stretch(es) have fewer than "
                f"{params.min_pairs_per_s:g} point pairs per second: the data do not constrain them; there the "
@@ -590,8 +586,8 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
     T_out[:, :3, :3] = U @ Vt
     out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
-    if params.estimate_range_bias and abs(bias) >= bias_lim * (1 - 1e-9):
-        msg = (f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_bias_prior_m): the pairs do not "
+    if params.range_offset.estimate and abs(bias) >= bias_lim * (1 - 1e-9):
+        msg = (f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
                f"determine it; the corrected cloud keeps the measured ranges")
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)

@@ -353,7 +353,7 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
     T_rep (M, 4, 4) and t_rep_s (M,): the representatives' poses and times at the start of the
     stage. Consecutive metascans are tied by the smoothness term of the semi-rigid step applied
     to the representatives (the input's relative motion between them, trusted to
-    metascan_smooth_sigma * sqrt(dt)): metascans of a rolling scanner that see disjoint parts of the room
+    metascans.smooth_sigma_m * sqrt(dt)): metascans of a rolling scanner that see disjoint parts of the room
     (a 90 deg wedge of scan planes covers two opposite quadrants) have no real overlap with their
     neighbours, and without that term their relative pose would rest on the few accidental pairs.
 
@@ -365,24 +365,24 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
     reg = MetascanRegistration(E)
     if M < 2:
         return reg
-    td, d_max = params.td_s, params.d_max_m
-    sig_m = params.metascan_smooth_sigma_m or params.smooth_sigma_m
-    sig_rad = params.metascan_smooth_sigma_rad or params.smooth_sigma_rad
+    td, d_max = params.pairs.td_s, params.pairs.d_max_m
+    sig_m = params.metascans.smooth_sigma_m or params.prior.vel_sigma_m
+    sig_rad = params.metascans.smooth_sigma_rad or params.prior.vel_sigma_rad
     if sequential:
-        sequential_pass(scans, E, td, d_max, params.sequential_window_s, params.metascan_queries,
-                        params.min_pairs, params.min_overlap, 10, params.workers, reg.stats,
-                        params.metascan_convergence_m, params.trim, params.metric,
-                        float(np.cos(np.deg2rad(params.normal_max_angle_deg))))
-    total = max(1, len(factors) * params.metascan_iterations)
+        sequential_pass(scans, E, td, d_max, params.metascans.sequential_window_s, params.metascans.queries,
+                        params.metascans.min_pairs, params.metascans.min_overlap, 10, params.workers, reg.stats,
+                        params.metascans.convergence_m, params.pairs.trim, params.pairs.metric,
+                        float(np.cos(np.deg2rad(params.normals.max_angle_deg))))
+    total = max(1, len(factors) * params.metascans.iterations)
     done = 0
     edges = None
     for f in factors:
         graph = None  # the overlap heuristic at the first iteration of each stage fixes its graph
-        for it in range(params.metascan_iterations):
-            edges, tpairs = lum_iteration(scans, td, d_max * f, params.metascan_queries, params.min_pairs,
-                                          params.workers, d_graph=d_max, min_overlap=params.min_overlap,
-                                          trim=params.trim, metric=params.metric, candidates=graph,
-                                          normal_cos=float(np.cos(np.deg2rad(params.normal_max_angle_deg))))
+        for it in range(params.metascans.iterations):
+            edges, tpairs = lum_iteration(scans, td, d_max * f, params.metascans.queries, params.metascans.min_pairs,
+                                          params.workers, d_graph=d_max, min_overlap=params.metascans.min_overlap,
+                                          trim=params.pairs.trim, metric=params.pairs.metric, candidates=graph,
+                                          normal_cos=float(np.cos(np.deg2rad(params.normals.max_angle_deg))))
             if graph is None:
                 graph = edges.ab
             t1 = time.perf_counter()
@@ -400,7 +400,7 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
             done += 1
             if progress is not None:
                 progress(done, total, "metascans")
-            if dt_m < params.metascan_convergence_m and dr < params.metascan_convergence_rad:
+            if dt_m < params.metascans.convergence_m and dr < params.metascans.convergence_rad:
                 break
     if edges is not None:
         ok = connected_to_anchor(M, edges.ab) if len(edges.ab) else np.arange(M) == 0

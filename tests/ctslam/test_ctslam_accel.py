@@ -102,6 +102,6 @@ def _off(oij, oH, i, j):
 
 
 def test_accel_sigmas_switch_on_together():
-    with pytest.raises(ValueError, match="accel_sigma_m and accel_sigma_rad"):
-        SlamParams(accel_sigma_m=0.001)
-    SlamParams(accel_sigma_m=0.001, accel_sigma_rad=0.0001)
+    with pytest.raises(ValueError, match="acc_sigma_m and acc_sigma_rad"):
+        SlamParams(prior={"acc_sigma_m": 0.001})
+    SlamParams(prior={"acc_sigma_m": 0.001, "acc_sigma_rad": 0.0001})

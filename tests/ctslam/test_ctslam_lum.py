@@ -60,11 +60,13 @@ def _register_pair(params):
 
 
 def test_lum_uses_its_own_smoothness_sigma():
-    base = dict(td_s=0.5, metascan_iterations=4, metascan_queries=2000, workers=1)
-    stiff = dict(metascan_smooth_sigma_m=1e-6, metascan_smooth_sigma_rad=1e-7)
-    free = _register_pair(SlamParams(**base, smooth_sigma_m=1.0, smooth_sigma_rad=1.0))
-    held = _register_pair(SlamParams(**base, smooth_sigma_m=1.0, smooth_sigma_rad=1.0, **stiff))
-    fallback = _register_pair(SlamParams(**base, smooth_sigma_m=1e-6, smooth_sigma_rad=1e-7))
+    base = {"pairs.td_s": 0.5, "metascans.iterations": 4, "metascans.queries": 2000, "workers": 1}
+    stiff = {"metascans.smooth_sigma_m": 1e-6, "metascans.smooth_sigma_rad": 1e-7}
+    soft = {"prior.vel_sigma_m": 1.0, "prior.vel_sigma_rad": 1.0}
+    free = _register_pair(SlamParams().with_overrides({**base, **soft}))
+    held = _register_pair(SlamParams().with_overrides({**base, **soft, **stiff}))
+    fallback = _register_pair(SlamParams().with_overrides({**base, "prior.vel_sigma_m": 1e-6,
+                                                           "prior.vel_sigma_rad": 1e-7}))
     # weak smoothness: LUM follows the data and undoes the motion (about 5 mm, 2 mrad)
     assert np.linalg.norm(free[:3, 3]) > 3e-3
     # a stiff LUM sigma holds the metascans together whatever the semi-rigid sigma is ...

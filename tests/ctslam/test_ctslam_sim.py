@@ -28,10 +28,11 @@ from slam.io.tum import read_tum
 from slam.types import Survey, Trajectory
 
 SCALE = 0.1
-PARAMS = SlamParams(td_s=4.0 * SCALE, k=40, l=40, smooth_sigma_m=0.001 / SCALE**0.5,
-                    smooth_sigma_rad=0.0001 / SCALE**0.5, normal_neighbours=12, metascan_queries=300,
-                    metascan_d_max_factors=(1.0,), iterations=10, anchor_s=8.0 * SCALE,
-                    normal_window_s=1.0 * SCALE)
+PARAMS = SlamParams().with_overrides({
+    "pairs.td_s": 4.0 * SCALE, "metascans.k": 40, "metascans.l": 40, "prior.vel_sigma_m": 0.001 / SCALE**0.5,
+    "prior.vel_sigma_rad": 0.0001 / SCALE**0.5, "normals.neighbours": 12, "metascans.queries": 300,
+    "metascans.d_max_factors": (1.0,), "solver.iterations": 10, "pairs.anchor_s": 8.0 * SCALE,
+    "normals.window_s": 1.0 * SCALE})
 
 
 @pytest.fixture(scope="module")
@@ -95,9 +96,9 @@ def test_pairs_by_orientation_reduce_a_z_drift(sim):
     survey, truth = sim
     bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
     # the short program rolls 10x faster (about 80 deg/s along its lines, 0 in the raises)
-    opts = {"pair_by_orientation": True, "tangent_max_angle_deg": 10.0, "tangent_max_turn_deg_s": 20.0,
-            "tangent_all_targets": True, "renormal_iteration": 3, "renormal_every": 2}
-    res = correct(bad, PARAMS.model_copy(update={**opts, "target_min_turn_deg_s": 20.0}))
+    opts = {"pairs.by_orientation": True, "pairs.tangent_max_angle_deg": 10.0, "pairs.tangent_max_turn_deg_s": 20.0,
+            "pairs.tangent_all_targets": True, "normals.renew_iteration": 3, "normals.renew_every": 2}
+    res = correct(bad, PARAMS.with_overrides({**opts, "pairs.target_min_turn_deg_s": 20.0}))
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.01, pos.max()
     assert rot.max() < 0.1, rot.max()
@@ -105,9 +106,9 @@ def test_pairs_by_orientation_reduce_a_z_drift(sim):
     assert [s.iteration for s in res.report.iterations if s.normals_renewed] == [i for i in (3, 5, 7, 9) if i in done]
     # the raises (no roll) lose their targets, not their queries (one iteration each, with and
     # without the option)
-    short = {**opts, "iterations": 1}
-    every = correct(bad, PARAMS.model_copy(update=short)).report
-    turning = correct(bad, PARAMS.model_copy(update={**short, "target_min_turn_deg_s": 20.0})).report
+    short = {**opts, "solver.iterations": 1}
+    every = correct(bad, PARAMS.with_overrides(short)).report
+    turning = correct(bad, PARAMS.with_overrides({**short, "pairs.target_min_turn_deg_s": 20.0})).report
     assert turning.n_queries == every.n_queries == res.report.n_queries
     assert turning.n_targets == res.report.n_targets
     still = _still_fraction(bad, 20.0)
@@ -127,14 +128,14 @@ def test_targets_only_where_the_scanner_turns_needs_a_turning_input(sim):
     """A turn threshold the input never exceeds leaves no target: a clear error naming the option."""
     survey, _ = sim
     with pytest.raises(SlamError, match="target_min_turn_deg_s=1e\\+06"):
-        correct(survey, PARAMS.model_copy(update={"target_min_turn_deg_s": 1e6, "iterations": 1}))
+        correct(survey, PARAMS.with_overrides({"pairs.target_min_turn_deg_s": 1e6, "solver.iterations": 1}))
 
 
 # the second-order smoothness of the linear presets, at the test's time scale: its cost
 # int |c''|^2 / sigma^2 dt grows as SCALE^-3 for the same correction, and the data of the short
 # program, SCALE times fewer profiles, weigh SCALE times less: sigma x SCALE^-2
-ACCEL = PARAMS.model_copy(update={"smooth_sigma_m": 0.01 / SCALE**0.5, "smooth_sigma_rad": 0.001 / SCALE**0.5,
-                                  "accel_sigma_m": 2e-5 / SCALE**2, "accel_sigma_rad": 2e-5 / SCALE**2})
+ACCEL = PARAMS.with_overrides({"prior.vel_sigma_m": 0.01 / SCALE**0.5, "prior.vel_sigma_rad": 0.001 / SCALE**0.5,
+                                  "prior.acc_sigma_m": 2e-5 / SCALE**2, "prior.acc_sigma_rad": 2e-5 / SCALE**2})
 
 
 @pytest.mark.parametrize("spec", [
@@ -169,7 +170,7 @@ def test_a_constant_range_offset_is_estimated_and_removed(sim):
     dr = res.survey.profiles.ranges_m[ok].astype(float) - P.ranges_m[ok]
     assert np.abs(dr).max() < 0.002
     assert [it.range_bias_m for it in res.report.iterations][-1] == res.report.range_bias_m
-    off = correct(biased, PARAMS.model_copy(update={"estimate_range_bias": False}))
+    off = correct(biased, PARAMS.with_overrides({"range_offset.estimate": False}))
     assert off.report.range_bias_m == 0.0
     np.testing.assert_array_equal(off.survey.profiles.ranges_m, biased.profiles.ranges_m)
 
@@ -180,7 +181,7 @@ def test_a_range_offset_beyond_its_limit_is_reported_and_not_applied(sim):
     P = survey.profiles
     biased = Survey(dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory,
                     survey.per_beam_poses)
-    res = correct(biased, PARAMS.model_copy(update={"range_bias_prior_m": 0.005, "iterations": 3}))
+    res = correct(biased, PARAMS.with_overrides({"range_offset.prior_m": 0.005, "solver.iterations": 3}))
     assert max(abs(it.range_bias_m) for it in res.report.iterations) == pytest.approx(0.015)
     assert res.report.range_bias_m == 0.0
     assert any("range offset ran to its limit" in w for w in res.report.warnings)
@@ -210,12 +211,13 @@ def test_correct_command_end_to_end(sim, tmp_path, capsys):
     write_survey(inp, distort(survey, [DistortionSpec(kind="linear", axis="x", amplitude=0.3)]))
     out = tmp_path / "out"
     args = ["correct", str(inp), "--out", str(out), "--k", "40", "--l", "40", "--td", "0.4", "--iterations", "4",
-            "--param", f"smooth_sigma_m={PARAMS.smooth_sigma_m}", "--param", f"smooth_sigma_rad={PARAMS.smooth_sigma_rad}",
-            "--param", "normal_neighbours=12", "--param", "metascan_queries=300", "--param", "anchor_s=0.8"]
+            "--param", f"prior.vel_sigma_m={PARAMS.prior.vel_sigma_m}",
+            "--param", f"prior.vel_sigma_rad={PARAMS.prior.vel_sigma_rad}",
+            "--param", "normals.neighbours=12", "--param", "metascans.queries=300", "--param", "pairs.anchor_s=0.8"]
     assert main(args) == 0, capsys.readouterr().err
     assert f"corrected {len(survey)} profiles" in capsys.readouterr().out
     rep = json.loads((out / "slam.json").read_text())
-    assert rep["params"]["k"] == 40 and rep["params"]["td_s"] == 0.4
+    assert rep["params"]["metascans"]["k"] == 40 and rep["params"]["pairs"]["td_s"] == 0.4
     assert rep["iterations"] and {"pairs", "mean_dt_m", "t_pairs_s", "t_assembly_s", "t_solve_s"} <= set(rep["iterations"][0])
     assert rep["wall_s"]["total"] > 0
     got = read_survey(out)

@@ -19,13 +19,19 @@ def test_table_rows_follow_the_papers_table_1():
         select_rows("circle-linear,spiral")
 
 
-def test_quick_table_writes_our_numbers_beside_the_papers(tmp_path):
+def test_quick_table_writes_the_default_and_the_preset_beside_the_papers(tmp_path):
     res = run_table(tmp_path / "t", quick=True, rows=select_rows("x-linear-a"))
     md = res.markdown.read_text()
-    assert "| x-linear-a |" in md and "8,400, 4200 / 4200 / 50, 1" in md and "almost no improvement" in md
+    assert "| x-linear-a |" in md and "4200 / 4200 / 50, 1" in md and "almost no improvement" in md
+    assert "x-a: " in md  # the tuned preset's column
     with open(res.csv, newline="") as f:
         row = next(csv.DictReader(f))
-    # the distortion of 0.5 m is what the input shows, the corrected error is a real number
+    # the distortion of 0.5 m is what the input shows, the corrected errors are real numbers
     assert float(row["traj_max_in_m"]) == pytest.approx(0.5, abs=0.02)
-    assert 0.0 <= float(row["traj_max_m"]) < 5.0
-    assert row["paper_minutes"] == "1"
+    assert 0.0 <= float(row["default_traj_max_m"]) < 5.0
+    assert 0.0 <= float(row["preset_traj_max_m"]) < 5.0
+    assert row["paper_minutes"] == "1" and row["preset"] == "x-a"
+    # the preset ran on the same data: one dataset, two corrections
+    run = tmp_path / "t" / "rows" / "x-linear-a"
+    assert (run / "corrected").is_dir() and (run / "corrected-x-a").is_dir() and (run / "eval-x-a").is_dir()
+    assert not (run / "dataset-x-a").exists()

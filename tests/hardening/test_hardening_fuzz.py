@@ -61,7 +61,7 @@ def test_fuzz_run_spec(data):
 
 # --------------------------------------------------------------------------------------------- sweeps
 
-SWEEP_KEYS = _keys() + ["slam.k", "slam.iterations", "params.radius_m", "foo.bar", "bogus", "slam", "params"]
+SWEEP_KEYS = _keys() + ["slam.metascans.k", "slam.solver.iterations", "params.radius_m", "foo.bar", "bogus", "slam", "params"]
 sweep_scalars = (st.booleans() | st.integers(-5, 5000) | st.floats(allow_nan=True, allow_infinity=True)
                  | st.text(max_size=8) | st.sampled_from(["x", "circle", "none", "linear:x:0.5", "sine:z:0.1:0"]))
 
@@ -115,7 +115,7 @@ VALID_SWEEP = """name = "fuzz"
 [base]
 program = "x"
 time_scale = 0.05
-slam.k = 50
+slam.metascans.k = 50
 [grid]
 rsi_delay_ms = [0, 12, 36]
 distortions = ["linear:x:1.0", "sine:x:0.2:20"]
@@ -234,7 +234,7 @@ def test_a_distortion_of_unknown_kind_is_an_input_error():
     from eval.distort import parse_spec
     from slam.errors import InputError
 
-    with pytest.raises(InputError, match="distortion kind 'shear': choose 'linear' or 'sine'"):
+    with pytest.raises(InputError, match="distortion kind 'shear': choose one of linear, sine, random-walk"):
         parse_spec("shear", "x:1:2")
 
 
@@ -244,7 +244,8 @@ def test_a_distortion_of_unknown_kind_is_an_input_error():
        st.none() | st.integers(-5, 10**6), st.none() | st.integers(-5, 10**6),
        st.none() | st.floats(allow_nan=True, allow_infinity=True), st.none() | st.floats(allow_nan=True),
        st.none() | st.integers(-3, 10**4), st.none() | st.floats(allow_nan=True, allow_infinity=True),
-       st.lists(option_text | st.sampled_from(["metric=point", "metric=plane", "k=3.5", "td_s=-1"]), max_size=3))
+       st.lists(option_text | st.sampled_from(["pairs.metric=point", "pairs.metric=plane", "metascans.k=3.5",
+                                                             "pairs.td_s=-1"]), max_size=3))
 def test_fuzz_slam_options(preset, k, l, td, d_max, iterations, voxel, params):
     from eval.commands.correct import build_params
 
