@@ -41,7 +41,7 @@ from slam.assemble import AssembleOptions, assemble  # noqa: E402
 from slam.io.bag import read_recording  # noqa: E402
 from slam.io.ply import read_truth_points  # noqa: E402
 from slam.io.tum import read_tum  # noqa: E402
-from slam.sync import SyncOptions  # noqa: E402
+from slam.sync import SyncOptions, WholeMotionOptions  # noqa: E402
 from slam.types import JointStream, PointCloud  # noqa: E402
 
 
@@ -102,7 +102,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench_cloud: programs {a.programs}, time scale {a.time_scale}, datasets in {work}")
     sync_rows = []
-    opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole_motion=not a.no_whole_motion))
+    opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole=WholeMotionOptions(enabled=not a.no_whole_motion)))
     for prog in a.programs:
         for noise in a.noise:
             ds, t_sim = get_dataset(work, prog, a.time_scale, noise, a.seed)

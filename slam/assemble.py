@@ -188,7 +188,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
         if not o.keep_all:
             try:
                 arm_act = detect_arm_activity(t_arm, q_rad=q, T_base_flange=None if q is not None else T_bs,
-                                              options=o.sync)
+                                              options=o.sync.standstills)
                 moving = (arm_act.moving_s[0] - delay, arm_act.moving_s[1] - delay)
             except SyncError as e:
                 warnings.append(f"no standstills in the arm stream ({e}); keeping every profile")

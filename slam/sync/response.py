@@ -1,0 +1,249 @@
+"""The per-beam response model shared by the end fits (stage 2) and the stop fits (stage 3).
+
+For small motions the range change of every beam is a smooth function of the sensor's
+displacement from a reference pose: ``r_nb - r_b = a_b . xi(t_nb + delta)``, where ``xi`` is that
+displacement (from the arm stream, main components only, a C2 spline in arm time), ``t_nb`` the
+beam's laser-clock time and ``a_b`` an unknown per-beam sensitivity (scene geometry). For each
+trial offset ``delta`` the sensitivities are solved by linear least squares; the offset minimising
+the residual is found by a grid and bounded Brent refinement (golden section + parabolic), its
+uncertainty from the residual's curvature. Gross misfits and systematically misfitting beams are
+dropped and the offset refined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.optimize import minimize_scalar
+
+from slam import se3
+from slam.sync.options import EndFitOptions
+
+
+@dataclass(frozen=True)
+class OffsetFit:
+    """One offset estimate of the response model (seconds) and the size of its fit."""
+
+    delta_s: float
+    sigma_s: float
+    n_profiles: int
+    n_beams: int
+    n_entries: int
+    rank: int
+    rms_m: float
+    degree: int = 1
+
+
+@dataclass(frozen=True)
+class Motion:
+    """The sensor displacement around a reference pose as k motion coordinates, a C2 spline in arm
+    time defined on [lo_s, hi_s] (``spline(t)`` -> (..., k))."""
+
+    spline: CubicSpline
+    lo_s: float
+    hi_s: float
+    k: int
+
+    def at(self, tb: np.ndarray, delta: float) -> np.ndarray:
+        """(tb.shape + (k,)) motion coordinates at the laser-clock times ``tb`` seen through ``delta``."""
+        return self.spline(np.clip(tb + delta, self.lo_s, self.hi_s).ravel()).reshape(tb.shape + (self.k,))
+
+
+@dataclass(frozen=True)
+class Window:
+    """The data of one fit: beam times tb (Nw, B) on the laser clock, range changes y (Nw, B) with
+    valid entries w (zeros elsewhere), and the motion they respond to."""
+
+    tb: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+    motion: Motion
+
+    @property
+    def n_profiles(self) -> int:
+        return int(self.tb.shape[0])
+
+
+@dataclass(frozen=True)
+class Model:
+    """A beam's response: a polynomial of ``degree`` in the first motion coordinate (scaled by
+    ``displacement_m``), linear terms in the others, a constant with ``intercept``."""
+
+    degree: int
+    displacement_m: float
+    intercept: bool = False
+
+
+def displacement(T_ref: np.ndarray, T: np.ndarray, lever_m: float) -> np.ndarray:
+    """(M, 6) sensor displacement from T_ref in the reference sensor frame: translation (m), rotation
+    vector times ``lever_m`` (m: the spot displacement at that range)."""
+    R0 = T_ref[:3, :3]
+    dp = (T[:, :3, 3] - T_ref[:3, 3]) @ R0
+    dw = se3.rotvec_from_R(np.einsum("ji,mjk->mik", R0, T[:, :3, :3]))
+    return np.concatenate([dp, lever_m * dw], axis=1)
+
+
+def strict(t: np.ndarray, *arrays: np.ndarray):
+    """Drop samples whose stamp does not increase (duplicates from a clamped / repeated stream)."""
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    if not keep.all():
+        keep = np.concatenate([[True], t[1:] > np.maximum.accumulate(t)[:-1]])
+    return (t[keep],) + tuple(a[keep] for a in arrays)
+
+
+def motion(at: np.ndarray, xe: np.ndarray) -> Motion:
+    """The motion coordinates xe (M, k) at arm times ``at`` as a spline (repeated stamps dropped)."""
+    at_s, xiE = strict(at, xe)
+    return Motion(CubicSpline(at_s, xiE, axis=0, extrapolate=False), at_s[0], at_s[-1], xe.shape[1])
+
+
+def max_steps(mo: Motion, tb: np.ndarray, delta0: float, h: float) -> np.ndarray:
+    """(Nw-1, B) largest motion between consecutive profiles (per beam) over offsets delta0 +- h."""
+    dx = np.zeros((tb.shape[0] - 1, tb.shape[1]))
+    for dd in (delta0 - h, delta0, delta0 + h):
+        dx = np.maximum(dx, np.linalg.norm(np.diff(mo.at(tb, dd), axis=0), axis=-1))
+    return dx
+
+
+def jump_mask(yr: np.ndarray, dx: np.ndarray, sig_r: float, anchor: int) -> np.ndarray:
+    """Entries (Nw, B) off their surface: beyond a beam's first jump, going out from row ``anchor``.
+
+    A beam that crosses an edge jumps to another surface: its range changes between two profiles by
+    far more than the sensor moved (``dx`` (Nw-1, B), the largest displacement between the two
+    profiles over the offsets tried). The test does not depend on the trial offset, so every offset
+    sees the same data.
+    """
+    Nw, B = yr.shape
+    jump = np.abs(np.diff(yr, axis=0)) > 10.0 * dx + 6.0 * np.sqrt(2.0) * sig_r + 2e-3
+    jump = np.nan_to_num(jump, nan=False).astype(bool)  # (Nw-1, B): between rows i and i+1
+    off = np.zeros((Nw, B), bool)
+    if anchor < Nw - 1:  # rows after the anchor: off from the first jump on
+        off[anchor + 1:] = np.maximum.accumulate(jump[anchor:], axis=0)
+    if anchor > 0:  # rows before the anchor, going backwards
+        off[:anchor] = np.maximum.accumulate(jump[:anchor][::-1], axis=0)[::-1]
+    return off
+
+
+class _Objective:
+    """The residual of the per-beam least-squares fit of one window as a function of the offset."""
+
+    def __init__(self, win: Window, model: Model):
+        self.win, self.model = win, model
+        self.n_par = model.degree + win.motion.k - 1 + (1 if model.intercept else 0)
+
+    def design(self, delta: float) -> np.ndarray:
+        """(Nw, B, n_par) regressors of every entry at offset ``delta``."""
+        tb, deg, D = self.win.tb, self.model.degree, self.model.displacement_m
+        X = self.win.motion.at(tb, delta)
+        cols = [X[..., :1]]
+        if deg > 1:
+            x1 = X[..., :1]
+            cols += [x1 * (x1 / D) ** (j - 1) for j in range(2, deg + 1)]
+        cols.append(X[..., 1:])
+        if self.model.intercept:
+            cols.append(np.ones(tb.shape + (1,)))
+        return np.concatenate(cols, axis=-1)
+
+    def residuals(self, delta: float, wm: np.ndarray, every: bool = False) -> np.ndarray:
+        """Residuals of the per-beam fit on the entries of ``wm`` (of every valid entry with ``every``)."""
+        y = self.win.y
+        X0 = self.design(delta)
+        X = X0 * wm[..., None]
+        A = np.einsum("nbi,nbj->bij", X, X)
+        g = np.einsum("nbi,nb->bi", X, y * wm)
+        ridge = 1e-12 + 1e-9 * np.trace(A, axis1=1, axis2=2)
+        A = A + ridge[:, None, None] * np.eye(self.n_par)
+        a = np.linalg.solve(A, g[..., None])[..., 0]
+        r = y - np.einsum("nbi,bi->nb", X0, a)
+        return r * (self.win.w if every else wm)
+
+    def cost(self, delta: float, wm: np.ndarray) -> float:
+        r = self.residuals(delta, wm)
+        return float(np.sum(r * r))
+
+    def search(self, center: float, half: float, wm: np.ndarray, step_s: float) -> float:
+        """The minimising offset in center +- half: a grid, then bounded Brent around its best node."""
+        step = max(step_s, 2 * half / 400)
+        grid = center + np.arange(-half, half + 0.5 * step, step)
+        c = np.array([self.cost(d, wm) for d in grid])
+        i = int(np.argmin(c))
+        a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
+        if b - a <= 0:
+            return float(grid[i])
+        r = minimize_scalar(lambda d: self.cost(d, wm), bounds=(a, b), method="bounded", options={"xatol": 1e-6})
+        return float(r.x) if r.fun <= c[i] else float(grid[i])
+
+
+def _robust_entries(obj: _Objective, delta: float, wm: np.ndarray) -> np.ndarray | None:
+    """The entries kept after one robust pass at ``delta`` (None: too few would remain).
+
+    Drops gross misfits (a beam jumping to another surface, mixed pixels) and beams whose misfit is
+    large against their own signal (a corner or silhouette inside the window); the thresholds stay
+    far above the misfit a small offset error causes, which carries the information. The scale comes
+    from the entries that carry motion (the standstill ones fit exactly).
+    """
+    w, y = obj.win.w, obj.win.y
+    res = obj.residuals(delta, wm, every=True)
+    moving_entries = w & (np.abs(y) > 1e-3)
+    rv = np.abs(res[moving_entries]) if moving_entries.any() else np.abs(res[w])
+    if not rv.size:
+        return None
+    scale = 1.4826 * float(np.median(rv))
+    keep = w & ~(np.abs(res) > max(4.0 * scale, 0.01))
+    frac = keep.sum(axis=0) / np.maximum(w.sum(axis=0), 1)
+    keep &= (frac >= 0.7)[None, :]
+    cnt = np.maximum(keep.sum(axis=0), 1)
+    rb = np.sqrt(np.sum(np.where(keep, res * res, 0.0), axis=0) / cnt)
+    ry = np.sqrt(np.sum(np.where(keep, y * y, 0.0), axis=0) / cnt)
+    ratio = rb / (ry + scale + 1e-9)
+    has = keep.any(axis=0)
+    if has.any():
+        keep &= (ratio <= max(5.0 * float(np.median(ratio[has])), 0.05))[None, :]
+    if keep.sum() <= 0.3 * w.sum():
+        return None
+    return keep
+
+
+def solve_offset(win: Window, model: Model, delta0: float, h: float, options: EndFitOptions) -> OffsetFit:
+    """The offset minimising the per-beam fit of the window's range changes to its motion.
+
+    The offset is searched in ``delta0`` +- ``h`` (grid of ``options.step_s``, then bounded
+    Brent), refined after two robust passes. The uncertainty comes from the curvature of the
+    residual and its variance per degree of freedom.
+    """
+    obj = _Objective(win, model)
+    wm = win.w.astype(float)
+    d2 = obj.search(delta0, h, wm, options.step_s)
+    for _ in range(2):
+        keep = _robust_entries(obj, d2, wm)
+        if keep is None:
+            break
+        wm = keep.astype(float)
+        d2 = obj.search(d2, max(5 * options.step_s, 0.01), wm, options.step_s)
+    n_used = int(wm.sum())
+    beams_used = int(np.sum(wm.sum(axis=0) > 0))
+    c0 = obj.cost(d2, wm)
+    e = 5e-4
+    curv = (obj.cost(d2 + e, wm) + obj.cost(d2 - e, wm) - 2 * c0) / (e * e)
+    dof = max(n_used - beams_used * obj.n_par - 1, 1)
+    var_res = c0 / dof
+    sigma = float(np.sqrt(2 * var_res / curv)) if curv > 0 else float("inf")
+    return OffsetFit(delta_s=d2, sigma_s=sigma, n_profiles=win.n_profiles, n_beams=beams_used,
+                     n_entries=n_used, rank=win.motion.k, rms_m=float(np.sqrt(var_res)), degree=model.degree)
+
+
+def window(streams, n_idx: np.ndarray, r_ref: np.ndarray, mo: Motion, delta0: float, h: float, sig_r: float,
+           anchor: int) -> Window:
+    """The fit window of the profiles ``n_idx``: their range changes against ``r_ref`` (B,), with the
+    entries off their surface (a jump going out from row ``anchor``, :func:`jump_mask`) left out.
+
+    streams : :class:`slam.sync.streams.Streams`; sig_r : range noise (m) of the standstill.
+    """
+    tb = streams.beam_times(n_idx)
+    yr = streams.profiles.ranges_m[n_idx].astype(float)
+    y = yr - r_ref[None, :]
+    w = np.isfinite(y) & (np.abs(np.nan_to_num(y, nan=0.0)) < 0.5)  # a jump to another surface is not smooth
+    w &= ~jump_mask(yr, max_steps(mo, tb, delta0, h), sig_r, anchor)
+    return Window(tb, np.where(w, y, 0.0), w, mo)
