@@ -100,6 +100,23 @@ def test_deterministic_bytes(tmp_path, streams):
     assert a == b and len(a) > 40 * 541 * 8
 
 
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_ros2_deterministic_bytes_under_the_final_name(tmp_path, streams, storage):
+    """rosbag2 records the storage file's name inside the storage: it must be the final one,
+    not the temporary folder's (which holds the process id)."""
+    files = []
+    for parent in ("one", "two"):
+        write_ros2_bag(tmp_path / parent / "rec", *streams, storage=storage)
+        files.append(sorted((tmp_path / parent / "rec").iterdir()))
+    ext = ".db3" if storage == "sqlite3" else ".mcap"
+    assert [f.name for f in files[0]] == ["metadata.yaml", "rec" + ext]
+    for a, b in zip(*files):
+        assert a.read_bytes() == b.read_bytes(), a.name
+    data = files[0][1].read_bytes()
+    assert b".tmp-" not in data and ("rec" + ext).encode() in data
+    assert sorted(p.name for p in (tmp_path / "one").iterdir()) == ["rec"]  # no temporary left behind
+
+
 def test_refuses_to_overwrite(tmp_path, streams):
     write_ros1_bag(tmp_path / "a.bag", *streams)
     with pytest.raises(InputError, match="exists"):
@@ -337,9 +354,9 @@ def test_joint_name_matching():
 def _recorded_bag(path, P, J, record_offset_s=0.001):
     """A bag as `rosbag record` writes it: record time = receive time (increasing), which may
     differ from the header stamps."""
-    from slam.io.bag import _MsgBuilder
+    from slam.io.bag.messages import MessageBuilder
 
-    b = _MsgBuilder(1)
+    b = MessageBuilder(1)
     ev = [(k, 0, i) for k, i in enumerate(range(len(P)))]
     ev += [(len(P) + k, 1, i) for k, i in enumerate(range(len(J)))]
     rec_t = np.concatenate([np.maximum.accumulate(P.stamps_s), np.maximum.accumulate(J.stamps_s)]) + record_offset_s
