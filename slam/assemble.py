@@ -25,22 +25,21 @@ Steps of :func:`assemble`:
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.interpolate import CubicSpline
 
 from slam import se3
+from slam.arrays import strictly_increasing
 from slam.errors import InputError, SyncError
 from slam.sync import SyncOptions, SyncResult, detect_arm_activity, synchronise
+from slam.timing import Progress, Stopwatch
 from slam.types import Recording, Survey, Trajectory
 
 log = logging.getLogger(__name__)
-
-Progress = Callable[[str, float], None]
 
 
 class AssembleOptions(BaseModel):
@@ -100,14 +99,6 @@ def _arm_columns(names: tuple[str, ...], arm_names: tuple[str, ...], robot: str)
     return idx
 
 
-def _strictly_increasing(t: np.ndarray) -> np.ndarray:
-    """Mask keeping the samples whose stamp exceeds every earlier one."""
-    if len(t) < 2:
-        return np.ones(len(t), bool)
-    prev_max = np.maximum.accumulate(t)
-    return np.concatenate([[True], t[1:] > prev_max[:-1]])
-
-
 def assemble(recording: Recording, options: AssembleOptions | None = None,
              progress: Progress | None = None) -> AssembleResult:
     """Build the survey of ``recording`` (see the module docstring).
@@ -129,19 +120,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     InputError for joints that do not fit the arm or an empty interval; RobotError for an unknown arm.
     """
     o = options or AssembleOptions()
-    tick = time.perf_counter()
-    timings: dict[str, float] = {}
-
-    def lap(name: str) -> None:
-        nonlocal tick
-        now = time.perf_counter()
-        timings[name] = round(now - tick, 4)
-        tick = now
-
-    def report(stage: str, frac: float) -> None:
-        if progress is not None:
-            progress(stage, frac)
-
+    clock = Stopwatch(progress, digits=4)
     warnings: list[str] = []
     P = recording.profiles
     if len(P) == 0:
@@ -162,7 +141,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     else:
         t_arm = recording.poses.stamps_s
         kind = "poses"
-    keep = _strictly_increasing(t_arm)
+    keep = strictly_increasing(t_arm)
     if not keep.all():
         n = int((~keep).sum())
         warnings.append(f"dropped {n} arm sample(s) whose stamp does not increase")
@@ -176,8 +155,8 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     else:
         T_bf = recording.poses.T_base_flange[keep]
     T_bs = T_bf @ T_fs
-    report("kinematics", 1.0)
-    lap("kinematics")
+    clock.report("kinematics", 1.0)
+    clock.lap("kinematics")
 
     # ---- the offset
     if o.no_sync or o.offset_s is not None:
@@ -198,8 +177,8 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     else:
         sync = synchronise(P, t_arm, T_bs, q_rad=q, options=o.sync)
         moving = sync.moving_interval_s
-    report("sync", 1.0)
-    lap("sync")
+    clock.report("sync", 1.0)
+    clock.lap("sync")
 
     # ---- profiles kept
     t_l = t_arm - sync.rsi_delay_s  # arm samples on the laser clock
@@ -233,8 +212,8 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     else:
         T = se3.interpolate_poses(t_l, T_bs, ts)
         interp = "pose SLERP + linear"
-    report("poses", 1.0)
-    lap("poses")
+    clock.report("poses", 1.0)
+    clock.lap("poses")
     survey = Survey(profiles=kept, trajectory=Trajectory(ts, T), per_beam_poses=o.per_beam_poses)
     meta = {
         "robot": robot_name if arm is None else arm.name,
@@ -252,7 +231,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
             "valid_points": int(np.isfinite(kept.ranges_m).sum()),
         },
         "warnings": warnings,
-        "timings_s": timings,
+        "timings_s": clock.timings_s,
     }
     log.info("assemble: %d of %d profiles kept, offset %.3f ms (%s)", len(kept), len(P), sync.rsi_delay_s * 1e3,
              sync.method)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from slam.errors import InputError
+from slam.io.files import read_text
 
 KEYS = ("robot", "T_flange_sensor")
 #: tolerance of the rigidity check: |R^T R - I| and |det R - 1|
@@ -28,18 +29,7 @@ RIGID_TOL = 1e-6
 
 
 def _load(p: Path) -> object:
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{p}: calibration file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a folder, expected a calibration file (YAML or JSON)") from None
-    except OSError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise InputError(f"{p}: not a text file; expected YAML or JSON") from None
+    text = read_text(p, "a calibration file (YAML or JSON)", missing="calibration file not found")
     suffix = p.suffix.lower()
     errors = []
     parsers = ("yaml",) if suffix in (".yaml", ".yml") else ("json",) if suffix == ".json" else ("json", "yaml")

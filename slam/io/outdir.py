@@ -17,6 +17,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from slam.errors import InputError
+from slam.io.files import read_text
 
 TMP_PREFIX = ".tmp-"
 
@@ -78,10 +79,10 @@ def write_json(path: Path | str, data: Any) -> None:
 
 
 def read_json(path: Path | str) -> Any:
+    """The content of a JSON file (InputError naming the file when it is missing or not JSON)."""
     p = Path(path)
+    text = read_text(p, "a JSON file")
     try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{p}: file not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
         raise InputError(f"{p}: not valid JSON ({e})") from None

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from slam.errors import InputError
+from slam.io.files import first_non_number, open_input
 from slam.types import PointCloud
 
 log = logging.getLogger(__name__)
@@ -164,6 +165,19 @@ def _parse_header(p: Path, data: bytes) -> tuple[str, list[_Element], int]:
     return fmt, elements, nl + 1
 
 
+def _vertex_index(p: Path, elements: list[_Element]) -> int:
+    """Index of the ``vertex`` element, which must hold scalar properties only."""
+    names = [e.name for e in elements]
+    if "vertex" not in names:
+        raise InputError(f"{p}: PLY file has no 'vertex' element (elements: {', '.join(names) or 'none'})")
+    vertex = elements[names.index("vertex")]
+    if vertex.has_list:
+        raise InputError(f"{p}: list properties in the vertex element are not supported")
+    if not vertex.props:
+        raise InputError(f"{p}: the vertex element has no properties")
+    return names.index("vertex")
+
+
 def read_ply(path: Path | str) -> dict[str, np.ndarray]:
     """Read the ``vertex`` element of a PLY file into columns.
 
@@ -177,50 +191,34 @@ def read_ply(path: Path | str) -> dict[str, np.ndarray]:
     the vertex element, or truncated data; the message names the file.
     """
     p = Path(path)
-    try:
-        with open(p, "rb") as f:
-            head = f.read(_MAX_HEADER + 1024)
-            size = os.fstat(f.fileno()).st_size
-            fmt, elements, offset = _parse_header(p, head)
-            names = [e.name for e in elements]
-            if "vertex" not in names:
-                raise InputError(
-                    f"{p}: PLY file has no 'vertex' element (elements: {', '.join(names) or 'none'})"
-                )
-            vi = names.index("vertex")
-            vertex = elements[vi]
-            if vertex.has_list:
-                raise InputError(f"{p}: list properties in the vertex element are not supported")
-            if not vertex.props:
-                raise InputError(f"{p}: the vertex element has no properties")
-            if fmt == "ascii":
-                f.seek(offset)
-                return _read_ascii(p, f.read(), elements, vi)
-            order = "<" if fmt == "binary_little_endian" else ">"
-            for el in elements[:vi]:
-                if el.has_list:
-                    raise InputError(
-                        f"{p}: element {el.name!r} with list properties precedes 'vertex'; "
-                        "not supported in binary files"
-                    )
-                offset += el.count * int(np.dtype([(n, order + t) for n, t in el.props]).itemsize)
-            dt = np.dtype([(n, order + t) for n, t in vertex.props])
-            need = vertex.count * dt.itemsize
-            have = size - offset
-            if have < need:
-                raise InputError(
-                    f"{p}: truncated PLY: {vertex.count} vertices need {need} bytes of data, "
-                    f"the file has {max(have, 0)}"
-                )
+    with open_input(p, "a PLY file") as f:
+        head = f.read(_MAX_HEADER + 1024)
+        size = os.fstat(f.fileno()).st_size
+        fmt, elements, offset = _parse_header(p, head)
+        vi = _vertex_index(p, elements)
+        vertex = elements[vi]
+        if fmt == "ascii":
             f.seek(offset)
-            # read straight into the record array: no second copy of a large file in memory
-            rec = np.fromfile(f, dtype=dt, count=vertex.count)
-    except FileNotFoundError:
-        raise InputError(f"{p}: file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a folder, expected a PLY file") from None
-    except PermissionError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror})") from None
+            return _read_ascii(p, f.read(), elements, vi)
+        order = "<" if fmt == "binary_little_endian" else ">"
+        for el in elements[:vi]:
+            if el.has_list:
+                raise InputError(
+                    f"{p}: element {el.name!r} with list properties precedes 'vertex'; "
+                    "not supported in binary files"
+                )
+            offset += el.count * int(np.dtype([(n, order + t) for n, t in el.props]).itemsize)
+        dt = np.dtype([(n, order + t) for n, t in vertex.props])
+        need = vertex.count * dt.itemsize
+        have = size - offset
+        if have < need:
+            raise InputError(
+                f"{p}: truncated PLY: {vertex.count} vertices need {need} bytes of data, "
+                f"the file has {max(have, 0)}"
+            )
+        f.seek(offset)
+        # read straight into the record array: no second copy of a large file in memory
+        rec = np.fromfile(f, dtype=dt, count=vertex.count)
     if len(rec) != vertex.count:
         raise InputError(f"{p}: truncated PLY: {vertex.count} vertices expected, {len(rec)} read")
     return {n: rec[n].astype(rec[n].dtype.newbyteorder("="), copy=True) for n, _ in vertex.props}
@@ -248,7 +246,7 @@ def _read_ascii(p: Path, body: bytes, elements: list[_Element], vi: int) -> dict
     try:
         vals = np.array(tokens, dtype=float).reshape(n, ncol) if n else np.zeros((0, ncol))
     except ValueError:
-        bad = next(t for t in tokens if not _is_number(t))
+        bad = first_non_number(tokens)
         raise InputError(f"{p}: ascii PLY value {bad[:30]!r} is not a number") from None
     out = {}
     for j, (name, t) in enumerate(vertex.props):
@@ -260,13 +258,6 @@ def _read_ascii(p: Path, body: bytes, elements: list[_Element], vi: int) -> dict
         out[name] = col.astype(t)
     return out
 
-
-def _is_number(t: str) -> bool:
-    try:
-        float(t)
-    except ValueError:
-        return False
-    return True
 
 
 def _column(p: Path, cols: dict[str, np.ndarray], name: str, required: bool = True) -> np.ndarray | None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from slam import se3
 from slam.errors import InputError
+from slam.io.files import first_non_number, read_text
 from slam.types import Trajectory
 
 #: largest |norm(q) - 1| that is silently normalised; beyond it the line is rejected
@@ -71,18 +72,7 @@ def read_tum(path: Path | str, allow_empty: bool = False) -> Trajectory:
     InputError naming the file and line for any malformed content.
     """
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{p}: file not found") from None
-    except IsADirectoryError:
-        raise InputError(f"{p}: is a folder, expected a TUM trajectory file") from None
-    except OSError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror})") from None
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise InputError(f"{p}: not a text file (byte {e.start} is not UTF-8); expected a TUM trajectory") from None
+    text = read_text(p, "a TUM trajectory file")
     if "\x00" in text:
         raise InputError(f"{p}: contains NUL bytes; not a TUM trajectory text file")
 
@@ -109,7 +99,7 @@ def read_tum(path: Path | str, allow_empty: bool = False) -> Trajectory:
         try:
             vals = [float(v) for v in parts]
         except ValueError:
-            bad = next(v for v in parts if not _is_float(v))
+            bad = first_non_number(parts)
             raise InputError(f"{p}:{i + 1}: {bad[:40]!r} is not a number") from None
         if not all(np.isfinite(vals)):
             raise InputError(f"{p}:{i + 1}: NaN or infinite value")
@@ -143,11 +133,3 @@ def read_tum(path: Path | str, allow_empty: bool = False) -> Trajectory:
             )
     T = se3.make_T(se3.R_from_quat_xyzw(q), pos)
     return Trajectory(stamps, T)
-
-
-def _is_float(v: str) -> bool:
-    try:
-        float(v)
-    except ValueError:
-        return False
-    return True

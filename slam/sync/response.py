@@ -19,6 +19,7 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize_scalar
 
 from slam import se3
+from slam.arrays import strictly_increasing
 from slam.sync.options import EndFitOptions
 
 
@@ -85,17 +86,11 @@ def displacement(T_ref: np.ndarray, T: np.ndarray, lever_m: float) -> np.ndarray
     return np.concatenate([dp, lever_m * dw], axis=1)
 
 
-def strict(t: np.ndarray, *arrays: np.ndarray):
-    """Drop samples whose stamp does not increase (duplicates from a clamped / repeated stream)."""
-    keep = np.concatenate([[True], np.diff(t) > 0])
-    if not keep.all():
-        keep = np.concatenate([[True], t[1:] > np.maximum.accumulate(t)[:-1]])
-    return (t[keep],) + tuple(a[keep] for a in arrays)
-
-
 def motion(at: np.ndarray, xe: np.ndarray) -> Motion:
-    """The motion coordinates xe (M, k) at arm times ``at`` as a spline (repeated stamps dropped)."""
-    at_s, xiE = strict(at, xe)
+    """The motion coordinates xe (M, k) at arm times ``at`` as a spline (samples whose stamp does not
+    increase, from a clamped / repeated stream, dropped)."""
+    keep = strictly_increasing(at)
+    at_s, xiE = at[keep], xe[keep]
     return Motion(CubicSpline(at_s, xiE, axis=0, extrapolate=False), at_s[0], at_s[-1], xe.shape[1])
 
 

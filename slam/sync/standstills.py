@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slam import se3
+from slam.arrays import true_runs
 from slam.errors import SyncError
 from slam.sync.options import StandstillOptions
 from slam.sync.result import SUGGEST, Record, StreamActivity
@@ -107,23 +108,14 @@ def find_standstills(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, q_
 # the change signal and its runs
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """(first, last) indices (inclusive) of the runs of True in a 1-D boolean array."""
-    m = np.concatenate([[False], mask.astype(bool), [False]])
-    d = np.diff(m.astype(np.int8))
-    starts = np.nonzero(d == 1)[0]
-    ends = np.nonzero(d == -1)[0] - 1
-    return list(zip(starts.tolist(), ends.tolist()))
-
-
 def _drop_blips(moving: np.ndarray, n_min: int) -> np.ndarray:
     """Clear runs of motion shorter than ``n_min`` samples (isolated noise / quantisation flicker)."""
     if n_min <= 1:
         return moving
     out = moving.copy()
-    for a, b in _runs(moving):
-        if b - a + 1 < n_min:
-            out[a:b + 1] = False
+    for a, b in true_runs(moving).tolist():
+        if b - a < n_min:
+            out[a:b] = False
     return out
 
 
@@ -175,7 +167,8 @@ def _candidates(sig: _Signal, min_standstill_s: float, n_blip: int, label: str) 
         raise SyncError(f"the {label} never moves (no change above its noise threshold); {SUGGEST}")
     moving = _drop_blips(moving, n_blip)
     cand = []
-    for a, b in _runs(~moving):
+    for a, stop in true_runs(~moving).tolist():
+        b = stop - 1
         i0, i1 = a, b + sig.lag  # samples covered: pairs a..b compare samples a..b+lag
         if sig.stamps[i1] - sig.stamps[i0] >= min_standstill_s - 1e-9 and sig.still(i0, i1):
             cand.append((a, b, i0, i1))

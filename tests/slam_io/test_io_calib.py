@@ -61,3 +61,19 @@ def test_bad_yaml_and_missing(tmp_path):
         read_calibration(_write(tmp_path, "robot: [unclosed\n", "c.yaml"))
     with pytest.raises(InputError, match=r"calibration file not found"):
         read_calibration(tmp_path / "none.yaml")
+
+
+def test_not_text_or_a_folder(tmp_path):
+    """The shared reader errors (slam.io.files) name the file and what was expected."""
+    from slam.io.outdir import read_json
+
+    (tmp_path / "b.yaml").write_bytes(b"robot: kr16\n\xff\xfe")
+    with pytest.raises(InputError, match=r"b\.yaml: not a text file \(byte 12 is not UTF-8\); expected a calibration"):
+        read_calibration(tmp_path / "b.yaml")
+    with pytest.raises(InputError, match=r": is a folder, expected a calibration file \(YAML or JSON\)"):
+        read_calibration(tmp_path)
+    with pytest.raises(InputError, match=r": is a folder, expected a JSON file"):
+        read_json(tmp_path)
+    (tmp_path / "d.json").write_bytes(b'{"a": "\xff"}')
+    with pytest.raises(InputError, match=r"d\.json: not a text file \(byte 7 is not UTF-8\)"):
+        read_json(tmp_path / "d.json")

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from slam.errors import InputError
+from slam.io.files import open_input
 
 _MAGIC_ROS1 = b"#ROSBAG V"
 _MAGIC_SQLITE = b"SQLite format 3\x00"
@@ -26,11 +27,8 @@ class Source:
 
 
 def _sniff(p: Path) -> str:
-    try:
-        with open(p, "rb") as f:
-            head = f.read(16)
-    except OSError as e:
-        raise InputError(f"{p}: cannot read ({e.strerror})") from None
+    with open_input(p, "a bag") as f:
+        head = f.read(16)
     if head.startswith(_MAGIC_ROS1):
         return "ros1"
     if head.startswith(_MAGIC_SQLITE):
