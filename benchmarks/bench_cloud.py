@@ -72,6 +72,68 @@ def cubic_cloud(survey) -> PointCloud:
     return PointCloud(xyz, P.intensities[n, b], P.profile_id[n], b, P.stamps_s[n] + b * P.beam_dt_s)
 
 
+def best_of(fn, n: int = 3):
+    best, out = float("inf"), None
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def interpolator_figures(survey) -> None:
+    """slam.se3's interpolators against scipy.spatial.transform on a survey's trajectory and beams:
+    the times (best of 3) and the largest difference of the results."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline, Slerp
+
+    st, T = survey.trajectory.stamps_s, survey.trajectory.T_world_sensor
+    P = survey.profiles
+    n, b = np.nonzero(np.isfinite(P.ranges_m))
+    tb = np.minimum(P.stamps_s[n] + b * P.beam_dt_s, st[-1])
+    loc = np.stack([np.cos(P.angles_rad[b]), np.sin(P.angles_rad[b]), np.zeros(len(b))], 1) * \
+        P.ranges_m[n, b].astype(float)[:, None]
+    rot = Rotation.from_matrix(T[:, :3, :3])
+
+    def slerp_poses(t):
+        R = Slerp(st, rot)(t).as_matrix()
+        return se3.make_T(R, np.stack([np.interp(t, st, T[:, i, 3]) for i in range(3)], 1))
+
+    print(f"  interpolators on {len(st)} poses, {len(tb)} beams (best of 3):")
+    for m in (len(st), 50):
+        t = np.linspace(st[0], st[-1], m + 2)[1:-1]
+        a, A = best_of(lambda: se3.interpolate_poses(st, T, t))
+        c, C = best_of(lambda: slerp_poses(t))
+        print(f"    interpolate_poses at {m:6d} times: own {a * 1e3:8.2f} ms  Slerp {c * 1e3:8.2f} ms  "
+              f"ratio {c / a:5.2f}  max difference {np.abs(A - C).max():.1e}")
+    ip = se3.PoseInterpolator(st, T)
+
+    def own_rays():
+        k, f = ip.index(tb)
+        o, d = ip.rays(k, f, loc)
+        return o + d
+
+    a, A = best_of(own_rays)
+    c, C = best_of(lambda: Slerp(st, rot)(tb).apply(loc) + np.stack([np.interp(tb, st, T[:, i, 3]) for i in range(3)], 1))
+    print(f"    PoseInterpolator.rays, every beam: own {a:6.2f} s  Slerp {c:6.2f} s  ratio {c / a:5.2f}  "
+          f"max point difference {np.abs(A - C).max() * 1e3:.1e} mm")
+    sp = se3.SplinePoseInterpolator(st, T)
+
+    def own_spline():
+        o, d = sp.rays(tb, loc)
+        return o + d
+
+    def scipy_spline():
+        rs = RotationSpline(st - st[0], rot)
+        return rs(tb - st[0]).apply(loc) + CubicSpline(st - st[0], T[:, :3, 3], axis=0)(tb - st[0])
+
+    a, A = best_of(own_spline)
+    c, C = best_of(scipy_spline)
+    print(f"    SplinePoseInterpolator, every beam: own {a:6.2f} s  RotationSpline {c:6.2f} s  ratio {c / a:5.2f}  "
+          f"point difference max {np.linalg.norm(A - C, axis=1).max() * 1e3:.3f} mm, mean "
+          f"{np.linalg.norm(A - C, axis=1).mean() * 1e3:.4f} mm")
+
+
 def stats_mm(d: np.ndarray) -> str:
     return f"mean {d.mean() * 1e3:7.3f}  p99 {np.percentile(d, 99) * 1e3:7.3f}  max {d.max() * 1e3:7.3f} mm"
 
@@ -95,6 +157,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=None, help="dataset cache folder (default: a temporary one)")
     ap.add_argument("--sync-only", action="store_true", help="only the sync figures (skip the cloud statistics)")
+    ap.add_argument("--interpolators", action="store_true",
+                    help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)")
     ap.add_argument("--no-whole-motion", action="store_true",
                     help="sync without the whole-motion refinement (stages 1-3 only: the previous estimate)")
     a = ap.parse_args()
@@ -102,6 +166,11 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench_cloud: programs {a.programs}, time scale {a.time_scale}, datasets in {work}")
     sync_rows = []
+    if a.interpolators:
+        ds, _ = get_dataset(work, a.programs[0], a.time_scale, a.noise[0], a.seed)
+        print(f"{a.programs[0]} (noise {a.noise[0]}), --no-sync --per-beam-poses")
+        interpolator_figures(assemble(read_recording(ds), AssembleOptions(no_sync=True, per_beam_poses=True)).survey)
+        return
     opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole=WholeMotionOptions(enabled=not a.no_whole_motion)))
     for prog in a.programs:
         for noise in a.noise:

@@ -2,10 +2,17 @@
 
 Prints write / read wall times and the peak memory the reader allocates beyond its result
 arrays (tracemalloc sees numpy's buffers). Run: .venv/bin/python benchmarks/bench_io_bag.py
+
+    .venv/bin/python benchmarks/bench_io_bag.py --ply   # only slam.io.ply against plyfile
+
+``--ply`` (also part of the full run) times slam.io.ply's writer and reader against plyfile
+(a test dependency) on the survey cloud of that size (binary little-endian) and on an ascii file
+of 200,000 vertices, checks that both give the same bytes / values, and prints the ratios.
 """
 
 from __future__ import annotations
 
+import argparse
 import shutil
 import tempfile
 import time
@@ -65,8 +72,72 @@ def rec_bytes(rec):
     return n + sum(a.nbytes for a in vars(arm).values() if isinstance(a, np.ndarray))
 
 
+def best_of(fn, n=3):
+    best, out = float("inf"), None
+    for _ in range(n):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def ply_against_plyfile(P: Profiles, d: Path) -> None:
+    """slam.io.ply against plyfile: the same bytes written, the same values read, and the times."""
+    import plyfile
+
+    from slam.io.ply import read_ply, write_cloud, write_ply
+
+    T = se3.make_T(se3.R_from_rotvec(np.zeros((len(P), 3))), np.zeros((len(P), 3)))
+    cloud = Survey(P, Trajectory(P.stamps_s, T)).points_world()
+    t_own, _ = best_of(lambda: write_cloud(d / "own.ply", cloud))
+    cols = read_ply(d / "own.ply")
+    comments = [ln[len("comment "):] for ln in (d / "own.ply").read_bytes()[:400].decode("ascii", "replace").split("\n")
+                if ln.startswith("comment ")]
+
+    def plyfile_write(path, text=False):
+        rec = np.empty(len(cols["x"]), dtype=[(k, v.dtype.newbyteorder("<")) for k, v in cols.items()])
+        for k, v in cols.items():
+            rec[k] = v
+        plyfile.PlyData([plyfile.PlyElement.describe(rec, "vertex")], text=text, byte_order="<",
+                        comments=comments).write(str(path))
+
+    t_pf, _ = best_of(lambda: plyfile_write(d / "pf.ply"))
+    same = (d / "own.ply").read_bytes() == (d / "pf.ply").read_bytes()
+    print(f"{'PLY write, ' + str(len(cloud)) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+          f"ratio {t_pf / t_own:4.2f}  same bytes {same}")
+
+    def plyfile_read(path):
+        v = plyfile.PlyData.read(str(path))["vertex"]
+        return {k: np.array(v[k]) for k in v.data.dtype.names}
+
+    t_own, a = best_of(lambda: read_ply(d / "own.ply"))
+    t_pf, b = best_of(lambda: plyfile_read(d / "own.ply"))
+    same = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    print(f"{'PLY read binary (plyfile: mmap + copies)':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+          f"ratio {t_pf / t_own:4.2f}  same values {same}")
+    n = 200_000
+    write_ply(d / "small.ply", {k: v[:n] for k, v in cols.items()})
+    cols = read_ply(d / "small.ply")
+    plyfile_write(d / "ascii.ply", text=True)
+    t_own, a = best_of(lambda: read_ply(d / "ascii.ply"))
+    t_pf, b = best_of(lambda: plyfile_read(d / "ascii.ply"))
+    same = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+    print(f"{'PLY read ascii, ' + str(n) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+          f"ratio {t_pf / t_own:4.2f}  same values {same}")
+
+
 def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--ply", action="store_true", help="only the PLY comparison with plyfile")
+    a = ap.parse_args()
     P, J, PS = streams()
+    if a.ply:
+        d = Path(tempfile.mkdtemp(prefix="bench-io-"))
+        try:
+            ply_against_plyfile(P, d)
+        finally:
+            shutil.rmtree(d, ignore_errors=True)
+        return
     print(f"{N} profiles x {B} beams, {len(J)} joint + {len(PS)} pose messages")
     d = Path(tempfile.mkdtemp(prefix="bench-io-"))
     try:
@@ -90,6 +161,7 @@ def main():
         from slam.io.uos import write_uos
 
         timed("write_uos (3DTK, one scan per profile)", lambda: write_uos(d / "uos", s))
+        ply_against_plyfile(P, d)
     finally:
         shutil.rmtree(d, ignore_errors=True)
 

@@ -2,6 +2,11 @@
 
 Conventions: ``T_a_b`` maps points from frame b into frame a; rotations are matrices
 internally, quaternions only in files (x, y, z, w order as TUM and ROS use).
+
+Conversions go through :class:`scipy.spatial.transform.Rotation`. The interpolators are our own
+where scipy's are slower for what the pipeline asks of them (``benchmarks/bench_cloud.py
+--interpolators --programs multiline --noise default``: the 12,314 profile poses and 6.66 M beams
+of the full Multiline, numpy 2.4, scipy 1.17, load 5 on 2 cores); each docstring gives its figure.
 """
 
 from __future__ import annotations
@@ -104,6 +109,10 @@ def interpolate_poses(stamps_s: np.ndarray, T: np.ndarray, t_s: np.ndarray) -> n
     """SLERP + linear interpolation of poses (N,4,4) given at increasing stamps (N,) to t_s (M,).
 
     ``t_s`` must lie within [stamps_s[0], stamps_s[-1]]; callers clamp or check. Returns (M,4,4).
+
+    Only the intervals asked for are converted: as fast as scipy's ``Slerp`` at one time per pose
+    (25 vs 31 ms at 12,314 times) and far faster at a few (0.31 vs 17 ms at 50 times: ``Slerp``
+    converts every interval first); the two agree to 7e-16.
     """
     t_s = np.asarray(t_s, dtype=float)
     n = len(stamps_s)
@@ -131,6 +140,10 @@ def R_from_euler_xyz(a: np.ndarray) -> np.ndarray:
     """Inverse of :func:`euler_xyz_from_R`."""
     a = np.asarray(a, dtype=float)
     return Rotation.from_euler("XYZ", a.reshape(-1, 3)).as_matrix().reshape(a.shape[:-1] + (3, 3))
+
+
+# Exact cos / sin entries: Rotation.from_euler("x", a).as_matrix() goes through a quaternion and
+# differs by up to 2.2e-16; the simulated programs are built from these and keep their bytes.
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -162,7 +175,9 @@ class PoseInterpolator:
 
     Precomputes, once, the relative rotation vector w_k = log(R_k^T R_k+1) of every interval;
     a pose at fraction a of interval k is then R_k exp(a [w_k]x), t_k + a (t_k+1 - t_k), which is
-    exactly what :func:`interpolate_poses` computes, without a rotation conversion per query.
+    exactly what :func:`interpolate_poses` computes, without a rotation conversion per query:
+    4.1 times faster than ``Slerp(t).apply`` on the 6.66 M beams of the Multiline cloud (2.2 vs
+    9.1 s), the same points to 1e-14 m.
 
     Parameters
     ----------
@@ -247,6 +262,9 @@ class SplinePoseInterpolator:
     (a scanner 2 m from the wall on a wrist that accelerates). The splines are exact at the knots,
     C2 everywhere, and follow a smooth motion to O(h^4). Used for per-beam poses
     (:meth:`slam.types.Survey.points_world` and its inverse in :func:`slam.io.survey_io.read_survey`).
+    scipy's ``RotationSpline`` (C2 in rotation vectors, with a ``CubicSpline`` of the positions) is
+    another such interpolant, 1.8 times slower on the 6.66 M beams of the Multiline cloud (8.9 vs
+    5.0 s); the two clouds differ by at most 0.006 mm.
 
     Parameters
     ----------

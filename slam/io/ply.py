@@ -1,5 +1,12 @@
 """PLY point files: our own binary little-endian writer and a reader for what other tools write.
 
+Why not plyfile or trimesh (``benchmarks/bench_io_bag.py --ply``, 7.4 M points of seven columns,
+numpy 2.4, plyfile 1.1): plyfile writes the same bytes 1.5 times slower (0.77 vs 0.52 s) and
+reads a binary file as fast (0.29 vs 0.30 s, both from the mapped file), but an ascii file 3.5
+times slower (4.0 vs 1.1 s for 200,000 vertices, a Python loop over the lines); its errors name
+a header line, ours the file and what is wrong (truncated by how many bytes, which property is
+missing). trimesh keeps only x y z as the cloud (the other properties in a raw dict).
+
 The writer produces one ``vertex`` element with scalar properties, ``format
 binary_little_endian 1.0``, readable by CloudCompare, Open3D, plyfile and MeshLab. The reader
 accepts ascii, binary little- and big-endian files, the PLY scalar types under both their
@@ -216,12 +223,17 @@ def read_ply(path: Path | str) -> dict[str, np.ndarray]:
                 f"{p}: truncated PLY: {vertex.count} vertices need {need} bytes of data, "
                 f"the file has {max(have, 0)}"
             )
-        f.seek(offset)
-        # read straight into the record array: no second copy of a large file in memory
-        rec = np.fromfile(f, dtype=dt, count=vertex.count)
-    if len(rec) != vertex.count:
-        raise InputError(f"{p}: truncated PLY: {vertex.count} vertices expected, {len(rec)} read")
-    return {n: rec[n].astype(rec[n].dtype.newbyteorder("="), copy=True) for n, _ in vertex.props}
+        if vertex.count == 0:
+            return {n: np.zeros(0, np.dtype(t)) for n, t in vertex.props}
+        # each column copied straight from the mapped file: no copy of the whole record array
+        try:
+            rec = np.memmap(f, dtype=dt, mode="r", offset=offset, shape=(vertex.count,))
+        except (OSError, ValueError):  # a file that cannot be mapped
+            f.seek(offset)
+            rec = np.fromfile(f, dtype=dt, count=vertex.count)
+        if len(rec) != vertex.count:
+            raise InputError(f"{p}: truncated PLY: {vertex.count} vertices expected, {len(rec)} read")
+        return {n: rec[n].astype(rec[n].dtype.newbyteorder("="), copy=True) for n, _ in vertex.props}
 
 
 def _read_ascii(p: Path, body: bytes, elements: list[_Element], vi: int) -> dict[str, np.ndarray]:
