@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_cloud.py                  # full programs (~6 min on 2 cores)
     .venv/bin/python benchmarks/bench_cloud.py --time-scale 0.1 # quick
     .venv/bin/python benchmarks/bench_cloud.py --work /tmp/bc   # keep / reuse the simulated datasets
-    .venv/bin/python benchmarks/bench_cloud.py --sync-only --no-whole-motion  # the sync before stage 4
+    .venv/bin/python benchmarks/bench_cloud.py --sync-only --no-whole-motion  # the sync without the whole motion
+    .venv/bin/python benchmarks/bench_cloud.py --speed /work/bench/multiline   # the time of `ctbench cloud`
 
 For every program one dataset per noise setting is simulated with no delay; the RSI delays are then
 applied to the recorded joint stamps, which is what the simulator does (sim/clocks.py: RSI stamp =
@@ -18,6 +19,13 @@ Printed figures:
 - after sync (noise none, delay 36 ms, --per-beam-poses): mean point error;
 - Circle: per-beam poses vs one pose per profile (difference between the two clouds, and each to truth);
 - wall time of reading, assembling (kinematics, sync, poses) and building the cloud.
+
+``--speed DATASET`` times ``ctbench cloud DATASET --per-beam-poses`` (with the sync): the whole
+command in a fresh process (imports included), then its stages in this one, each as a share of the
+command and in units of a kd-tree baseline measured in the same run (the queries per second of a
+scipy cKDTree, all cores, on 1 M points of the dataset's own cloud queried with 1 M others): a
+stage of S seconds costs S x (queries per second) kd-tree queries, a figure that holds when the
+machine is shared. ``--interpolators`` compares slam.se3's interpolators with scipy's.
 """
 
 from __future__ import annotations
@@ -134,6 +142,60 @@ def interpolator_figures(survey) -> None:
           f"{np.linalg.norm(A - C, axis=1).mean() * 1e3:.4f} mm")
 
 
+def kd_tree_rate(xyz: np.ndarray, n: int = 1_000_000) -> float:
+    """Queries per second of a cKDTree (all cores, k=1) built on n points of ``xyz``, queried with n others."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    idx = rng.permutation(len(xyz))
+    ref, q = xyz[idx[:n]], xyz[idx[n:2 * n]] + rng.normal(scale=0.005, size=(min(n, len(xyz) - n), 3))
+    tree = cKDTree(ref)
+    t, _ = best_of(lambda: tree.query(q, k=1, workers=-1), 3)
+    return len(q) / t
+
+
+def speed(dataset: Path, work: Path) -> None:
+    """The wall time of `ctbench cloud DATASET --per-beam-poses` and its stages against the kd-tree baseline."""
+    import os
+    import subprocess
+
+    from eval.commands.cloud import run_cloud
+
+    out = work / "speed-cloud"
+    ctbench = Path(sys.executable).with_name("ctbench")
+    cmd = [str(ctbench), "cloud", str(dataset), "--out", str(out), "--per-beam-poses", "--force"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    t_cmd = time.perf_counter() - t0
+    xyz = __import__("slam.io.ply", fromlist=["read_cloud"]).read_cloud(out / "cloud.ply").xyz_m
+    qps = kd_tree_rate(xyz)
+    marks: list[tuple[str, float, float]] = []
+    t0 = time.perf_counter()
+    run = run_cloud(dataset, out, per_beam_poses=True, force=True,
+                    progress=lambda stage, f: marks.append((stage, f, time.perf_counter())))
+    t_lib = time.perf_counter() - t0
+    read_end = max(t for s, _, t in marks if s == "read")
+    w0 = min(t for s, f, t in marks if s == "write")
+    w1 = max(t for s, f, t in marks if s == "write")
+    tm = dict(run.result.meta["timings_s"])
+    survey = run.result.survey
+    t_pts, _ = best_of(survey.points_world, 1)
+    qps = 0.5 * (qps + kd_tree_rate(xyz))  # before and after: the load may change meanwhile
+    load = os.getloadavg()
+    rows = [("read", read_end - t0)] + [(k, v) for k, v in tm.items()] + \
+        [("write (cloud points, PLY, TUM, JSON)", w1 - w0), ("  of it: the cloud's points", t_pts)]
+    print(f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall (a fresh process; in this one "
+          f"{t_lib:.2f} s), load average {load[0]:.1f} / {load[1]:.1f}")
+    print(f"kd-tree baseline: {qps / 1e6:.2f} M queries/s (cKDTree, all cores, 1 M points of the cloud); "
+          f"the command costs {t_cmd * qps / 1e6:.1f} M kd-tree queries "
+          f"({t_cmd * qps / 0.75e6:.1f} s at the idle machine's 0.75 M queries/s)")
+    for name, sec in rows:
+        print(f"  {name:40s} {sec:7.2f} s  {sec / t_lib * 100:5.1f} %  {sec * qps / 1e6:6.2f} M queries")
+    s = run.result.sync
+    print(f"  sync: {s.rsi_delay_s * 1e3:.6f} ms +- {s.uncertainty_s * 1e3:.6f} ms ({s.method}), "
+          f"{run.n_points} points")
+
+
 def stats_mm(d: np.ndarray) -> str:
     return f"mean {d.mean() * 1e3:7.3f}  p99 {np.percentile(d, 99) * 1e3:7.3f}  max {d.max() * 1e3:7.3f} mm"
 
@@ -157,6 +219,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=None, help="dataset cache folder (default: a temporary one)")
     ap.add_argument("--sync-only", action="store_true", help="only the sync figures (skip the cloud statistics)")
+    ap.add_argument("--speed", type=Path, default=None, metavar="DATASET",
+                    help="only the time of `ctbench cloud DATASET --per-beam-poses` and its stages")
     ap.add_argument("--interpolators", action="store_true",
                     help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)")
     ap.add_argument("--no-whole-motion", action="store_true",
@@ -166,6 +230,9 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench_cloud: programs {a.programs}, time scale {a.time_scale}, datasets in {work}")
     sync_rows = []
+    if a.speed is not None:
+        speed(a.speed, work)
+        return
     if a.interpolators:
         ds, _ = get_dataset(work, a.programs[0], a.time_scale, a.noise[0], a.seed)
         print(f"{a.programs[0]} (noise {a.noise[0]}), --no-sync --per-beam-poses")

@@ -179,6 +179,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
         moving = sync.moving_interval_s
     clock.report("sync", 1.0)
     clock.lap("sync")
+    clock.timings_s.update({f"sync.{k}": v for k, v in sync.timings_s.items()})
 
     # ---- profiles kept
     t_l = t_arm - sync.rsi_delay_s  # arm samples on the laser clock

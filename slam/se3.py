@@ -253,6 +253,21 @@ class PoseInterpolator:
         return make_T(np.einsum("pij,pjk->pik", R, R_from_rotvec(w)), p)
 
 
+def _quat_rotation(qx, qy, qz, qw, R) -> None:
+    """Rotation matrix entries R[0..8] (row-major, arrays of the shape of qx) of the quaternions
+    (qx, qy, qz, qw), normalised on the way."""
+    s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
+    R[0] = 1 - s * (qy * qy + qz * qz)
+    R[1] = s * (qx * qy - qz * qw)
+    R[2] = s * (qx * qz + qy * qw)
+    R[3] = s * (qx * qy + qz * qw)
+    R[4] = 1 - s * (qx * qx + qz * qz)
+    R[5] = s * (qy * qz - qx * qw)
+    R[6] = s * (qx * qz - qy * qw)
+    R[7] = s * (qy * qz + qx * qw)
+    R[8] = 1 - s * (qx * qx + qy * qy)
+
+
 class SplinePoseInterpolator:
     """C2 interpolation of a pose sequence: cubic splines through the positions and through the
     unit quaternions (signs made continuous), the quaternion renormalised after evaluation.
@@ -288,40 +303,71 @@ class SplinePoseInterpolator:
             q = q * sign[:, None]
         self._T0 = T[0]
         self._t0 = self.stamps_s[0]
-        if n == 1:
-            self._pos = self._quat = None
-        else:
-            x = self.stamps_s - self._t0
-            self._pos = CubicSpline(x, T[:, :3, 3], axis=0)
-            self._quat = CubicSpline(x, q, axis=0)
+        # one spline of (x y z qx qy qz qw): the same coefficients as one spline per quantity, one
+        # interval search per time
+        self._spline = None if n == 1 else CubicSpline(self.stamps_s - self._t0, np.concatenate([T[:, :3, 3], q], 1),
+                                                       axis=0)
 
     def _eval(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (M,3) and flat rotation matrices (M,9) at t_s."""
         t = np.asarray(t_s, dtype=float)
-        if self._pos is None:
+        if self._spline is None:
             return (np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy(),
                     np.broadcast_to(self._T0[:3, :3].reshape(9), (len(t), 9)).copy())
         x = np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0)
-        p = self._pos(x)
-        qx, qy, qz, qw = self._quat(x).T
-        s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)  # normalises the quaternion
-        R = np.empty((len(t), 9))
-        R[:, 0] = 1 - s * (qy * qy + qz * qz)
-        R[:, 1] = s * (qx * qy - qz * qw)
-        R[:, 2] = s * (qx * qz + qy * qw)
-        R[:, 3] = s * (qx * qy + qz * qw)
-        R[:, 4] = 1 - s * (qx * qx + qz * qz)
-        R[:, 5] = s * (qy * qz - qx * qw)
-        R[:, 6] = s * (qx * qz - qy * qw)
-        R[:, 7] = s * (qy * qz + qx * qw)
-        R[:, 8] = 1 - s * (qx * qx + qy * qy)
-        return p, R
+        v = self._spline(x)
+        q = np.ascontiguousarray(v[:, 3:].T)
+        R = np.empty((9, len(t)))  # entry-major: each entry written and read contiguously
+        _quat_rotation(q[0], q[1], q[2], q[3], R)
+        return v[:, :3], R.T
 
     def rays(self, t_s: np.ndarray, d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Origins (M,3) and world directions (M,3) of local vectors d_local (M,3) at times t_s (M,)."""
         p, R = self._eval(t_s)
         d = np.asarray(d_local, dtype=float)
         return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
+
+    def knot_rays(self, knots: np.ndarray, offsets_s: np.ndarray,
+                  d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and world directions, component first (3, n, B) each, of the local vectors
+        d_local (B, 3) at the times ``stamps_s[knots] + offsets_s`` (knots (n,), offsets (B,) >= 0):
+        every offset must lie inside its knot's interval (before the next knot), so that one cubic
+        per knot serves all offsets.
+
+        The profile-and-beam layout of a laser stream: the cubics are evaluated as one matrix
+        product of their coefficients with the powers of the offsets (see
+        :meth:`slam.types.Survey.points_world` for the figure); the offsets are exact where beam
+        stamps at epoch magnitudes round at 0.24 µs.
+        """
+        k = np.asarray(knots, dtype=np.int64)
+        u = np.asarray(offsets_s, dtype=float)
+        d = np.asarray(d_local, dtype=float)
+        shape = (3, len(k), len(u))
+        if self._spline is None:
+            R = self._T0[:3, :3]
+            return (np.broadcast_to(self._T0[:3, 3, None, None], shape).copy(),
+                    np.broadcast_to((d @ R.T).T[:, None, :], shape).copy())
+        if len(k) and (k.min() < 0 or k.max() > len(self.stamps_s) - 2 or u.min() < 0
+                       or u.max() >= float(np.diff(self.stamps_s)[k].min())):
+            raise ValueError("SplinePoseInterpolator.knot_rays: an offset lies beyond its knot's interval")
+        U = u[None, :] ** np.arange(3, -1, -1)[:, None]  # (4, B): u^3, u^2, u, 1 (the PPoly order)
+        C = np.ascontiguousarray(self._spline.c[:, k, :].transpose(2, 1, 0))  # (7, n, 4)
+        V = C @ U  # (7, n, B)
+        qx, qy, qz, qw = V[3], V[4], V[5], V[6]
+        xx, yy, zz = qx * qx, qy * qy, qz * qz
+        xy, xz, yz, xw, yw, zw = qx * qy, qx * qz, qy * qz, qx * qw, qy * qw, qz * qw
+        s = 2.0 / (xx + yy + zz + qw * qw)
+        cols = [  # the rotation's columns, each (3, n, B), only those d_local uses
+            (1 - s * (yy + zz), s * (xy + zw), s * (xz - yw)),
+            (s * (xy - zw), 1 - s * (xx + zz), s * (yz + xw)),
+        ]
+        if np.any(d[:, 2]):
+            cols.append((s * (xz + yw), s * (yz - xw), 1 - s * (xx + yy)))
+        dw = np.zeros(shape)
+        for j, col in enumerate(cols):
+            for i in range(3):
+                dw[i] += col[i] * d[:, j]
+        return V[:3], dw
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(M, 4, 4) interpolated poses at t_s (clamped to the span)."""

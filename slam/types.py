@@ -288,23 +288,19 @@ class Survey:
         P = self.profiles
         valid = np.isfinite(P.ranges_m)
         n_idx, b_idx = np.nonzero(valid)
-        xyz = np.empty((len(n_idx), 3))
         stamps = P.stamps_s[n_idx] + b_idx * P.beam_dt_s
         d_local = np.stack([np.cos(P.angles_rad), np.sin(P.angles_rad), np.zeros(P.n_beams)], axis=1)
-        per_beam = self.per_beam_poses and len(self.trajectory) > 1
-        if per_beam:
-            spline = se3.SplinePoseInterpolator(self.trajectory.stamps_s, self.trajectory.T_world_sensor)
+        if self.per_beam_poses and len(self.trajectory) > 1:
+            xyz = self._points_per_beam(valid, n_idx, b_idx, stamps, d_local, chunk)
         else:
             interp = se3.PoseInterpolator(self.trajectory.stamps_s, self.trajectory.T_world_sensor)
-        step = max(1, chunk) * max(1, P.n_beams)
-        for start in range(0, len(n_idx), step):
-            sl = slice(start, min(start + step, len(n_idx)))
-            n, b = n_idx[sl], b_idx[sl]
-            if per_beam:
-                o, d = spline.rays(stamps[sl], d_local[b])
-            else:
+            xyz = np.empty((len(n_idx), 3))
+            step = max(1, chunk) * max(1, P.n_beams)
+            for start in range(0, len(n_idx), step):
+                sl = slice(start, min(start + step, len(n_idx)))
+                n, b = n_idx[sl], b_idx[sl]
                 o, d = interp.rays(n, np.zeros(len(n)), d_local[b])
-            xyz[sl] = o + d * P.ranges_m[n, b].astype(float)[:, None]
+                xyz[sl] = o + d * P.ranges_m[n, b].astype(float)[:, None]
         return PointCloud(
             xyz_m=xyz,
             intensity=P.intensities[n_idx, b_idx],
@@ -312,3 +308,41 @@ class Survey:
             beam=b_idx.astype(np.int32),
             stamp_s=stamps,
         )
+
+    def _points_per_beam(self, valid: np.ndarray, n_idx: np.ndarray, b_idx: np.ndarray, stamps: np.ndarray,
+                         d_local: np.ndarray, chunk: int) -> np.ndarray:
+        """(P, 3) points of the valid beams, each at the spline pose of its own time.
+
+        A profile whose whole sweep ends before the next profile's stamp takes its beams from the
+        cubic of its own interval (:meth:`SplinePoseInterpolator.knot_rays`); the others (the last,
+        whose beams are clamped to its stamp, and any closer than a sweep to the next) take the
+        spline at each beam time.
+        """
+        P = self.profiles
+        spline = se3.SplinePoseInterpolator(self.trajectory.stamps_s, self.trajectory.T_world_sensor)
+        offsets = np.arange(P.n_beams) * P.beam_dt_s
+        inside = np.zeros(len(P), bool)
+        inside[:-1] = offsets[-1] < np.diff(P.stamps_s)
+        first = np.concatenate([[0], np.cumsum(valid.sum(axis=1))])  # where each profile's points start
+        xyz = np.empty((len(n_idx), 3))
+        rows = np.nonzero(inside)[0]
+        r = P.ranges_m
+        step = max(1, min(chunk, 128))  # 128 profiles: the temporaries stay in the cache (3 times faster than 2000)
+        for start in range(0, len(rows), step):
+            k = rows[start:start + step]
+            o, d = spline.knot_rays(k, offsets, d_local)
+            v = valid[k]
+            rk = r[k].astype(float)
+            pts = np.stack([(o[i] + d[i] * rk)[v] for i in range(3)], axis=1)
+            # the rows' points are consecutive in the output when the rows are (else place each row)
+            if k[-1] - k[0] == len(k) - 1:
+                xyz[first[k[0]]:first[k[-1] + 1]] = pts
+            else:
+                counts = v.sum(axis=1)
+                at = np.concatenate([np.arange(first[i], first[i] + c) for i, c in zip(k, counts)])
+                xyz[at] = pts
+        rest = np.nonzero(~inside[n_idx])[0]
+        if rest.size:
+            o, d = spline.rays(stamps[rest], d_local[b_idx[rest]])
+            xyz[rest] = o + d * r[n_idx[rest], b_idx[rest]].astype(float)[:, None]
+        return xyz

@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from slam.parallel import thread_map
 from slam.sync.options import EndFitOptions
 from slam.sync.response import Model, OffsetFit, displacement, motion, solve_offset, window
 from slam.sync.result import Record, StreamActivity
@@ -47,12 +48,14 @@ def fit_ends(streams: Streams, ss: Standstills, options: EndFitOptions, record: 
     record.estimates["fit_displacement_m"] = D
     record.estimates["fit_degree"] = degree
     sizes = (D, 2 * D / 3, D / 3) if options.displacement_m is None else (D,)
+    firsts = thread_map(lambda side: fit_end(streams, ss.arm, side, ss.coarse_s, ss.bracket_s, options, D,
+                                             degree=1, liberal=True), SIDES)
+    tasks = [(i, Dk) for i in range(len(SIDES)) for Dk in sizes]
+    refined = thread_map(lambda t: _refine(streams, ss.arm, SIDES[t[0]], firsts[t[0]], t[1], degree, options), tasks)
     fits = []
-    for side in SIDES:
-        first = fit_end(streams, ss.arm, side, ss.coarse_s, ss.bracket_s, options, D, degree=1, liberal=True)
-        refined = [f for f in (_refine(streams, ss.arm, side, first, Dk, degree, options) for Dk in sizes)
-                   if f is not None]
-        f = _median(refined) if refined else first
+    for i, side in enumerate(SIDES):
+        runs = [f for (j, _), f in zip(tasks, refined) if j == i and f is not None]
+        f = _median(runs) if runs else firsts[i]
         if f is not None and np.isfinite(f.sigma_s):
             fits.append(f)
             _record(record, side, f)

@@ -12,6 +12,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d
 
 from slam import se3
+from slam.parallel import thread_map
 from slam.sync.options import EndFitOptions, EventOptions
 from slam.sync.response import Model, OffsetFit, displacement, motion, solve_offset, window
 from slam.sync.result import Estimate, Record
@@ -77,15 +78,17 @@ def fit_events(streams: Streams, ss: Standstills, start: Estimate, disp_m: float
     sig_r = ss.laser.noise[0] / 1.128  # capped mean |r_n - r_(n-lag)| at standstill ~ 1.128 sigma
     D = disp_m if ss.noisy else min(disp_m, 0.01)
     h = float(np.clip(3 * start.uncertainty_s, options.refine_s, 0.05))
-    fits, times = [], []
-    for te in ev:
-        f = fit_event(streams, float(te), start.delay_s, h, options, D, sig_r)
+
+    def at(te: float) -> OffsetFit | None:
+        f = fit_event(streams, te, start.delay_s, h, options, D, sig_r)
         if f is not None and np.isfinite(f.sigma_s):
-            f2 = fit_event(streams, float(te), f.delta_s, options.refine_s, options, D, sig_r)
+            f2 = fit_event(streams, te, f.delta_s, options.refine_s, options, D, sig_r)
             f = f2 if f2 is not None and np.isfinite(f2.sigma_s) else f
-        if f is not None and np.isfinite(f.sigma_s):
-            fits.append(f)
-            times.append(float(te))
+        return f if f is not None and np.isfinite(f.sigma_s) else None
+
+    found = thread_map(at, [float(te) for te in ev])
+    fits = [f for f in found if f is not None]
+    times = [float(te) for te, f in zip(ev, found) if f is not None]
     record.estimates["event_times_s"] = times
     record.estimates["fit_events_s"] = [f.delta_s for f in fits]
     record.estimates["fit_events_sigma_s"] = [max(f.sigma_s, 1e-6) for f in fits]

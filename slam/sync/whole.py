@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slam import se3
+from slam.parallel import thread_map
 from slam.sync.options import WholeMotionOptions
 from slam.sync.result import Estimate, Record
 from slam.sync.standstills import Standstills
@@ -187,9 +188,9 @@ def _voxel_means(p: np.ndarray, F: np.ndarray, voxel_m: float) -> tuple[np.ndarr
 
 def _local_planes(tree: cKDTree, V: np.ndarray, VF: np.ndarray, centres: np.ndarray,
                   radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Planes of the voxel means V around the voxels ``centres``: the mean point (C, 3), the mean
-    features (C, 6), the normal (C, 3), and whether the neighbourhood is a plane (C,) (at least 6
-    neighbours, not a corner or a line)."""
+    """Planes of the voxel means V around the voxels ``centres`` that are planes (at least 6
+    neighbours, not a corner or a line): which (C,) bool, and for those the mean point (G, 3), the
+    mean features (G, 6) and the normal (G, 3)."""
     dist, ii = tree.query(V[centres], k=K_PLANE, distance_upper_bound=radius_m, workers=-1)
     ok = np.isfinite(dist)
     nok = ok.sum(axis=1)
@@ -198,10 +199,11 @@ def _local_planes(tree: cKDTree, V: np.ndarray, VF: np.ndarray, centres: np.ndar
     den = np.maximum(nok, 1)[:, None]
     X = V[ii]
     m = np.sum(X * wk, axis=1) / den
-    mF = np.sum(VF[ii] * wk, axis=1) / den
     D = (X - m[:, None]) * wk
-    ev, evec = np.linalg.eigh(np.einsum("qki,qkj->qij", D, D) / den[..., None])
-    return m, mF, evec[:, :, 0], (nok >= 6) & (ev[:, 0] < 0.3 * ev[:, 1])
+    ev, evec = np.linalg.eigh((D.transpose(0, 2, 1) @ D) / den[..., None])
+    good = (nok >= 6) & (ev[:, 0] < 0.3 * ev[:, 1])
+    mF = np.sum(VF[ii[good]] * wk[good], axis=1) / den[good]
+    return good, m[good], mF, evec[good, :, 0]
 
 
 class _Consistency:
@@ -220,35 +222,43 @@ class _Consistency:
 
     def residuals(self, d: float, beta: float) -> tuple[np.ndarray, np.ndarray]:
         """Residuals (Q,) (NaN: no plane) and their derivatives (Q, 2) by offset and range bias."""
-        o, br, bq = self.options, self.ref.block, self.query.block
-        Pr, Jr, Ur_w = self._world(self.ref, d, beta)
-        Pq, Jq, Uq_w = self._world(self.query, d, beta)
-        res = np.full(len(Pq), np.nan)
-        jac = np.zeros((len(Pq), 2))
-        for c in range(4):
-            mr = (br % 4) == c
-            qi = np.nonzero((bq % 4) == (c + 2) % 4)[0]
-            if mr.sum() < 50 or not qi.size:
-                continue
-            V, VF = _voxel_means(Pr[mr], np.concatenate([Jr[mr], Ur_w[mr]], axis=1), o.voxel_m)
-            tree = cKDTree(V)
-            dq, iq = tree.query(Pq[qi], k=1, distance_upper_bound=0.5 * o.radius_m, workers=-1)
-            hit = np.isfinite(dq)
-            qi, iq = qi[hit], iq[hit]
-            if not qi.size:
-                continue
-            # local planes of the reference itself, around each voxel hit (not around the query: the
-            # neighbours nearest to a noisy query lie on its side of the surface and would pull the
-            # plane after it)
-            uv, iu = np.unique(iq, return_inverse=True)
-            m, mF, normal, good_v = _local_planes(tree, V, VF, uv, o.radius_m)
-            good = good_v[iu]
-            iu, qg = iu[good], qi[good]
-            n_q = normal[iu]
-            res[qg] = np.einsum("qi,qi->q", n_q, Pq[qg] - m[iu])
-            jac[qg, 0] = np.einsum("qi,qi->q", n_q, Jq[qg] - mF[iu, :3])
-            jac[qg, 1] = np.einsum("qi,qi->q", n_q, Uq_w[qg] - mF[iu, 3:])
+        ref = self._world(self.ref, d, beta)
+        query = self._world(self.query, d, beta)
+        res = np.full(len(query[0]), np.nan)
+        jac = np.zeros((len(query[0]), 2))
+        for found in thread_map(lambda c: self._class(c, ref, query), range(4)):
+            if found is not None:
+                qg, r, j = found
+                res[qg], jac[qg] = r, j
         return res, jac
+
+    def _class(self, c: int, ref: tuple, query: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The queries of block class c + 2 against the reference of class c: their indices (G,),
+        residuals (G,) and derivatives (G, 2); None when there is nothing to match."""
+        (Pr, Jr, Ur_w), (Pq, Jq, Uq_w), o = ref, query, self.options
+        mr = (self.ref.block % 4) == c
+        qi = np.nonzero((self.query.block % 4) == (c + 2) % 4)[0]
+        if mr.sum() < 50 or not qi.size:
+            return None
+        V, VF = _voxel_means(Pr[mr], np.concatenate([Jr[mr], Ur_w[mr]], axis=1), o.voxel_m)
+        tree = cKDTree(V)
+        dq, iq = tree.query(Pq[qi], k=1, distance_upper_bound=0.5 * o.radius_m, workers=-1)
+        hit = np.isfinite(dq)
+        qi, iq = qi[hit], iq[hit]
+        if not qi.size:
+            return None
+        # local planes of the reference itself, around each voxel hit (not around the query: the
+        # neighbours nearest to a noisy query lie on its side of the surface and would pull the
+        # plane after it)
+        uv, iu = np.unique(iq, return_inverse=True)
+        good_v, m, mF, normal = _local_planes(tree, V, VF, uv, o.radius_m)
+        row = np.cumsum(good_v) - 1  # voxel hit -> its row among the planes
+        good = good_v[iu]
+        iu, qg = row[iu[good]], qi[good]
+        n_q = normal[iu]
+        jac = np.stack([np.einsum("qi,qi->q", n_q, Jq[qg] - mF[iu, :3]),
+                        np.einsum("qi,qi->q", n_q, Uq_w[qg] - mF[iu, 3:])], axis=1)
+        return qg, np.einsum("qi,qi->q", n_q, Pq[qg] - m[iu]), jac
 
 
 def _irls(r: np.ndarray, J: np.ndarray, c: float) -> np.ndarray | None:
