@@ -6,7 +6,8 @@ internally, quaternions only in files (x, y, z, w order as TUM and ROS use).
 Conversions go through :class:`scipy.spatial.transform.Rotation`. The interpolators are our own
 where scipy's are slower for what the pipeline asks of them (``benchmarks/bench_cloud.py
 --interpolators --programs multiline --noise default``: the 12,314 profile poses and 6.66 M beams
-of the full Multiline, numpy 2.4, scipy 1.17, load 5 on 2 cores); each docstring gives its figure.
+of the full Multiline, numpy 2.4, scipy 1.17, 2 cores at a load average of 6: the ratios hold, the
+seconds are inflated); each docstring gives its figure.
 """
 
 from __future__ import annotations
@@ -110,9 +111,9 @@ def interpolate_poses(stamps_s: np.ndarray, T: np.ndarray, t_s: np.ndarray) -> n
 
     ``t_s`` must lie within [stamps_s[0], stamps_s[-1]]; callers clamp or check. Returns (M,4,4).
 
-    Only the intervals asked for are converted: as fast as scipy's ``Slerp`` at one time per pose
-    (25 vs 31 ms at 12,314 times) and far faster at a few (0.31 vs 17 ms at 50 times: ``Slerp``
-    converts every interval first); the two agree to 7e-16.
+    Only the intervals asked for are converted: 1.3 times faster than scipy's ``Slerp`` at one time
+    per pose (37 vs 46 ms at 12,314 times) and 90 times at a few (0.30 vs 27 ms at 50 times:
+    ``Slerp`` converts every interval first); the two agree to 7e-16.
     """
     t_s = np.asarray(t_s, dtype=float)
     n = len(stamps_s)
@@ -176,8 +177,8 @@ class PoseInterpolator:
     Precomputes, once, the relative rotation vector w_k = log(R_k^T R_k+1) of every interval;
     a pose at fraction a of interval k is then R_k exp(a [w_k]x), t_k + a (t_k+1 - t_k), which is
     exactly what :func:`interpolate_poses` computes, without a rotation conversion per query:
-    4.1 times faster than ``Slerp(t).apply`` on the 6.66 M beams of the Multiline cloud (2.2 vs
-    9.1 s), the same points to 1e-14 m.
+    2.9 times faster than ``Slerp(t).apply`` on the 6.66 M beams of the Multiline cloud (4.3 vs
+    12.7 s), the same points to 1e-14 m.
 
     Parameters
     ----------
@@ -278,8 +279,8 @@ class SplinePoseInterpolator:
     C2 everywhere, and follow a smooth motion to O(h^4). Used for per-beam poses
     (:meth:`slam.types.Survey.points_world` and its inverse in :func:`slam.io.survey_io.read_survey`).
     scipy's ``RotationSpline`` (C2 in rotation vectors, with a ``CubicSpline`` of the positions) is
-    another such interpolant, 1.8 times slower on the 6.66 M beams of the Multiline cloud (8.9 vs
-    5.0 s); the two clouds differ by at most 0.006 mm.
+    another such interpolant, 6.0 times slower on the 6.66 M beams of the Multiline cloud (13.5 vs
+    2.3 s for :meth:`rays`); the two clouds differ by at most 0.006 mm.
 
     Parameters
     ----------
@@ -323,9 +324,21 @@ class SplinePoseInterpolator:
 
     def rays(self, t_s: np.ndarray, d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Origins (M,3) and world directions (M,3) of local vectors d_local (M,3) at times t_s (M,)."""
-        p, R = self._eval(t_s)
         d = np.asarray(d_local, dtype=float)
-        return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
+        t = np.asarray(t_s, dtype=float)
+        if self._spline is None or np.any(d[:, 2]):
+            p, R = self._eval(t)
+            return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
+        # vectors in the sensor's x-y plane (a laser profile): the rotation's third column is not needed
+        v = self._spline(np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0))
+        qx, qy, qz, qw = np.ascontiguousarray(v[:, 3:].T)
+        s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
+        out = np.empty((len(t), 3))
+        x, y = d[:, 0], d[:, 1]
+        out[:, 0] = (1 - s * (qy * qy + qz * qz)) * x + s * (qx * qy - qz * qw) * y
+        out[:, 1] = s * (qx * qy + qz * qw) * x + (1 - s * (qx * qx + qz * qz)) * y
+        out[:, 2] = s * (qx * qz - qy * qw) * x + s * (qy * qz + qx * qw) * y
+        return v[:, :3], out
 
     def knot_rays(self, knots: np.ndarray, offsets_s: np.ndarray,
                   d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -335,9 +348,10 @@ class SplinePoseInterpolator:
         per knot serves all offsets.
 
         The profile-and-beam layout of a laser stream: the cubics are evaluated as one matrix
-        product of their coefficients with the powers of the offsets (see
-        :meth:`slam.types.Survey.points_world` for the figure); the offsets are exact where beam
-        stamps at epoch magnitudes round at 0.24 µs.
+        product of their coefficients with the powers of the offsets; the cloud of the 6.66 M
+        beams of Multiline takes 0.69 s of CPU this way, 0.92 s with :meth:`rays` at every beam
+        time (load 6). The offsets are exact where beam stamps at epoch magnitudes round at 0.24 µs:
+        the points agree to 1.2e-7 m.
         """
         k = np.asarray(knots, dtype=np.int64)
         u = np.asarray(offsets_s, dtype=float)

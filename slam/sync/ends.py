@@ -67,7 +67,7 @@ def _refine(streams: Streams, arm: StreamActivity, side: str, first: OffsetFit |
     """Tight-bracket fits from ``first`` (at most three, while the estimate moves); None if none worked."""
     f = first
     for _ in range(3 if f is not None else 0):
-        f2 = fit_end(streams, arm, side, f.delta_s, options.refine_s, options, disp_m, degree=degree)
+        f2 = fit_end(streams, arm, side, f.delta_s, options.refine_s, options, disp_m, degree=degree, refine=True)
         if f2 is None or not np.isfinite(f2.sigma_s):
             break
         moved = abs(f2.delta_s - f.delta_s)
@@ -216,13 +216,14 @@ def _laser_window(streams: Streams, aw: _ArmWindow, sgn: float, delta0: float, h
 
 
 def fit_end(streams: Streams, arm: StreamActivity, side: str, delta0: float, h: float, options: EndFitOptions,
-            disp_m: float, degree: int = 1, liberal: bool = False) -> OffsetFit | None:
+            disp_m: float, degree: int = 1, liberal: bool = False, refine: bool = False) -> OffsetFit | None:
     """Offset estimate from one end of the motion (``side`` = "start" or "end"); None if unusable.
 
     ``delta0`` +- ``h`` brackets the offset; the laser window covers the motion until the sensor
     moved ``disp_m`` for every offset of the bracket. Each beam's range change is a polynomial of
     ``degree`` in the main motion coordinate (plus linear terms in the others); ``degree`` 0 picks
-    2 when the window holds ``degree2_profiles`` profiles of motion, else 1.
+    2 when the window holds ``degree2_profiles`` profiles of motion, else 1. ``refine``: ``delta0``
+    is an estimate already (:func:`slam.sync.response.solve_offset`).
     """
     end = _End.of(streams.arm_t, arm, side)
     ref = _reference(streams, end, delta0, h)
@@ -242,4 +243,4 @@ def fit_end(streams: Streams, arm: StreamActivity, side: str, delta0: float, h: 
     if degree <= 0:  # a second-order response needs enough profiles of motion to be told apart
         n_moving = int(np.sum((streams.lt[n_idx] + 0.5 * streams.sweep_s + delta0 - end.onset) * end.sgn > 0))
         degree = 2 if n_moving >= options.degree2_profiles else 1
-    return solve_offset(win, Model(degree, disp_m), delta0, h, options)
+    return solve_offset(win, Model(degree, disp_m), delta0, h, options, refine=refine)

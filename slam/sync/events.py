@@ -82,7 +82,7 @@ def fit_events(streams: Streams, ss: Standstills, start: Estimate, disp_m: float
     def at(te: float) -> OffsetFit | None:
         f = fit_event(streams, te, start.delay_s, h, options, D, sig_r)
         if f is not None and np.isfinite(f.sigma_s):
-            f2 = fit_event(streams, te, f.delta_s, options.refine_s, options, D, sig_r)
+            f2 = fit_event(streams, te, f.delta_s, options.refine_s, options, D, sig_r, refine=True)
             f = f2 if f2 is not None and np.isfinite(f2.sigma_s) else f
         return f if f is not None and np.isfinite(f.sigma_s) else None
 
@@ -97,11 +97,12 @@ def fit_events(streams: Streams, ss: Standstills, start: Estimate, disp_m: float
 
 
 def fit_event(streams: Streams, t_e: float, delta0: float, h: float, options: EndFitOptions, disp_m: float,
-              sig_r: float) -> OffsetFit | None:
+              sig_r: float, refine: bool = False) -> OffsetFit | None:
     """Offset estimate at an instant ``t_e`` (arm clock) where the sensor (nearly) stops inside the
     motion: the range of every beam around it, up to a constant, follows the sensor's displacement
     from its pose at ``t_e`` on both sides (conservative window for every offset of the bracket
-    ``delta0`` +- ``h``; the window until the sensor moved ``disp_m``); None if unusable."""
+    ``delta0`` +- ``h``; the window until the sensor moved ``disp_m``; ``refine``: ``delta0`` is an
+    estimate already); None if unusable."""
     arm_t, lt, sweep, P = streams.arm_t, streams.lt, streams.sweep_s, streams.profiles
     W = options.max_window_s
     idx = np.nonzero((arm_t >= t_e - W - h - 0.1) & (arm_t <= t_e + W + h + 0.1))[0]
@@ -123,7 +124,7 @@ def fit_event(streams: Streams, t_e: float, delta0: float, h: float, options: En
         return None
     anchor = int(np.argmin(np.abs(lt[n_idx] + 0.5 * sweep + delta0 - t_e)))
     win = window(streams, n_idx, P.ranges_m[n_idx[anchor]].astype(float), mo, delta0, h, sig_r, anchor)
-    return solve_offset(win, Model(1, disp_m, intercept=True), delta0, h, options)
+    return solve_offset(win, Model(1, disp_m, intercept=True), delta0, h, options, refine=refine)
 
 
 def _event_window(at: np.ndarray, xi: np.ndarray, t_e: float, h: float, disp_m: float, min_span: float,
