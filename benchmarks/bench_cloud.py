@@ -13,9 +13,8 @@ true sample time + rsi_delay), so one simulation serves every delay.
 Printed figures:
 - sync: |estimated - injected| rsi_delay per program, delay and noise, with the reported uncertainty;
 - cloud vs truth (noise none, --no-sync --per-beam-poses): point error mean / p99 / max matched by
-  (profile, beam), trajectory position / rotation error max; the same cloud with a C2 spline through
-  the per-profile poses instead of Survey.points_world's SLERP (a proposed change, see README of
-  the report);
+  (profile, beam), trajectory position / rotation error max; the same cloud with scipy's
+  RotationSpline through the per-profile poses instead of Survey.points_world's quaternion spline;
 - after sync (noise none, delay 36 ms, --per-beam-poses): mean point error;
 - Circle: per-beam poses vs one pose per profile (difference between the two clouds, and each to truth);
 - wall time of reading, assembling (kinematics, sync, poses) and building the cloud.
@@ -276,12 +275,12 @@ def main() -> None:
             cl = sv.points_world()
             t_pts = time.perf_counter() - t0
             print(f"  trajectory vs truth (no sync): position max {dp.max() * 1e3:.4f} mm, rotation max {ang.max():.5f} deg")
-            print(f"  cloud per-beam (SLERP)  vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
+            print(f"  cloud per-beam (quaternion spline) vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
                   f"points_world {t_pts:.1f} s)")
             t0 = time.perf_counter()
             cc = cubic_cloud(sv)
             t_cub = time.perf_counter() - t0
-            print(f"  cloud per-beam (C2 spline) vs truth: {stats_mm(match(cc, truth))}  ({t_cub:.1f} s)")
+            print(f"  cloud per-beam (RotationSpline) vs truth: {stats_mm(match(cc, truth))}  ({t_cub:.1f} s)")
             js = rec.joints
             r36 = replace(rec, joints=JointStream(js.stamps_s + 0.036, js.q_rad, js.names))
             d36 = match(assemble(r36, AssembleOptions(per_beam_poses=True)).survey.points_world(), truth)

@@ -99,6 +99,105 @@ def _arm_columns(names: tuple[str, ...], arm_names: tuple[str, ...], robot: str)
     return idx
 
 
+@dataclass(frozen=True)
+class _ArmStream:
+    """The arm stream ready for the sync: stamps (M,) strictly increasing (arm clock), joints (M, J)
+    in the arm's order (None for a pose stream), sensor poses T_base_sensor (M, 4, 4)."""
+
+    kind: str
+    arm: Any
+    stamps_s: np.ndarray
+    q_rad: np.ndarray | None
+    T_base_sensor: np.ndarray
+
+
+def _arm_stream(recording: Recording, robot_name: str, T_fs: np.ndarray, warnings: list[str]) -> _ArmStream:
+    """Step 1: the sensor poses of every arm sample (FK of the joints, or the pose stream), with the
+    samples whose stamp does not increase dropped."""
+    arm = q = None
+    if recording.joints is not None:
+        import robots
+
+        arm = robots.load_arm(robot_name)
+        js = recording.joints
+        cols = _arm_columns(js.names, arm.joint_names, robot_name)
+        t_arm, q, kind = js.stamps_s, js.q_rad[:, cols], "joints"
+    else:
+        t_arm, kind = recording.poses.stamps_s, "poses"
+    keep = strictly_increasing(t_arm)
+    if not keep.all():
+        n = int((~keep).sum())
+        warnings.append(f"dropped {n} arm sample(s) whose stamp does not increase")
+        log.warning("assemble: %s", warnings[-1])
+    t_arm = t_arm[keep]
+    if len(t_arm) < 2:
+        raise InputError(f"the arm stream has {len(t_arm)} usable sample(s); need at least 2")
+    if q is not None:
+        q = q[keep]
+        T_bf = arm.fk(q)
+    else:
+        T_bf = recording.poses.T_base_flange[keep]
+    return _ArmStream(kind, arm, t_arm, q, T_bf @ T_fs)
+
+
+def _offset(P, arm: _ArmStream, o: AssembleOptions,
+            warnings: list[str]) -> tuple[SyncResult, tuple[float, float] | None]:
+    """Step 2: the offset (estimated, forced or zero) and the moving interval on the laser clock
+    (None: unknown, every profile the arm stream covers is kept)."""
+    q, t_arm, T_bs = arm.q_rad, arm.stamps_s, arm.T_base_sensor
+    if not (o.no_sync or o.offset_s is not None):
+        sync = synchronise(P, t_arm, T_bs, q_rad=q, options=o.sync)
+        return sync, sync.moving_interval_s
+    delay = 0.0 if o.no_sync else float(o.offset_s)
+    arm_act = moving = None
+    if not o.keep_all:
+        try:
+            arm_act = detect_arm_activity(t_arm, q_rad=q, T_base_flange=None if q is not None else T_bs,
+                                          options=o.sync.standstills)
+            moving = (arm_act.moving_s[0] - delay, arm_act.moving_s[1] - delay)
+        except SyncError as e:
+            warnings.append(f"no standstills in the arm stream ({e}); keeping every profile")
+            log.warning("assemble: %s", warnings[-1])
+    sync = SyncResult(rsi_delay_s=delay, uncertainty_s=0.0, method="none" if o.no_sync else "forced", arm=arm_act,
+                      moving_interval_s=moving, counts={"profiles": len(P), "arm_samples": len(t_arm)})
+    return sync, moving
+
+
+def _profiles_kept(P, t_l: np.ndarray, moving: tuple[float, float] | None, keep_all: bool, delay_s: float,
+                   warnings: list[str]) -> tuple[Any, int, int]:
+    """Step 3: the profiles whose whole sweep lies in ``moving`` (unless ``keep_all`` or it is None)
+    and that the arm stream (``t_l``, laser clock) covers, with the counts of those outside either."""
+    sweep = (P.n_beams - 1) * P.beam_dt_s
+    sel = np.ones(len(P), bool)
+    n_standstill = 0
+    if not keep_all and moving is not None:
+        inside = (P.stamps_s >= moving[0]) & (P.stamps_s + sweep <= moving[1])
+        n_standstill = int((~inside).sum())
+        sel &= inside
+    covered = (P.stamps_s >= t_l[0]) & (P.stamps_s <= t_l[-1])
+    n_outside = int((sel & ~covered).sum())
+    if n_outside:
+        warnings.append(f"dropped {n_outside} profile(s) outside the arm stream's time span "
+                        f"[{t_l[0]:.3f}, {t_l[-1]:.3f}] s (laser clock)")
+        log.warning("assemble: %s", warnings[-1])
+    sel &= covered
+    if not sel.any():
+        raise InputError(
+            f"empty interval: no laser profile (stamps {P.stamps_s[0]:.3f} .. {P.stamps_s[-1]:.3f} s) lies in the arm "
+            f"stream (laser clock {t_l[0]:.3f} .. {t_l[-1]:.3f} s after an offset of {delay_s * 1e3:.3f} ms)"
+            + ("" if moving is None else f" and the moving interval {moving[0]:.3f} .. {moving[1]:.3f} s"))
+    return P.select(np.nonzero(sel)[0]), n_standstill, n_outside
+
+
+def _profile_poses(ts: np.ndarray, arm: _ArmStream, t_l: np.ndarray, T_fs: np.ndarray,
+                   interpolation: str) -> tuple[np.ndarray, str]:
+    """Step 4: one sensor pose (N, 4, 4) per profile stamp ``ts`` and how it was interpolated."""
+    q = arm.q_rad
+    if q is not None and interpolation == "joint" and len(t_l) >= 4:
+        return arm.arm.fk(CubicSpline(t_l, q, axis=0)(ts)) @ T_fs, "joint cubic spline + FK"
+    return se3.interpolate_poses(t_l, arm.T_base_sensor, ts), "pose SLERP + linear"
+
+
 def assemble(recording: Recording, options: AssembleOptions | None = None,
              progress: Progress | None = None) -> AssembleResult:
     """Build the survey of ``recording`` (see the module docstring).
@@ -127,98 +226,22 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
         raise InputError("the recording has no laser profiles")
     T_fs = np.asarray(recording.T_flange_sensor, dtype=float)
     robot_name = o.robot or recording.robot
-    arm = None
-    q = None
-    if recording.joints is not None:
-        import robots
-
-        arm = robots.load_arm(robot_name)
-        js = recording.joints
-        cols = _arm_columns(js.names, arm.joint_names, robot_name)
-        t_arm = js.stamps_s
-        q = js.q_rad[:, cols]
-        kind = "joints"
-    else:
-        t_arm = recording.poses.stamps_s
-        kind = "poses"
-    keep = strictly_increasing(t_arm)
-    if not keep.all():
-        n = int((~keep).sum())
-        warnings.append(f"dropped {n} arm sample(s) whose stamp does not increase")
-        log.warning("assemble: %s", warnings[-1])
-    t_arm = t_arm[keep]
-    if len(t_arm) < 2:
-        raise InputError(f"the arm stream has {len(t_arm)} usable sample(s); need at least 2")
-    if q is not None:
-        q = q[keep]
-        T_bf = arm.fk(q)
-    else:
-        T_bf = recording.poses.T_base_flange[keep]
-    T_bs = T_bf @ T_fs
+    arm = _arm_stream(recording, robot_name, T_fs, warnings)
     clock.report("kinematics", 1.0)
     clock.lap("kinematics")
-
-    # ---- the offset
-    if o.no_sync or o.offset_s is not None:
-        delay = 0.0 if o.no_sync else float(o.offset_s)
-        method = "none" if o.no_sync else "forced"
-        arm_act = None
-        moving = None
-        if not o.keep_all:
-            try:
-                arm_act = detect_arm_activity(t_arm, q_rad=q, T_base_flange=None if q is not None else T_bs,
-                                              options=o.sync.standstills)
-                moving = (arm_act.moving_s[0] - delay, arm_act.moving_s[1] - delay)
-            except SyncError as e:
-                warnings.append(f"no standstills in the arm stream ({e}); keeping every profile")
-                log.warning("assemble: %s", warnings[-1])
-        sync = SyncResult(rsi_delay_s=delay, uncertainty_s=0.0, method=method, arm=arm_act,
-                          moving_interval_s=moving, counts={"profiles": len(P), "arm_samples": len(t_arm)})
-    else:
-        sync = synchronise(P, t_arm, T_bs, q_rad=q, options=o.sync)
-        moving = sync.moving_interval_s
+    sync, moving = _offset(P, arm, o, warnings)
     clock.report("sync", 1.0)
     clock.lap("sync")
     clock.timings_s.update({f"sync.{k}": v for k, v in sync.timings_s.items()})
-
-    # ---- profiles kept
-    t_l = t_arm - sync.rsi_delay_s  # arm samples on the laser clock
-    sweep = (P.n_beams - 1) * P.beam_dt_s
-    sel = np.ones(len(P), bool)
-    n_standstill = 0
-    if not o.keep_all and moving is not None:
-        inside = (P.stamps_s >= moving[0]) & (P.stamps_s + sweep <= moving[1])
-        n_standstill = int((~inside).sum())
-        sel &= inside
-    covered = (P.stamps_s >= t_l[0]) & (P.stamps_s <= t_l[-1])
-    n_outside = int((sel & ~covered).sum())
-    if n_outside:
-        warnings.append(f"dropped {n_outside} profile(s) outside the arm stream's time span "
-                        f"[{t_l[0]:.3f}, {t_l[-1]:.3f}] s (laser clock)")
-        log.warning("assemble: %s", warnings[-1])
-    sel &= covered
-    if not sel.any():
-        raise InputError(
-            f"empty interval: no laser profile (stamps {P.stamps_s[0]:.3f} .. {P.stamps_s[-1]:.3f} s) lies in the arm "
-            f"stream (laser clock {t_l[0]:.3f} .. {t_l[-1]:.3f} s after an offset of {sync.rsi_delay_s * 1e3:.3f} ms)"
-            + ("" if moving is None else f" and the moving interval {moving[0]:.3f} .. {moving[1]:.3f} s"))
-    kept = P.select(np.nonzero(sel)[0])
-
-    # ---- one pose per profile
-    ts = kept.stamps_s
-    if q is not None and o.interpolation == "joint" and len(t_l) >= 4:
-        q_s = CubicSpline(t_l, q, axis=0)(ts)
-        T = arm.fk(q_s) @ T_fs
-        interp = "joint cubic spline + FK"
-    else:
-        T = se3.interpolate_poses(t_l, T_bs, ts)
-        interp = "pose SLERP + linear"
+    t_l = arm.stamps_s - sync.rsi_delay_s  # arm samples on the laser clock
+    kept, n_standstill, n_outside = _profiles_kept(P, t_l, moving, o.keep_all, sync.rsi_delay_s, warnings)
+    T, interp = _profile_poses(kept.stamps_s, arm, t_l, T_fs, o.interpolation)
     clock.report("poses", 1.0)
     clock.lap("poses")
-    survey = Survey(profiles=kept, trajectory=Trajectory(ts, T), per_beam_poses=o.per_beam_poses)
+    survey = Survey(profiles=kept, trajectory=Trajectory(kept.stamps_s, T), per_beam_poses=o.per_beam_poses)
     meta = {
-        "robot": robot_name if arm is None else arm.name,
-        "arm_stream": kind,
+        "robot": robot_name if arm.arm is None else arm.arm.name,
+        "arm_stream": arm.kind,
         "T_flange_sensor": T_fs.tolist(),
         "interpolation": interp,
         "per_beam_poses": bool(o.per_beam_poses),
@@ -228,7 +251,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
             "profiles_kept": int(len(kept)),
             "profiles_outside_moving_interval": n_standstill,
             "profiles_outside_arm_stream": n_outside,
-            "arm_samples": int(len(t_arm)),
+            "arm_samples": int(len(arm.stamps_s)),
             "valid_points": int(np.isfinite(kept.ranges_m).sum()),
         },
         "warnings": warnings,

@@ -20,6 +20,7 @@ Writing goes into an existing (or new) folder; commands wrap it in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -150,53 +151,87 @@ def read_survey(in_dir: Path | str) -> Survey:
     N = len(traj)
     mp = d / META
     meta = read_json(mp) if mp.exists() else None
-    where = str(mp)
-    if meta is not None:
-        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-            raise InputError(f"{where}: not a ctbench survey.json (no \"format\": \"{FORMAT}\")")
-        n_prof = _get(meta, "n_profiles", int, where)
-        B = _get(meta, "n_beams", int, where)
-        a0 = _get(meta, "angle_min_rad", float, where)
-        inc = _get(meta, "angle_increment_rad", float, where)
-        dt = _get(meta, "beam_dt_s", float, where)
-        per_beam = _get(meta, "per_beam_poses", bool, where)
-        rmin = _get(meta, "range_min_m", float, where)
-        rmax = _get(meta, "range_max_m", float, where)
-        ids = _from_runs(meta.get("profile_id_runs"), where)
-        if "angles_rad" in meta:
-            try:
-                angles = np.asarray(meta["angles_rad"], dtype=float)
-            except (TypeError, ValueError):
-                raise InputError(f"{where}: 'angles_rad' must be a list of numbers") from None
-            if angles.shape != (B,):
-                raise InputError(f"{where}: 'angles_rad' has {angles.size} values, n_beams is {B}")
-        else:
-            angles = a0 + inc * np.arange(B)
-        if n_prof != N:
-            raise InputError(f"{d}: {TRAJECTORY} has {N} poses but {META} says {n_prof} profiles")
-        if len(ids) != N:
-            raise InputError(f"{where}: {len(ids)} profile ids for {N} trajectory poses")
-        if N > 1 and np.any(np.diff(ids) <= 0):
-            raise InputError(f"{where}: profile ids are not increasing")
-    else:
-        B, dt, per_beam = LMS141_N_BEAMS, LMS141_BEAM_DT_S, False
-        rmin, rmax = LMS141_RANGE_MIN_M, LMS141_RANGE_MAX_M
-        angles = LMS141_ANGLE_MIN_RAD + LMS141_ANGLE_INCREMENT_RAD * np.arange(B)
-        pr = cloud.profile.astype(np.int64)
-        if len(pr) > 1 and np.all(np.diff(pr) >= 0):
-            uniq = pr[np.concatenate([[True], np.diff(pr) > 0])]
-        else:
-            uniq = np.unique(pr)
-        if len(uniq) == N:
-            ids = uniq
-        elif len(uniq) == 0 or (uniq.min() >= 0 and uniq.max() < N):
-            ids = np.arange(N, dtype=np.int64)
-        else:
-            raise InputError(
-                f"{d}: {TRAJECTORY} has {N} poses but {CLOUD} has {len(uniq)} profile ids "
-                f"(range {uniq.min()}..{uniq.max()}); cannot match them without {META}"
-            )
+    lay = _layout_from_meta(meta, str(mp), d, N) if meta is not None else _layout_without_meta(cloud, d, N)
+    row, beam = _cells(cloud, lay, d, N)
+    ranges = np.full((N, lay.B), np.nan, dtype=np.float32)
+    inten = np.zeros((N, lay.B), dtype=np.float32)
+    ranges[row, beam] = _ranges(cloud, traj, lay, row).astype(np.float32)
+    inten[row, beam] = cloud.intensity
+    prof = Profiles(stamps_s=traj.stamps_s, ranges_m=ranges, intensities=inten, angles_rad=lay.angles,
+                    beam_dt_s=lay.dt, profile_id=lay.ids, range_min_m=lay.rmin, range_max_m=lay.rmax)
+    return Survey(profiles=prof, trajectory=traj, per_beam_poses=lay.per_beam)
 
+
+@dataclass(frozen=True)
+class _Layout:
+    """What the profiles of a survey folder look like: beam count B, beam time dt (s), per-beam
+    poses, range limits (m), beam angles (B,) rad, and the profile id of each TUM line (N,)."""
+
+    B: int
+    dt: float
+    per_beam: bool
+    rmin: float
+    rmax: float
+    angles: np.ndarray
+    ids: np.ndarray
+
+
+def _layout_from_meta(meta: Any, where: str, d: Path, N: int) -> _Layout:
+    """The layout that survey.json states, checked against the trajectory's N poses."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise InputError(f"{where}: not a ctbench survey.json (no \"format\": \"{FORMAT}\")")
+    n_prof = _get(meta, "n_profiles", int, where)
+    B = _get(meta, "n_beams", int, where)
+    a0 = _get(meta, "angle_min_rad", float, where)
+    inc = _get(meta, "angle_increment_rad", float, where)
+    dt = _get(meta, "beam_dt_s", float, where)
+    per_beam = _get(meta, "per_beam_poses", bool, where)
+    rmin = _get(meta, "range_min_m", float, where)
+    rmax = _get(meta, "range_max_m", float, where)
+    ids = _from_runs(meta.get("profile_id_runs"), where)
+    if "angles_rad" in meta:
+        try:
+            angles = np.asarray(meta["angles_rad"], dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: 'angles_rad' must be a list of numbers") from None
+        if angles.shape != (B,):
+            raise InputError(f"{where}: 'angles_rad' has {angles.size} values, n_beams is {B}")
+    else:
+        angles = a0 + inc * np.arange(B)
+    if n_prof != N:
+        raise InputError(f"{d}: {TRAJECTORY} has {N} poses but {META} says {n_prof} profiles")
+    if len(ids) != N:
+        raise InputError(f"{where}: {len(ids)} profile ids for {N} trajectory poses")
+    if N > 1 and np.any(np.diff(ids) <= 0):
+        raise InputError(f"{where}: profile ids are not increasing")
+    return _Layout(B, dt, per_beam, rmin, rmax, angles, ids)
+
+
+def _layout_without_meta(cloud, d: Path, N: int) -> _Layout:
+    """A TUM + PLY pair from another tool: the LMS141 layout, the profile ids from the cloud."""
+    B, dt, per_beam = LMS141_N_BEAMS, LMS141_BEAM_DT_S, False
+    rmin, rmax = LMS141_RANGE_MIN_M, LMS141_RANGE_MAX_M
+    angles = LMS141_ANGLE_MIN_RAD + LMS141_ANGLE_INCREMENT_RAD * np.arange(B)
+    pr = cloud.profile.astype(np.int64)
+    if len(pr) > 1 and np.all(np.diff(pr) >= 0):
+        uniq = pr[np.concatenate([[True], np.diff(pr) > 0])]
+    else:
+        uniq = np.unique(pr)
+    if len(uniq) == N:
+        ids = uniq
+    elif len(uniq) == 0 or (uniq.min() >= 0 and uniq.max() < N):
+        ids = np.arange(N, dtype=np.int64)
+    else:
+        raise InputError(
+            f"{d}: {TRAJECTORY} has {N} poses but {CLOUD} has {len(uniq)} profile ids "
+            f"(range {uniq.min()}..{uniq.max()}); cannot match them without {META}"
+        )
+    return _Layout(B, dt, per_beam, rmin, rmax, angles, ids)
+
+
+def _cells(cloud, lay: _Layout, d: Path, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, beam) of every cloud point: its TUM line and beam, each cell at most once."""
+    ids, B = lay.ids, lay.B
     P = len(cloud)
     row = np.searchsorted(ids, cloud.profile.astype(np.int64))
     ok = (row < N) & (ids[np.minimum(row, max(N - 1, 0))] == cloud.profile) if N else np.zeros(P, bool)
@@ -217,7 +252,12 @@ def read_survey(in_dir: Path | str) -> Survey:
         if cnt.max() > 1:
             f = int(np.argmax(cnt > 1))
             raise InputError(f"{d}: {CLOUD} holds profile {int(ids[f // B])} beam {f % B} more than once")
+    return row, beam
 
+
+def _ranges(cloud, traj, lay: _Layout, row: np.ndarray) -> np.ndarray:
+    """(P,) range of every point: its distance to the sensor origin of the pose that built it."""
+    N, P, per_beam = len(traj), len(cloud), lay.per_beam
     r = np.empty(P)
     T_inv_all = se3.inv_T(traj.T_world_sensor) if N else np.zeros((0, 4, 4))
     step = 1 << 18  # points per chunk: bounded memory for the (chunk, 4, 4) poses
@@ -230,10 +270,4 @@ def read_survey(in_dir: Path | str) -> Survey:
         else:
             Ti = T_inv_all[row[sl]]
         r[sl] = np.linalg.norm(se3.transform_points(Ti, cloud.xyz_m[sl]), axis=1)
-    ranges = np.full((N, B), np.nan, dtype=np.float32)
-    inten = np.zeros((N, B), dtype=np.float32)
-    ranges[row, beam] = r.astype(np.float32)
-    inten[row, beam] = cloud.intensity
-    prof = Profiles(stamps_s=traj.stamps_s, ranges_m=ranges, intensities=inten, angles_rad=angles,
-                    beam_dt_s=dt, profile_id=ids, range_min_m=rmin, range_max_m=rmax)
-    return Survey(profiles=prof, trajectory=traj, per_beam_poses=per_beam)
+    return r

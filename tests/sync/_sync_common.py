@@ -10,3 +10,15 @@ def delayed(rec, delay_s: float):
     ``--rsi-delay-ms`` does (RSI stamp = true sample time + rsi_delay, sim/clocks.py)."""
     js = rec.joints
     return replace(rec, joints=JointStream(js.stamps_s + delay_s, js.q_rad, js.names))
+
+
+def simulate_short(base, programs, seed: int, noise: str) -> dict:
+    """{program: dataset folder} of a tenth-length simulation of each program under ``base``."""
+    from eval.commands.simulate import build_sim_config
+    from sim.simulate import simulate
+
+    out = {}
+    for prog in programs:
+        simulate(build_sim_config(prog, seed=seed, time_scale=0.1, noise=noise), base / prog)
+        out[prog] = base / prog
+    return out

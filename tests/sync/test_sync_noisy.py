@@ -12,26 +12,20 @@ import numpy as np
 import pytest
 
 import robots
-from eval.commands.simulate import build_sim_config
-from sim.simulate import simulate
 from slam.assemble import AssembleOptions, assemble
 from slam.io.bag import read_recording
 from slam.sync import WholeMotionOptions, fit_whole_motion
 
-from _sync_common import delayed
+from _sync_common import delayed, simulate_short
 
 CASES = {"x": 17.3, "circle": 36.0, "multiline": 100.0}
 
 
 @pytest.fixture(scope="module")
 def noisy(tmp_path_factory):
-    base = tmp_path_factory.mktemp("sync_noisy")
     out = {}
-    for prog in CASES:
-        d = base / prog
-        simulate(build_sim_config(prog, seed=11, time_scale=0.1, noise="default"), d)
-        truth = json.loads((d / "dataset.json").read_text())["truth"]
-        out[prog] = (read_recording(d), truth)
+    for prog, d in simulate_short(tmp_path_factory.mktemp("sync_noisy"), CASES, seed=11, noise="default").items():
+        out[prog] = (read_recording(d), json.loads((d / "dataset.json").read_text())["truth"])
     return out
 
 

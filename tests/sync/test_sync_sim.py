@@ -14,26 +14,21 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from eval.cli import main
-from eval.commands.simulate import build_sim_config
-from sim.simulate import simulate
 from slam import se3
 from slam.assemble import AssembleOptions, assemble
 from slam.io.bag import read_recording
 from slam.io.ply import read_cloud, read_truth_points
 from slam.io.tum import read_tum
 
-from _sync_common import delayed
+from _sync_common import delayed, simulate_short
 
 PROGRAMS = ("circle", "multiline", "x")
 
 
 @pytest.fixture(scope="module")
 def datasets(tmp_path_factory):
-    base = tmp_path_factory.mktemp("sync_sim")
     out = {}
-    for prog in PROGRAMS:
-        d = base / prog
-        simulate(build_sim_config(prog, seed=3, time_scale=0.1, noise="none"), d)
+    for prog, d in simulate_short(tmp_path_factory.mktemp("sync_sim"), PROGRAMS, seed=3, noise="none").items():
         out[prog] = (d, read_recording(d), read_truth_points(d / "truth" / "points.ply"),
                      read_tum(d / "truth" / "trajectory.tum"))
     return out
