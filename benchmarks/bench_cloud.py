@@ -223,7 +223,7 @@ def main() -> None:
     ap.add_argument("--interpolators", action="store_true",
                     help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)")
     ap.add_argument("--no-whole-motion", action="store_true",
-                    help="sync without the whole-motion refinement (stages 1-3 only: the previous estimate)")
+                    help="sync without the whole-motion refinement (the standstills, end and stop fits only)")
     a = ap.parse_args()
     work = a.work or Path(tempfile.mkdtemp(prefix="bench_cloud_"))
     work.mkdir(parents=True, exist_ok=True)
