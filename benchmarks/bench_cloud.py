@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_cloud.py                  # full programs (~6 min on 2 cores)
     .venv/bin/python benchmarks/bench_cloud.py --time-scale 0.1 # quick
     .venv/bin/python benchmarks/bench_cloud.py --work /tmp/bc   # keep / reuse the simulated datasets
-    .venv/bin/python benchmarks/bench_cloud.py --sync-only --no-whole-motion  # the sync before stage 4
+    .venv/bin/python benchmarks/bench_cloud.py --sync-only --no-whole-motion  # the sync without the whole motion
+    .venv/bin/python benchmarks/bench_cloud.py --speed /work/bench/multiline   # the time of `ctbench cloud`
 
 For every program one dataset per noise setting is simulated with no delay; the RSI delays are then
 applied to the recorded joint stamps, which is what the simulator does (sim/clocks.py: RSI stamp =
@@ -12,12 +13,18 @@ true sample time + rsi_delay), so one simulation serves every delay.
 Printed figures:
 - sync: |estimated - injected| rsi_delay per program, delay and noise, with the reported uncertainty;
 - cloud vs truth (noise none, --no-sync --per-beam-poses): point error mean / p99 / max matched by
-  (profile, beam), trajectory position / rotation error max; the same cloud with a C2 spline through
-  the per-profile poses instead of Survey.points_world's SLERP (a proposed change, see README of
-  the report);
+  (profile, beam), trajectory position / rotation error max; the same cloud with scipy's
+  RotationSpline through the per-profile poses instead of Survey.points_world's quaternion spline;
 - after sync (noise none, delay 36 ms, --per-beam-poses): mean point error;
 - Circle: per-beam poses vs one pose per profile (difference between the two clouds, and each to truth);
 - wall time of reading, assembling (kinematics, sync, poses) and building the cloud.
+
+``--speed DATASET`` times ``ctbench cloud DATASET --per-beam-poses`` (with the sync): the whole
+command in a fresh process (imports included), then its stages in this one, each as a share of the
+command and in units of a kd-tree baseline measured in the same run (the queries per second of a
+scipy cKDTree, all cores, on 1 M points of the dataset's own cloud queried with 1 M others): a
+stage of S seconds costs S x (queries per second) kd-tree queries, a figure that holds when the
+machine is shared. ``--interpolators`` compares slam.se3's interpolators with scipy's.
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from slam.assemble import AssembleOptions, assemble  # noqa: E402
 from slam.io.bag import read_recording  # noqa: E402
 from slam.io.ply import read_truth_points  # noqa: E402
 from slam.io.tum import read_tum  # noqa: E402
-from slam.sync import SyncOptions  # noqa: E402
+from slam.sync import SyncOptions, WholeMotionOptions  # noqa: E402
 from slam.types import JointStream, PointCloud  # noqa: E402
 
 
@@ -72,6 +79,122 @@ def cubic_cloud(survey) -> PointCloud:
     return PointCloud(xyz, P.intensities[n, b], P.profile_id[n], b, P.stamps_s[n] + b * P.beam_dt_s)
 
 
+def best_of(fn, n: int = 3):
+    best, out = float("inf"), None
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def interpolator_figures(survey) -> None:
+    """slam.se3's interpolators against scipy.spatial.transform on a survey's trajectory and beams:
+    the times (best of 3) and the largest difference of the results."""
+    from scipy.interpolate import CubicSpline
+    from scipy.spatial.transform import Rotation, RotationSpline, Slerp
+
+    st, T = survey.trajectory.stamps_s, survey.trajectory.T_world_sensor
+    P = survey.profiles
+    n, b = np.nonzero(np.isfinite(P.ranges_m))
+    tb = np.minimum(P.stamps_s[n] + b * P.beam_dt_s, st[-1])
+    loc = np.stack([np.cos(P.angles_rad[b]), np.sin(P.angles_rad[b]), np.zeros(len(b))], 1) * \
+        P.ranges_m[n, b].astype(float)[:, None]
+    rot = Rotation.from_matrix(T[:, :3, :3])
+
+    def slerp_poses(t):
+        R = Slerp(st, rot)(t).as_matrix()
+        return se3.make_T(R, np.stack([np.interp(t, st, T[:, i, 3]) for i in range(3)], 1))
+
+    print(f"  interpolators on {len(st)} poses, {len(tb)} beams (best of 3):")
+    for m in (len(st), 50):
+        t = np.linspace(st[0], st[-1], m + 2)[1:-1]
+        a, A = best_of(lambda: se3.interpolate_poses(st, T, t))
+        c, C = best_of(lambda: slerp_poses(t))
+        print(f"    interpolate_poses at {m:6d} times: own {a * 1e3:8.2f} ms  Slerp {c * 1e3:8.2f} ms  "
+              f"ratio {c / a:5.2f}  max difference {np.abs(A - C).max():.1e}")
+    ip = se3.PoseInterpolator(st, T)
+
+    def own_rays():
+        k, f = ip.index(tb)
+        o, d = ip.rays(k, f, loc)
+        return o + d
+
+    a, A = best_of(own_rays)
+    c, C = best_of(lambda: Slerp(st, rot)(tb).apply(loc) + np.stack([np.interp(tb, st, T[:, i, 3]) for i in range(3)], 1))
+    print(f"    PoseInterpolator.rays, every beam: own {a:6.2f} s  Slerp {c:6.2f} s  ratio {c / a:5.2f}  "
+          f"max point difference {np.abs(A - C).max() * 1e3:.1e} mm")
+    sp = se3.SplinePoseInterpolator(st, T)
+
+    def own_spline():
+        o, d = sp.rays(tb, loc)
+        return o + d
+
+    def scipy_spline():
+        rs = RotationSpline(st - st[0], rot)
+        return rs(tb - st[0]).apply(loc) + CubicSpline(st - st[0], T[:, :3, 3], axis=0)(tb - st[0])
+
+    a, A = best_of(own_spline)
+    c, C = best_of(scipy_spline)
+    print(f"    SplinePoseInterpolator, every beam: own {a:6.2f} s  RotationSpline {c:6.2f} s  ratio {c / a:5.2f}  "
+          f"point difference max {np.linalg.norm(A - C, axis=1).max() * 1e3:.3f} mm, mean "
+          f"{np.linalg.norm(A - C, axis=1).mean() * 1e3:.4f} mm")
+
+
+def kd_tree_rate(xyz: np.ndarray, n: int = 1_000_000) -> float:
+    """Queries per second of a cKDTree (all cores, k=1) built on n points of ``xyz``, queried with n others."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(0)
+    idx = rng.permutation(len(xyz))
+    ref, q = xyz[idx[:n]], xyz[idx[n:2 * n]] + rng.normal(scale=0.005, size=(min(n, len(xyz) - n), 3))
+    tree = cKDTree(ref)
+    t, _ = best_of(lambda: tree.query(q, k=1, workers=-1), 3)
+    return len(q) / t
+
+
+def speed(dataset: Path, work: Path) -> None:
+    """The wall time of `ctbench cloud DATASET --per-beam-poses` and its stages against the kd-tree baseline."""
+    import os
+    import subprocess
+
+    from eval.commands.cloud import run_cloud
+
+    out = work / "speed-cloud"
+    ctbench = Path(sys.executable).with_name("ctbench")
+    cmd = [str(ctbench), "cloud", str(dataset), "--out", str(out), "--per-beam-poses", "--force"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    t_cmd = time.perf_counter() - t0
+    xyz = __import__("slam.io.ply", fromlist=["read_cloud"]).read_cloud(out / "cloud.ply").xyz_m
+    qps = kd_tree_rate(xyz)
+    marks: list[tuple[str, float, float]] = []
+    t0 = time.perf_counter()
+    run = run_cloud(dataset, out, per_beam_poses=True, force=True,
+                    progress=lambda stage, f: marks.append((stage, f, time.perf_counter())))
+    t_lib = time.perf_counter() - t0
+    read_end = max(t for s, _, t in marks if s == "read")
+    w0 = min(t for s, f, t in marks if s == "write")
+    w1 = max(t for s, f, t in marks if s == "write")
+    tm = dict(run.result.meta["timings_s"])
+    survey = run.result.survey
+    t_pts, _ = best_of(survey.points_world, 1)
+    qps = 0.5 * (qps + kd_tree_rate(xyz))  # before and after: the load may change meanwhile
+    load = os.getloadavg()
+    rows = [("read", read_end - t0)] + [(k, v) for k, v in tm.items()] + \
+        [("write (cloud points, PLY, TUM, JSON)", w1 - w0), ("  of it: the cloud's points", t_pts)]
+    print(f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall (a fresh process; in this one "
+          f"{t_lib:.2f} s), load average {load[0]:.1f} / {load[1]:.1f}")
+    print(f"kd-tree baseline: {qps / 1e6:.2f} M queries/s (cKDTree, all cores, 1 M points of the cloud); "
+          f"the command costs {t_cmd * qps / 1e6:.1f} M kd-tree queries "
+          f"({t_cmd * qps / 0.75e6:.1f} s at the idle machine's 0.75 M queries/s)")
+    for name, sec in rows:
+        print(f"  {name:40s} {sec:7.2f} s  {sec / t_lib * 100:5.1f} %  {sec * qps / 1e6:6.2f} M queries")
+    s = run.result.sync
+    print(f"  sync: {s.rsi_delay_s * 1e3:.6f} ms +- {s.uncertainty_s * 1e3:.6f} ms ({s.method}), "
+          f"{run.n_points} points")
+
+
 def stats_mm(d: np.ndarray) -> str:
     return f"mean {d.mean() * 1e3:7.3f}  p99 {np.percentile(d, 99) * 1e3:7.3f}  max {d.max() * 1e3:7.3f} mm"
 
@@ -95,14 +218,26 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=None, help="dataset cache folder (default: a temporary one)")
     ap.add_argument("--sync-only", action="store_true", help="only the sync figures (skip the cloud statistics)")
+    ap.add_argument("--speed", type=Path, default=None, metavar="DATASET",
+                    help="only the time of `ctbench cloud DATASET --per-beam-poses` and its stages")
+    ap.add_argument("--interpolators", action="store_true",
+                    help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)")
     ap.add_argument("--no-whole-motion", action="store_true",
-                    help="sync without the whole-motion refinement (stages 1-3 only: the previous estimate)")
+                    help="sync without the whole-motion refinement (the standstills, end and stop fits only)")
     a = ap.parse_args()
     work = a.work or Path(tempfile.mkdtemp(prefix="bench_cloud_"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench_cloud: programs {a.programs}, time scale {a.time_scale}, datasets in {work}")
     sync_rows = []
-    opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole_motion=not a.no_whole_motion))
+    if a.speed is not None:
+        speed(a.speed, work)
+        return
+    if a.interpolators:
+        ds, _ = get_dataset(work, a.programs[0], a.time_scale, a.noise[0], a.seed)
+        print(f"{a.programs[0]} (noise {a.noise[0]}), --no-sync --per-beam-poses")
+        interpolator_figures(assemble(read_recording(ds), AssembleOptions(no_sync=True, per_beam_poses=True)).survey)
+        return
+    opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole=WholeMotionOptions(enabled=not a.no_whole_motion)))
     for prog in a.programs:
         for noise in a.noise:
             ds, t_sim = get_dataset(work, prog, a.time_scale, noise, a.seed)
@@ -140,12 +275,12 @@ def main() -> None:
             cl = sv.points_world()
             t_pts = time.perf_counter() - t0
             print(f"  trajectory vs truth (no sync): position max {dp.max() * 1e3:.4f} mm, rotation max {ang.max():.5f} deg")
-            print(f"  cloud per-beam (SLERP)  vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
+            print(f"  cloud per-beam (quaternion spline) vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
                   f"points_world {t_pts:.1f} s)")
             t0 = time.perf_counter()
             cc = cubic_cloud(sv)
             t_cub = time.perf_counter() - t0
-            print(f"  cloud per-beam (C2 spline) vs truth: {stats_mm(match(cc, truth))}  ({t_cub:.1f} s)")
+            print(f"  cloud per-beam (RotationSpline) vs truth: {stats_mm(match(cc, truth))}  ({t_cub:.1f} s)")
             js = rec.joints
             r36 = replace(rec, joints=JointStream(js.stamps_s + 0.036, js.q_rad, js.names))
             d36 = match(assemble(r36, AssembleOptions(per_beam_poses=True)).survey.points_world(), truth)

@@ -2,6 +2,12 @@
 
 Conventions: ``T_a_b`` maps points from frame b into frame a; rotations are matrices
 internally, quaternions only in files (x, y, z, w order as TUM and ROS use).
+
+Conversions go through :class:`scipy.spatial.transform.Rotation`. The interpolators are our own
+where scipy's are slower for what the pipeline asks of them (``benchmarks/bench_cloud.py
+--interpolators --programs multiline --noise default``: the 12,314 profile poses and 6.66 M beams
+of the full Multiline, numpy 2.4, scipy 1.17, 2 cores at a load average of 6: the ratios hold, the
+seconds are inflated); each docstring gives its figure.
 """
 
 from __future__ import annotations
@@ -35,6 +41,33 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     if T.ndim == 2:
         return p @ T[:3, :3].T + T[:3, 3]
     return np.einsum("pij,pj->pi", T[:, :3, :3], p) + T[:, :3, 3]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) cross-product matrices of vectors (..., 3): skew(v) @ x = v x x."""
+    v = np.asarray(v, dtype=float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1] = -v[..., 2]
+    S[..., 0, 2] = v[..., 1]
+    S[..., 1, 0] = v[..., 2]
+    S[..., 1, 2] = -v[..., 0]
+    S[..., 2, 0] = -v[..., 1]
+    S[..., 2, 1] = v[..., 0]
+    return S
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross products of (..., 3) arrays, broadcast.
+
+    The same values as ``np.cross``, 4.6 times faster on (200000, 3) rows (2.2 vs 10.0 ms; 5.1
+    times on 10000 rows, equal on 2 M rows where memory bounds both; numpy 2.4); ct-SLAM takes
+    these products of its point pairs every iteration.
+    """
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def quat_xyzw_from_R(R: np.ndarray) -> np.ndarray:
@@ -77,6 +110,10 @@ def interpolate_poses(stamps_s: np.ndarray, T: np.ndarray, t_s: np.ndarray) -> n
     """SLERP + linear interpolation of poses (N,4,4) given at increasing stamps (N,) to t_s (M,).
 
     ``t_s`` must lie within [stamps_s[0], stamps_s[-1]]; callers clamp or check. Returns (M,4,4).
+
+    Only the intervals asked for are converted: 1.3 times faster than scipy's ``Slerp`` at one time
+    per pose (37 vs 46 ms at 12,314 times) and 90 times at a few (0.30 vs 27 ms at 50 times:
+    ``Slerp`` converts every interval first); the two agree to 7e-16.
     """
     t_s = np.asarray(t_s, dtype=float)
     n = len(stamps_s)
@@ -104,6 +141,10 @@ def R_from_euler_xyz(a: np.ndarray) -> np.ndarray:
     """Inverse of :func:`euler_xyz_from_R`."""
     a = np.asarray(a, dtype=float)
     return Rotation.from_euler("XYZ", a.reshape(-1, 3)).as_matrix().reshape(a.shape[:-1] + (3, 3))
+
+
+# Exact cos / sin entries: Rotation.from_euler("x", a).as_matrix() goes through a quaternion and
+# differs by up to 2.2e-16; the simulated programs are built from these and keep their bytes.
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -135,7 +176,9 @@ class PoseInterpolator:
 
     Precomputes, once, the relative rotation vector w_k = log(R_k^T R_k+1) of every interval;
     a pose at fraction a of interval k is then R_k exp(a [w_k]x), t_k + a (t_k+1 - t_k), which is
-    exactly what :func:`interpolate_poses` computes, without a rotation conversion per query.
+    exactly what :func:`interpolate_poses` computes, without a rotation conversion per query:
+    2.9 times faster than ``Slerp(t).apply`` on the 6.66 M beams of the Multiline cloud (4.3 vs
+    12.7 s), the same points to 1e-14 m.
 
     Parameters
     ----------
@@ -211,6 +254,21 @@ class PoseInterpolator:
         return make_T(np.einsum("pij,pjk->pik", R, R_from_rotvec(w)), p)
 
 
+def _quat_rotation(qx, qy, qz, qw, R) -> None:
+    """Rotation matrix entries R[0..8] (row-major, arrays of the shape of qx) of the quaternions
+    (qx, qy, qz, qw), normalised on the way."""
+    s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
+    R[0] = 1 - s * (qy * qy + qz * qz)
+    R[1] = s * (qx * qy - qz * qw)
+    R[2] = s * (qx * qz + qy * qw)
+    R[3] = s * (qx * qy + qz * qw)
+    R[4] = 1 - s * (qx * qx + qz * qz)
+    R[5] = s * (qy * qz - qx * qw)
+    R[6] = s * (qx * qz - qy * qw)
+    R[7] = s * (qy * qz + qx * qw)
+    R[8] = 1 - s * (qx * qx + qy * qy)
+
+
 class SplinePoseInterpolator:
     """C2 interpolation of a pose sequence: cubic splines through the positions and through the
     unit quaternions (signs made continuous), the quaternion renormalised after evaluation.
@@ -220,6 +278,9 @@ class SplinePoseInterpolator:
     (a scanner 2 m from the wall on a wrist that accelerates). The splines are exact at the knots,
     C2 everywhere, and follow a smooth motion to O(h^4). Used for per-beam poses
     (:meth:`slam.types.Survey.points_world` and its inverse in :func:`slam.io.survey_io.read_survey`).
+    scipy's ``RotationSpline`` (C2 in rotation vectors, with a ``CubicSpline`` of the positions) is
+    another such interpolant, 6.0 times slower on the 6.66 M beams of the Multiline cloud (13.5 vs
+    2.3 s for :meth:`rays`); the two clouds differ by at most 0.006 mm.
 
     Parameters
     ----------
@@ -243,40 +304,84 @@ class SplinePoseInterpolator:
             q = q * sign[:, None]
         self._T0 = T[0]
         self._t0 = self.stamps_s[0]
-        if n == 1:
-            self._pos = self._quat = None
-        else:
-            x = self.stamps_s - self._t0
-            self._pos = CubicSpline(x, T[:, :3, 3], axis=0)
-            self._quat = CubicSpline(x, q, axis=0)
+        # one spline of (x y z qx qy qz qw): the same coefficients as one spline per quantity, one
+        # interval search per time
+        self._spline = None if n == 1 else CubicSpline(self.stamps_s - self._t0, np.concatenate([T[:, :3, 3], q], 1),
+                                                       axis=0)
 
     def _eval(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (M,3) and flat rotation matrices (M,9) at t_s."""
         t = np.asarray(t_s, dtype=float)
-        if self._pos is None:
+        if self._spline is None:
             return (np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy(),
                     np.broadcast_to(self._T0[:3, :3].reshape(9), (len(t), 9)).copy())
         x = np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0)
-        p = self._pos(x)
-        qx, qy, qz, qw = self._quat(x).T
-        s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)  # normalises the quaternion
-        R = np.empty((len(t), 9))
-        R[:, 0] = 1 - s * (qy * qy + qz * qz)
-        R[:, 1] = s * (qx * qy - qz * qw)
-        R[:, 2] = s * (qx * qz + qy * qw)
-        R[:, 3] = s * (qx * qy + qz * qw)
-        R[:, 4] = 1 - s * (qx * qx + qz * qz)
-        R[:, 5] = s * (qy * qz - qx * qw)
-        R[:, 6] = s * (qx * qz - qy * qw)
-        R[:, 7] = s * (qy * qz + qx * qw)
-        R[:, 8] = 1 - s * (qx * qx + qy * qy)
-        return p, R
+        v = self._spline(x)
+        q = np.ascontiguousarray(v[:, 3:].T)
+        R = np.empty((9, len(t)))  # entry-major: each entry written and read contiguously
+        _quat_rotation(q[0], q[1], q[2], q[3], R)
+        return v[:, :3], R.T
 
     def rays(self, t_s: np.ndarray, d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Origins (M,3) and world directions (M,3) of local vectors d_local (M,3) at times t_s (M,)."""
-        p, R = self._eval(t_s)
         d = np.asarray(d_local, dtype=float)
-        return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
+        t = np.asarray(t_s, dtype=float)
+        if self._spline is None or np.any(d[:, 2]):
+            p, R = self._eval(t)
+            return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
+        # vectors in the sensor's x-y plane (a laser profile): the rotation's third column is not needed
+        v = self._spline(np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0))
+        qx, qy, qz, qw = np.ascontiguousarray(v[:, 3:].T)
+        s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
+        out = np.empty((len(t), 3))
+        x, y = d[:, 0], d[:, 1]
+        out[:, 0] = (1 - s * (qy * qy + qz * qz)) * x + s * (qx * qy - qz * qw) * y
+        out[:, 1] = s * (qx * qy + qz * qw) * x + (1 - s * (qx * qx + qz * qz)) * y
+        out[:, 2] = s * (qx * qz - qy * qw) * x + s * (qy * qz + qx * qw) * y
+        return v[:, :3], out
+
+    def knot_rays(self, knots: np.ndarray, offsets_s: np.ndarray,
+                  d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and world directions, component first (3, n, B) each, of the local vectors
+        d_local (B, 3) at the times ``stamps_s[knots] + offsets_s`` (knots (n,), offsets (B,) >= 0):
+        every offset must lie inside its knot's interval (before the next knot), so that one cubic
+        per knot serves all offsets.
+
+        The profile-and-beam layout of a laser stream: the cubics are evaluated as one matrix
+        product of their coefficients with the powers of the offsets; the cloud of the 6.66 M
+        beams of Multiline takes 0.69 s of CPU this way, 0.92 s with :meth:`rays` at every beam
+        time (load 6). The offsets are exact where beam stamps at epoch magnitudes round at 0.24 µs:
+        the points agree to 1.2e-7 m.
+        """
+        k = np.asarray(knots, dtype=np.int64)
+        u = np.asarray(offsets_s, dtype=float)
+        d = np.asarray(d_local, dtype=float)
+        shape = (3, len(k), len(u))
+        if self._spline is None:
+            R = self._T0[:3, :3]
+            return (np.broadcast_to(self._T0[:3, 3, None, None], shape).copy(),
+                    np.broadcast_to((d @ R.T).T[:, None, :], shape).copy())
+        if len(k) and (k.min() < 0 or k.max() > len(self.stamps_s) - 2 or u.min() < 0
+                       or u.max() >= float(np.diff(self.stamps_s)[k].min())):
+            raise ValueError("SplinePoseInterpolator.knot_rays: an offset lies beyond its knot's interval")
+        U = u[None, :] ** np.arange(3, -1, -1)[:, None]  # (4, B): u^3, u^2, u, 1 (the PPoly order)
+        C = np.ascontiguousarray(self._spline.c[:, k, :].transpose(2, 1, 0))  # (7, n, 4)
+        V = C @ U  # (7, n, B)
+        qx, qy, qz, qw = V[3], V[4], V[5], V[6]
+        xx, yy, zz = qx * qx, qy * qy, qz * qz
+        xy, xz, yz, xw, yw, zw = qx * qy, qx * qz, qy * qz, qx * qw, qy * qw, qz * qw
+        s = 2.0 / (xx + yy + zz + qw * qw)
+        cols = [  # the rotation's columns, each (3, n, B), only those d_local uses
+            (1 - s * (yy + zz), s * (xy + zw), s * (xz - yw)),
+            (s * (xy - zw), 1 - s * (xx + zz), s * (yz + xw)),
+        ]
+        if np.any(d[:, 2]):
+            cols.append((s * (xz + yw), s * (yz - xw), 1 - s * (xx + yy)))
+        dw = np.zeros(shape)
+        for j, col in enumerate(cols):
+            for i in range(3):
+                dw[i] += col[i] * d[:, j]
+        return V[:3], dw
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(M, 4, 4) interpolated poses at t_s (clamped to the span)."""

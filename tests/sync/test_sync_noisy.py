@@ -12,26 +12,20 @@ import numpy as np
 import pytest
 
 import robots
-from eval.commands.simulate import build_sim_config
-from sim.simulate import simulate
 from slam.assemble import AssembleOptions, assemble
 from slam.io.bag import read_recording
-from slam.sync import SyncOptions, fit_whole_motion
+from slam.sync import WholeMotionOptions, fit_whole_motion
 
-from _sync_common import delayed
+from _sync_common import delayed, simulate_short
 
 CASES = {"x": 17.3, "circle": 36.0, "multiline": 100.0}
 
 
 @pytest.fixture(scope="module")
 def noisy(tmp_path_factory):
-    base = tmp_path_factory.mktemp("sync_noisy")
     out = {}
-    for prog in CASES:
-        d = base / prog
-        simulate(build_sim_config(prog, seed=11, time_scale=0.1, noise="default"), d)
-        truth = json.loads((d / "dataset.json").read_text())["truth"]
-        out[prog] = (read_recording(d), truth)
+    for prog, d in simulate_short(tmp_path_factory.mktemp("sync_noisy"), CASES, seed=11, noise="default").items():
+        out[prog] = (read_recording(d), json.loads((d / "dataset.json").read_text())["truth"])
     return out
 
 
@@ -58,7 +52,8 @@ def test_whole_motion_converges_from_a_few_ms_off(noisy):
     T_bs = arm.fk(js.q_rad) @ rec.T_flange_sensor
     mv = truth["moving_interval_s"]
     true = truth["arm_behind_laser_s"]
-    wf = fit_whole_motion(rec.profiles, js.stamps_s, T_bs, true + 6e-3, (mv[0] - 0.3, mv[1] + 0.3), SyncOptions())
+    wf = fit_whole_motion(rec.profiles, js.stamps_s, T_bs, true + 6e-3, (mv[0] - 0.3, mv[1] + 0.3),
+                          WholeMotionOptions())
     assert wf is not None and wf.converged
     assert abs(wf.delta_s - true) < 1e-3
     assert 0 < wf.sigma_s < 1e-3 and np.isfinite(wf.scale_m)
