@@ -42,6 +42,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slam import se3
+from slam.arrays import true_runs
 from slam.ctslam import geometry as geo
 from slam.ctslam.lum import _ranges, register_metascans
 from slam.ctslam.normals import estimate_normals
@@ -157,14 +158,8 @@ def unconstrained_stretches(pairs_per_profile: np.ndarray, stamps_rel_s: np.ndar
     hi = np.searchsorted(stamps_rel_s, stamps_rel_s + td / 2, side="right")
     span = np.maximum(stamps_rel_s[np.maximum(hi - 1, 0)] - stamps_rel_s[lo], td / 2)
     rate = (c[hi] - c[lo]) / span
-    bad = rate < min_per_s
     out = []
-    if not bad.any():
-        return out
-    edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-    starts = np.nonzero(edges == 1)[0]
-    stops = np.nonzero(edges == -1)[0]
-    for s, e in zip(starts, stops):
+    for s, e in true_runs(rate < min_per_s):
         out.append({"first_profile": int(s), "last_profile": int(e - 1),
                     "t_start_s": float(stamps_rel_s[s]), "t_end_s": float(stamps_rel_s[e - 1]),
                     "min_pairs_per_s": float(rate[s:e].min())})

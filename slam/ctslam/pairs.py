@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from slam import se3
 from slam.types import Profiles
 
 
@@ -142,22 +143,14 @@ def per_profile_subset(ps: PointSet, n_per_profile: int) -> np.ndarray:
     return np.nonzero(keep)[0]
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(a.shape)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
-
-
 def _small_rotate(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     """exp([w]x) v for small rotation vectors w (P, 3) (rad): v + w x v + (w x (w x v)) / 2.
 
     The error is |w|^3 |v| / 6: for the rotation between two profiles 20 ms apart (< 1 deg even
     for a fast wrist roll) below 1e-6 |v|.
     """
-    wv = _cross(w, v)
-    return v + wv + 0.5 * _cross(w, wv)
+    wv = se3.cross(w, v)
+    return v + wv + 0.5 * se3.cross(w, wv)
 
 
 def world_points(T: np.ndarray, ps: PointSet) -> np.ndarray:
@@ -173,8 +166,6 @@ def world_points(T: np.ndarray, ps: PointSet) -> np.ndarray:
         return np.einsum("pij,pj->pi", R, u) + t
     N = len(T)
     nxt = np.minimum(ps.profile + 1, N - 1)
-    from slam import se3  # local: only needed with per-beam poses
-
     Rrel = np.einsum("nji,njk->nik", T[:-1, :3, :3], T[1:, :3, :3])  # R_i^T R_{i+1}
     wrel = np.concatenate([se3.rotvec_from_R(Rrel), np.zeros((1, 3))])
     w = wrel[ps.profile] * ps.alpha[:, None]
