@@ -104,6 +104,7 @@ class SlamReport:
     unconstrained: list[dict] = field(default_factory=list)
     input_jumps: list[int] = field(default_factory=list)
     metascan_check: dict = field(default_factory=dict)
+    turn_thresholds_deg_s: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     wall_s: dict = field(default_factory=dict)
 
@@ -164,6 +165,21 @@ def unconstrained_stretches(pairs_per_profile: np.ndarray, stamps_rel_s: np.ndar
                     "t_start_s": float(stamps_rel_s[s]), "t_end_s": float(stamps_rel_s[e - 1]),
                     "min_pairs_per_s": float(rate[s:e].min())})
     return out
+
+
+MIN_TURNING_DEG_S = 1.0
+"""A survey whose median turn rate is below this (deg/s) does not turn: the relative turn
+thresholds of the pairs are off (every profile then sees through nearly one scan plane)."""
+
+
+def turn_thresholds(turn_deg_s: np.ndarray, pairs) -> tuple[float, float]:
+    """The turn rates (deg/s) above which profiles give pair targets and below which the scan-line
+    test applies: the absolute settings, or the relative ones times the survey's median turn rate
+    (0: off)."""
+    med = float(np.median(turn_deg_s))
+    rel = med if med >= MIN_TURNING_DEG_S else 0.0
+    return (max(pairs.target_min_turn_deg_s, pairs.target_min_turn_rel * rel),
+            max(pairs.tangent_max_turn_deg_s, pairs.tangent_max_turn_rel * rel))
 
 
 def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, members: np.ndarray,
@@ -303,8 +319,11 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
     turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
     turn_deg_s = np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
-    if params.pairs.target_min_turn_deg_s > 0:
-        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > params.pairs.target_min_turn_deg_s]
+    target_turn, tangent_turn = turn_thresholds(turn_deg_s, params.pairs)
+    report.turn_thresholds_deg_s = {"median_turn": float(np.median(turn_deg_s)), "targets_min": target_turn,
+                                    "scan_line_max": tangent_turn}
+    if target_turn > 0:
+        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > target_turn]
         if len(tgt_idx) == 0:
             raise SlamError(f"pairs.target_min_turn_deg_s={params.pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
                             f"faster than that, so no point can be a pair target (lower it or set it to 0)")
@@ -312,9 +331,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     tangents = None
     if params.pairs.by_orientation and params.pairs.tangent_max_angle_deg > 0:
         tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
-        if params.pairs.tangent_max_turn_deg_s > 0:
+        if tangent_turn > 0:
             # the scan-line test only where the scanner hardly turns
-            tangents[(turn_deg_s > params.pairs.tangent_max_turn_deg_s)[ps.profile[used]]] = np.nan
+            tangents[(turn_deg_s > tangent_turn)[ps.profile[used]]] = np.nan
     ps, X0 = ps.subset(used), X0[used]
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0

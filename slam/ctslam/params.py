@@ -137,6 +137,11 @@ class PairOptions(_Options):
     tangent_max_turn_deg_s: float = Field(
         0.0, ge=0, description="... only where the input trajectory turns slower than this, deg/s (0: everywhere)"
     )
+    tangent_max_turn_rel: float = Field(
+        0.0, ge=0,
+        description="... or slower than this fraction of the survey's median turn rate (0: off; off too if the "
+        "survey hardly turns, correct.MIN_TURNING_DEG_S)",
+    )
     tangent_all_targets: bool = Field(
         False, description="the scan-line test for every target, not only horizontal ones"
     )
@@ -145,6 +150,11 @@ class PairOptions(_Options):
         description="pair targets only among the points of profiles where the input trajectory turns faster than "
         "this, deg/s (0: all): where the scanner hardly turns, a target's neighbourhood is spread by the "
         "translation alone and its normal carries the trajectory's errors; the points there still pair as queries",
+    )
+    target_min_turn_rel: float = Field(
+        0.0, ge=0,
+        description="... or faster than this fraction of the survey's median turn rate (0: off; off too if the "
+        "survey hardly turns, correct.MIN_TURNING_DEG_S)",
     )
 
 

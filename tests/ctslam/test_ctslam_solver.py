@@ -93,3 +93,52 @@ def test_band_solve_is_exact_and_two_level_helps():
     r = np.random.default_rng(1).normal(size=n)
     np.testing.assert_allclose(band.solve(r), np.linalg.solve(B, r), rtol=1e-8, atol=1e-12)
     assert two.K >= 2
+
+
+def test_block_cg_solves_every_column_like_one_solve_each():
+    from slam.ctslam.semirigid import block_pcg
+
+    A, b, parts = _system(N=60, P=800, accel=(0.01, 0.003))
+    rng = np.random.default_rng(2)
+    B = np.column_stack([b, rng.normal(size=len(b)), np.zeros(len(b))])  # a zero column stays zero
+    band = BandPreconditioner(parts.diag[1:], parts.sub[1:], parts.sub2[1:])
+    X, its, conv = block_pcg(A, B, band.solve, np.array([1e-10, 1e-10, 1e-10]), 2000)
+    Ad = A.toarray()
+    exact = np.linalg.solve(Ad, B)
+    # each column to its own tolerance on the residual (the error is the residual times the condition)
+    res = np.linalg.norm(Ad @ X - B, axis=0)
+    assert np.all(res[:2] <= 1e-10 * np.linalg.norm(B[:, :2], axis=0)), res
+    np.testing.assert_allclose(X, exact, atol=1e-4 * np.abs(exact).max())
+    assert conv.all() and its[2] == 0
+    # a looser tolerance for one column stops it earlier, the others go on
+    _, its2, _ = block_pcg(A, B[:, :2], band.solve, np.array([1e-10, 1e-2]), 2000)
+    assert its2[1] < its2[0]
+
+
+def test_knot_system_is_the_projection_of_the_profile_system():
+    from slam.ctslam.semirigid import KnotMap
+
+    N = 57
+    A, b, parts = _system(N=N, P=600, accel=(0.01, 0.003))
+    stamps = 0.02 * np.arange(N)
+    km = KnotMap.build(stamps, 0.1)
+    assert km.K == 13 and km.P.shape == (6 * (N - 1), 6 * (km.K - 1))
+    Ak, bk, kparts = km.reduce(A, b)
+    P = km.P.toarray()
+    np.testing.assert_allclose(Ak.toarray(), P.T @ A.toarray() @ P, atol=1e-9 * np.abs(A.toarray()).max())
+    np.testing.assert_allclose(bk, P.T @ b, atol=1e-12 * np.abs(b).max())
+    # the band of the knot system, as the preconditioner takes it (entry 0 = the fixed knot)
+    D = _banded_dense(kparts.diag[1:], kparts.sub[1:], kparts.sub2[1:])
+    band = np.abs(np.subtract.outer(np.arange(6 * (km.K - 1)) // 6, np.arange(6 * (km.K - 1)) // 6)) <= 2
+    np.testing.assert_allclose(D, np.where(band, Ak.toarray(), 0.0), atol=1e-9 * np.abs(D).max())
+    # every profile's step is the linear interpolation in time of its two knots' steps
+    xk = np.random.default_rng(0).normal(size=6 * (km.K - 1))
+    xp = km.expand(xk).reshape(N - 1, 6)
+    knots = np.vstack([np.zeros(6), xk.reshape(-1, 6)])  # knot 0 (the first profile's time) is fixed
+    for i in (1, 5, 23, N - 1):
+        f = stamps[i] / 0.1
+        k = min(int(np.floor(f)), km.K - 2)
+        np.testing.assert_allclose(xp[i - 1], (1 - (f - k)) * knots[k] + (f - k) * knots[k + 1], atol=1e-12)
+    # solved on the knots, the step is the least-squares step restricted to piecewise-linear corrections
+    xk_s, _ = solve_system(Ak, bk, kparts, "cg", 1e-12, 2000, 0)
+    np.testing.assert_allclose(xk_s, np.linalg.solve(P.T @ A.toarray() @ P, P.T @ b), rtol=1e-6, atol=1e-12)
