@@ -387,8 +387,10 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
     use_means = params.pairs.means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
-    sig = {"pair": params.pairs.sigma_m, "vel_m": params.prior.vel_sigma_m, "vel_rad": params.prior.vel_sigma_rad,
-           "acc_m": params.prior.acc_sigma_m, "acc_rad": params.prior.acc_sigma_rad}
+    # the sigmas of the pairs (one) and of the priors (one per world axis); the estimation changes them
+    sig = {"pair": params.pairs.sigma_m, "vel_m": np.full(3, params.prior.vel_sigma_m),
+           "vel_rad": np.full(3, params.prior.vel_sigma_rad), "acc_m": np.full(3, params.prior.acc_sigma_m),
+           "acc_rad": np.full(3, params.prior.acc_sigma_rad)}
     use_accel = params.prior.acc_sigma_m > 0 and params.prior.acc_sigma_rad > 0
     floors = {"vel_m": params.prior.vel_min_m, "vel_rad": params.prior.vel_min_rad, "acc_m": params.prior.acc_min_m,
               "acc_rad": params.prior.acc_min_rad, "pair": 1e-4}
@@ -546,7 +548,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         if knots is not None:
             x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
         vce_info = {}
-        sig_used = dict(sig)
+        sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in sig.items()}
         if do_vce and params.pairs.metric == "plane":
             from slam.ctslam.vce import PriorJacobians, estimate_components
 
@@ -562,13 +564,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             e_pairs = np.einsum("pi,pi->p", nq, Xq - Xt)
             pri = PriorJacobians.at(T, T_input, stamps_rel, jumps)
             est = estimate_components(pJ, e_pairs, pi, pj, xN, Zp, Yn, pri, sig, use_accel)
-            if params.prior.lever_m > 0:
-                from slam.ctslam.vce import tie_rotations
-
-                est = tie_rotations(est, params.prior.lever_m)
             for g, ge in est.items():
                 if g in params.prior.groups:
-                    sig[g] = max(ge.sigma_new, floors[g])
+                    sig[g] = np.maximum(ge.sigma_new, floors[g]) if g != "pair" else max(float(ge.sigma_new), floors[g])
             vce_info = {g: ge.as_dict() for g, ge in est.items()}
             vce_info["t_s"] = time.perf_counter() - t_v
         t1 = time.perf_counter()

@@ -184,11 +184,6 @@ class PriorOptions(_Options):
     estimate_from: int = Field(0, ge=0, description="first semi-rigid iteration whose solve re-estimates them")
     probes: int = Field(4, ge=1, description="random probe vectors of the trace estimates")
     probe_tol: float = Field(1e-6, gt=0, description="relative residual of the probes' solves")
-    lever_m: float = Field(
-        0.0, ge=0,
-        description="estimate translation and rotation of each order as one component, sigma_rad = sigma_m / lever "
-        "(0: apart), m",
-    )
     vel_min_m: float = Field(1e-5, gt=0, description="smallest first-order sigma the estimation may choose, m/sqrt(s)")
     vel_min_rad: float = Field(1e-6, gt=0, description="... rad/sqrt(s)")
     acc_min_m: float = Field(1e-6, gt=0, description="smallest second-order sigma, m/s^1.5")

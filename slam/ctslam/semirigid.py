@@ -196,6 +196,13 @@ def input_jumps(T0: np.ndarray, jump_m: float, jump_rad: float) -> np.ndarray:
     return ((dv > jump_m) if jump_m > 0 else False) | ((dw > jump_rad) if jump_rad > 0 else False)
 
 
+def axis_weights(sigma_m, sigma_rad) -> np.ndarray:
+    """(6,) inverse variances of a prior's translation and rotation residual components (world x,
+    y, z), from one sigma each or one per axis ((3,) arrays)."""
+    return np.concatenate([np.broadcast_to(1.0 / np.asarray(sigma_m, dtype=float) ** 2, (3,)),
+                           np.broadcast_to(1.0 / np.asarray(sigma_rad, dtype=float) ** 2, (3,))])
+
+
 def _links(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray):
     """Per link i -> i+1: the deviation r (N-1, 6) of the world-frame motion from the input's and
     its Jacobians Jn (w.r.t. delta_{i+1}) and Jp (w.r.t. delta_i), (N-1, 6, 6) each; dt (N-1,)."""
@@ -236,7 +243,7 @@ def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_
     """
     N = len(T)
     r, Jn, Jp, dt = _links(T, T0, stamps_s)
-    Wd = np.concatenate([np.full(3, 1 / sigma_m**2), np.full(3, 1 / sigma_rad**2)])
+    Wd = axis_weights(sigma_m, sigma_rad)
     W = Wd[None, :] / dt[:, None]  # (N-1, 6)
     if cut is not None and np.any(cut):
         W = W * np.where(cut, JUMP_WEIGHT, 1.0)[:, None]
@@ -287,7 +294,7 @@ def accel_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: fl
     Jb = Jp[1:] * b[:, None, None] - Jn[:-1] * a[:, None, None]  # ... / d delta_{i+1}
     Jc = Jn[1:] * b[:, None, None]  # ... / d delta_{i+2}
     tau = 0.5 * (dt[:-1] + dt[1:])
-    Wd = np.concatenate([np.full(3, 1 / sigma_m**2), np.full(3, 1 / sigma_rad**2)])
+    Wd = axis_weights(sigma_m, sigma_rad)
     W = Wd[None, :] / tau[:, None]
     if cut is not None and np.any(cut):
         W = W * np.where(cut[:-1] | cut[1:], JUMP_WEIGHT, 1.0)[:, None]

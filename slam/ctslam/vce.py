@@ -106,22 +106,24 @@ def pair_rows(pJ: np.ndarray, pi: np.ndarray, pj: np.ndarray, x: np.ndarray) -> 
 
 @dataclass(frozen=True)
 class GroupEstimate:
-    """One group's figures at one iteration: residual square sum (at unit variance), redundancy,
-    observations, the variance used and the one estimated."""
+    """One group's figures at one iteration, per world axis for the prior groups ((3,) arrays) and
+    scalars for the pairs: residual square sum at unit variance, redundancy, observations, the
+    sigma used and the one estimated."""
 
-    omega: float
-    redundancy: float
+    omega: np.ndarray
+    redundancy: np.ndarray
     n: int
-    sigma_used: float
-    sigma_new: float
+    sigma_used: np.ndarray
+    sigma_new: np.ndarray
 
     def as_dict(self) -> dict:
-        return {"omega": self.omega, "redundancy": self.redundancy, "n": self.n, "sigma_used": self.sigma_used,
-                "sigma_new": self.sigma_new}
+        return {"omega": np.atleast_1d(self.omega).tolist(), "redundancy": np.atleast_1d(self.redundancy).tolist(),
+                "n": self.n, "sigma_used": np.atleast_1d(self.sigma_used).tolist(),
+                "sigma_new": np.atleast_1d(self.sigma_new).tolist()}
 
 
 def estimate_components(pJ: np.ndarray, e: np.ndarray, pi: np.ndarray, pj: np.ndarray, x: np.ndarray,
-                        Z: np.ndarray, Y: np.ndarray, prior: PriorJacobians, sigmas: dict[str, float],
+                        Z: np.ndarray, Y: np.ndarray, prior: PriorJacobians, sigmas: dict,
                         use_accel: bool) -> dict[str, GroupEstimate]:
     """New variance components from one solve.
 
@@ -132,21 +134,22 @@ def estimate_components(pJ: np.ndarray, e: np.ndarray, pi: np.ndarray, pj: np.nd
     x : (N, 6) the step (profile 0: zeros).
     Z, Y : (N, 6, K) the probe vectors and N^-1 applied to them (profile 0: zeros).
     prior : the prior's Jacobians at the linearisation point.
-    sigmas : the standard deviations used in this solve, keys :data:`GROUPS`.
+    sigmas : the standard deviations used in this solve, keys :data:`GROUPS`; the pairs' a scalar,
+        the priors' one per world axis ((3,), or a scalar for all three).
     use_accel : whether the second-order prior is part of the system.
 
     Returns
     -------
-    {group: GroupEstimate}.
+    {group: GroupEstimate}: the pairs as one component, each prior group per world axis (its
+    translation or rotation residual's x, y, z component).
     """
     K = Z.shape[2]
     out: dict[str, GroupEstimate] = {}
     v = e + pair_rows(pJ, pi, pj, x)
     dz, dy = pair_rows(pJ, pi, pj, Z), pair_rows(pJ, pi, pj, Y)
-    s = sigmas["pair"]
+    s = float(sigmas["pair"])
     t = float(np.einsum("pk,pk->", dz, dy)) / (K * s * s)
-    omega = float(v @ v)
-    out["pair"] = _group(omega, len(v) - t, len(v), s)
+    out["pair"] = _group(np.float64(v @ v), np.float64(len(v) - t), len(v), np.float64(s))
     w1, w2 = prior.unit_weights()
     n1, n2 = prior.counts()
     v1 = prior.first(x, True)
@@ -157,32 +160,17 @@ def estimate_components(pJ: np.ndarray, e: np.ndarray, pi: np.ndarray, pj: np.nd
         z2, y2 = prior.second(Z, False), prior.second(Y, False)
         groups += [("acc_m", slice(0, 3), v2, z2, y2, w2, n2), ("acc_rad", slice(3, 6), v2, z2, y2, w2, n2)]
     for name, sl, vv, zz, yy, w, n in groups:
-        s = sigmas[name]
-        omega = float(np.einsum("n,ni,ni->", w, vv[:, sl], vv[:, sl]))
-        t = float(np.einsum("n,nik,nik->", w, zz[:, sl], yy[:, sl])) / (K * s * s)
-        out[name] = _group(omega, n - t, n, s)
+        s = np.broadcast_to(np.asarray(sigmas[name], dtype=float), (3,))
+        omega = np.einsum("n,ni,ni->i", w, vv[:, sl], vv[:, sl])
+        t = np.einsum("n,nik,nik->i", w, zz[:, sl], yy[:, sl]) / (K * s * s)
+        out[name] = _group(omega, (n // 3) - t, n // 3, s)
     return out
 
 
-def tie_rotations(est: dict[str, GroupEstimate], lever_m: float) -> dict[str, GroupEstimate]:
-    """Estimate each prior order's translation and rotation as one group, the rotation's sigma
-    being the translation's over ``lever_m`` (a rotation theta moves a point lever_m away by
-    lever_m theta): the pooled residuals (rotation scaled by the lever) and redundancies."""
-    out = dict(est)
-    for order in ("vel", "acc"):
-        gm, gr = est.get(f"{order}_m"), est.get(f"{order}_rad")
-        if gm is None or gr is None:
-            continue
-        omega = gm.omega + lever_m**2 * gr.omega
-        pooled = _group(omega, gm.redundancy + gr.redundancy, gm.n + gr.n, gm.sigma_used)
-        out[f"{order}_m"] = pooled
-        out[f"{order}_rad"] = GroupEstimate(gr.omega, gr.redundancy, gr.n, gr.sigma_used, pooled.sigma_new / lever_m)
-    return out
-
-
-def _group(omega: float, redundancy: float, n: int, sigma_used: float) -> GroupEstimate:
-    # a redundancy near zero (the group's residuals are all explained by the unknowns) carries no
-    # information about its variance: keep the one used
-    if redundancy <= 1e-3 * max(n, 1):
-        return GroupEstimate(omega, redundancy, n, sigma_used, sigma_used)
-    return GroupEstimate(omega, redundancy, n, sigma_used, float(np.sqrt(omega / redundancy)))
+def _group(omega, redundancy, n: int, sigma_used) -> GroupEstimate:
+    # a redundancy near zero (the component's residuals are all explained by the unknowns) carries
+    # no information about its variance: keep the one used
+    omega, redundancy, sigma_used = (np.asarray(a, dtype=float) for a in (omega, redundancy, sigma_used))
+    ok = redundancy > 1e-3 * max(n, 1)
+    new = np.where(ok, np.sqrt(np.maximum(omega, 0.0) / np.where(ok, redundancy, 1.0)), sigma_used)
+    return GroupEstimate(omega, redundancy, n, sigma_used, new)

@@ -8,7 +8,7 @@ import pytest
 from slam import se3
 from slam.ctslam import geometry as geo
 from slam.ctslam.semirigid import SystemParts, accel_terms, assemble, data_terms, smoothness_terms
-from slam.ctslam.vce import PriorJacobians, estimate_components, tie_rotations
+from slam.ctslam.vce import PriorJacobians, estimate_components
 
 SIG = {"pair": 0.01, "vel_m": 0.003, "vel_rad": 0.0005, "acc_m": 0.01, "acc_rad": 0.001}
 
@@ -29,14 +29,18 @@ def _problem(N=90, P=2500, seed=0):
     return t, T0, T, pi, pj, Xq, Xt, nq
 
 
+def _or(s, big):
+    return big if s is None else np.where(np.isnan(np.asarray(s, dtype=float)), big, s)
+
+
 def _normal_matrix(t, T0, T, pi, pj, Xq, Xt, nq, sig):
     """The dense normal matrix and rhs; a sigma of None leaves its group out."""
     N = len(T)
     w = 0.0 if sig["pair"] is None else 1 / sig["pair"] ** 2
     dd, rd, oij, oH = data_terms(Xq, Xt, pi, pj, w, N, "plane", nq)
     big = 1e12
-    ds, sub, rs, _ = smoothness_terms(T, T0, t, sig["vel_m"] or big, sig["vel_rad"] or big)
-    da, sa, s2, ra, _ = accel_terms(T, T0, t, sig["acc_m"] or big, sig["acc_rad"] or big)
+    ds, sub, rs, _ = smoothness_terms(T, T0, t, _or(sig["vel_m"], big), _or(sig["vel_rad"], big))
+    da, sa, s2, ra, _ = accel_terms(T, T0, t, _or(sig["acc_m"], big), _or(sig["acc_rad"], big))
     A, b = assemble(SystemParts(dd + ds + da, sub + sa, oij, oH, rd + rs + ra, s2))
     return A.toarray(), b
 
@@ -72,13 +76,21 @@ def test_hutchinson_redundancies_match_the_exact_traces():
         Ag, _ = _normal_matrix(*prob, {**nothing, g: SIG[g]})
         tr = float(np.trace(Ainv @ (Ag - A0)))
         total += tr
-        exact_r = est[g].n - tr
-        assert est[g].redundancy == pytest.approx(exact_r, abs=0.05 * est[g].n), g
+        n_all = est[g].n * (1 if g == "pair" else 3)
+        exact_r = n_all - tr
+        assert float(np.sum(est[g].redundancy)) == pytest.approx(exact_r, abs=0.05 * n_all), g
     # the shares of all groups add up to the number of unknowns
     assert total == pytest.approx(6 * (N - 1), rel=1e-6)
+    # and one world axis of one prior group on its own
+    for g, axis in (("vel_m", 2), ("acc_rad", 0)):
+        alone = np.full(3, np.nan)
+        alone[axis] = SIG[g]
+        Ag, _ = _normal_matrix(*prob, {**nothing, g: alone})
+        exact_r = est[g].n - float(np.trace(Ainv @ (Ag - A0)))
+        assert est[g].redundancy[axis] == pytest.approx(exact_r, abs=0.05 * est[g].n), (g, axis)
 
 
-def test_a_group_with_no_redundancy_keeps_its_sigma_and_tied_rotations():
+def test_each_component_is_its_square_sum_over_its_redundancy():
     prob = _problem(N=40, P=800, seed=3)
     t, T0, T, pi, pj, Xq, Xt, nq = prob
     N = len(T)
@@ -92,12 +104,8 @@ def test_a_group_with_no_redundancy_keeps_its_sigma_and_tied_rotations():
     e = np.einsum("pi,pi->p", nq, Xq - Xt)
     est = estimate_components(pJ, e, pi, pj, pad(x), pad(Z), pad(Y), PriorJacobians.at(T, T0, t, None), SIG, True)
     for g, ge in est.items():
-        assert ge.sigma_used == SIG[g]
-        if ge.redundancy > 1e-3 * ge.n:
-            assert ge.sigma_new == pytest.approx(np.sqrt(ge.omega / ge.redundancy))
-    tied = tie_rotations(est, 2.0)
-    for order in ("vel", "acc"):
-        m, r = est[f"{order}_m"], est[f"{order}_rad"]
-        pooled = np.sqrt((m.omega + 4.0 * r.omega) / (m.redundancy + r.redundancy))
-        assert tied[f"{order}_m"].sigma_new == pytest.approx(pooled)
-        assert tied[f"{order}_rad"].sigma_new == pytest.approx(pooled / 2.0)
+        np.testing.assert_allclose(ge.sigma_used, SIG[g])
+        ok = ge.redundancy > 1e-3 * ge.n
+        np.testing.assert_allclose(ge.sigma_new[ok], np.sqrt(ge.omega[ok] / ge.redundancy[ok]))
+        np.testing.assert_allclose(ge.sigma_new[~ok], np.broadcast_to(SIG[g], np.shape(ge.sigma_new))[~ok])
+    assert est["vel_m"].sigma_new.shape == (3,) and np.ndim(est["pair"].sigma_new) == 0
