@@ -85,6 +85,13 @@ class ScannerError(CtbenchError):
     """Bad input to the scanner model (shapes, non-unit directions, unresolved bias)."""
 
 
+def profile_chunks(n_profiles: int, n_beams: int) -> list[slice]:
+    """The chunks of whole profiles (about :data:`CHUNK_RAYS` rays each) that
+    :meth:`Lms141Model.measure` casts and models one after the other."""
+    rows = max(1, CHUNK_RAYS // max(n_beams, 1))
+    return [slice(n0, min(n_profiles, n0 + rows)) for n0 in range(0, n_profiles, rows)] if n_profiles * n_beams else []
+
+
 def beam_angles_rad() -> np.ndarray:
     """(541,) float64 beam angles in the sensor frame, counter-clockwise about +z from +x, radians."""
     return ANGLE_MIN_RAD + np.arange(N_BEAMS) * ANGLE_INCREMENT_RAD
@@ -301,6 +308,21 @@ class RayCaster:
         d32 = np.empty(d.shape, np.float32)
         np.copyto(d32, d, casting="unsafe")
         return self._run(o32, d32, output=1)
+
+    def _cast_rows(self, o: np.ndarray, d: np.ndarray, sl: slice) -> tuple[np.ndarray, np.ndarray, dict]:
+        oc = np.ascontiguousarray(o[sl]).reshape(-1, 3)
+        dc = np.ascontiguousarray(d[sl]).reshape(-1, 3)
+        return oc, dc, self._embree(oc, dc)
+
+    def cast_profiles(self, origins_m: np.ndarray, dirs: np.ndarray) -> list:
+        """Embree's answers for whole profiles (N, B, 3) as :meth:`Lms141Model.measure` takes
+        them (``hits``), chunk by chunk of :func:`profile_chunks`; embreex releases the GIL, so
+        this can run in a thread while another chunk is modelled."""
+        o = np.asarray(origins_m, dtype=np.float64)
+        d = np.asarray(dirs, dtype=np.float64)
+        if d.ndim != 3 or o.shape != d.shape:
+            raise ScannerError(f"RayCaster.cast_profiles: origins {o.shape} and dirs {d.shape}, need two (N, B, 3)")
+        return [self._cast_rows(o, d, sl) for sl in profile_chunks(d.shape[0], d.shape[1])]
 
     def cast_refined(self, o: np.ndarray, d: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -523,7 +545,7 @@ class Lms141Model:
         return Lms141Model(self.noise, float(bias_m))
 
     def measure(self, caster: RayCaster, origins_m: np.ndarray, dirs: np.ndarray,
-                rng: np.random.Generator) -> ScanBatch:
+                rng: np.random.Generator, hits: list | None = None) -> ScanBatch:
         """Measure N whole profiles.
 
         Parameters
@@ -535,6 +557,8 @@ class Lms141Model:
             b+1 of the same profile (used for mixed pixels).
         rng : numpy Generator; the same state gives the same output. Each noise part draws from its
             own child stream, so switching one part off leaves the others' draws unchanged.
+        hits : embree's answers for these rays, ``caster.cast_profiles(origins_m, dirs)`` (cast
+            beforehand, e.g. in another thread); None casts them here. The output is the same.
 
         Returns
         -------
@@ -568,13 +592,12 @@ class Lms141Model:
         face_out = np.empty((N, B), np.int64)
         mixed_out = np.zeros((N, B), bool)
         drop_out = np.zeros((N, B), bool)
-        rows = max(1, CHUNK_RAYS // max(B, 1))
-        chunks = [slice(n0, min(N, n0 + rows)) for n0 in range(0, N, rows)] if N * B else []
+        chunks = profile_chunks(N, B)
+        if hits is not None and len(hits) != len(chunks):
+            raise ScannerError(f"Lms141Model.measure: {len(hits)} cast chunks for {len(chunks)} profile chunks")
 
         def cast(sl: slice):
-            oc = np.ascontiguousarray(o[sl]).reshape(-1, 3)
-            dc = np.ascontiguousarray(d[sl]).reshape(-1, 3)
-            return oc, dc, caster._embree(oc, dc)
+            return caster._cast_rows(o, d, sl)
 
         def finish(sl: slice, oc, dc, res) -> None:
             n = sl.stop - sl.start
@@ -584,7 +607,10 @@ class Lms141Model:
                            g_mix, g_drop, g_range, g_int,
                            ranges[sl], intens[sl], truth[sl], mixed_out[sl], drop_out[sl])
 
-        if caster.overlap and len(chunks) > 1:
+        if hits is not None:
+            for sl, h in zip(chunks, hits):
+                finish(sl, *h)
+        elif caster.overlap and len(chunks) > 1:
             # cast chunk k+1 in a worker thread while chunk k becomes measurements here; the
             # random streams are only used in this thread, in chunk order: same output
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="embree") as pool:

@@ -8,8 +8,10 @@ Every beam is cast from the sensor pose at its own time (the arm moves during th
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -24,7 +26,7 @@ from robots.mount import default_T_flange_sensor, perturb_mount
 from scenes import load_scene
 from sim import lms141
 from sim.clocks import ClockConfig, laser_times, sample_rsi
-from sim.execute import execute
+from sim.execute import ArmTruth, start_execution
 from sim.programs import Program, plan
 from slam import se3
 from slam.io.bag import write_ros1_bag
@@ -36,6 +38,9 @@ from slam.types import JointStream, PoseStream, Profiles, Trajectory
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float], None]
+
+#: beams per block of the ray computation (its temporaries stay in the cache)
+RAYS_BLOCK = 32768
 
 
 class SimConfig(BaseModel):
@@ -76,6 +81,10 @@ class SimResult:
     n_points: int
     duration_s: float
     timings_s: dict[str, float] = field(default_factory=dict)
+    """Wall time (s) of the main thread's stages; with the arm in a child process ``execute`` is
+    the child's run, which overlaps ``scan`` and ``arm_wait`` (the scan waiting for the arm)."""
+    wall_s: float = 0.0
+    """Wall time of the whole simulation, seconds."""
 
 
 class _PoseTrack(se3.PoseInterpolator):
@@ -85,6 +94,32 @@ class _PoseTrack(se3.PoseInterpolator):
         """Origins (P,3) and world directions (P,3) of sensor-frame directions (P,3) at times t (P,)."""
         k, a = self.index(t)
         return super().rays(k, a, d_sensor)
+
+
+class _TrackWindow(se3.PoseInterpolator):
+    """Rows [k0, k0 + len) of the true sensor poses of a uniformly sampled truth of n rows.
+
+    Interval and fraction of a time are computed as :class:`_PoseTrack` computes them on the
+    whole truth (same origin, step and clipping), so that a window gives the same bytes for the
+    times it covers; the laser is simulated window by window while the arm still runs.
+    """
+
+    def __init__(self, stamps_s: np.ndarray, T: np.ndarray, k0: int, n_total: int, t0_s: float, dt_s: float):
+        super().__init__(stamps_s, T)
+        self._k0, self._n, self._t0, self._dt = int(k0), int(n_total), float(t0_s), float(dt_s)
+
+    def global_index(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Interval (M,) in the whole truth and fraction (M,), as ``_PoseTrack.index``."""
+        x = (np.asarray(t_s, dtype=float) - self._t0) / self._dt
+        k = np.clip(np.floor(x).astype(np.int64), 0, self._n - 2)
+        return k, np.clip(x - k, 0.0, 1.0)
+
+    def index(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k, a = self.global_index(t_s)
+        return k - self._k0, a
+
+    def rays(self, k_global: np.ndarray, a: np.ndarray, d_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return super().rays(k_global - self._k0, a, d_sensor)
 
 
 def _versions() -> dict[str, str]:
@@ -101,16 +136,17 @@ def _versions() -> dict[str, str]:
 class SimData:
     """A simulated recording in memory, before it is written.
 
-    truth : the arm's actual joint angles at the controller rate; track : the true sensor pose
-    at any time; t_first_s : (N,) true first-beam time of every profile (simulation time);
-    truth_points_m (P,3) with truth_profile, truth_beam (P,): noise-free hit of every valid beam.
+    truth : the arm's actual joint angles at the controller rate; t_first_s : (N,) true
+    first-beam time of every profile (simulation time); truth_points_m (P,3) with truth_profile,
+    truth_beam (P,): noise-free hit of every valid beam; T_flange_sensor_true : (4, 4) the
+    mount the laser was simulated with. ``track`` (built on first use) gives the true sensor
+    pose at any time.
     """
 
     cfg: SimConfig
     arm_name: str
     scene_name: str
-    truth: object
-    track: _PoseTrack
+    truth: ArmTruth
     t_first_s: np.ndarray
     profiles: Profiles
     joints: JointStream
@@ -119,20 +155,40 @@ class SimData:
     truth_points_m: np.ndarray
     truth_profile: np.ndarray
     truth_beam: np.ndarray
+    T_flange_sensor_true: np.ndarray
     meta: dict
     timings_s: dict
 
+    @functools.cached_property
+    def track(self) -> _PoseTrack:
+        """True sensor poses at the controller rate, interpolated to any time (SLERP + linear)."""
+        arm = load_arm(self.cfg.robot)
+        return _PoseTrack(self.truth.stamps_s, arm.fk(self.truth.q_rad) @ self.T_flange_sensor_true)
 
-def run_simulation(cfg: SimConfig, progress: Progress | None = None) -> SimData:
-    """Simulate one recording in memory (see :func:`simulate`, which also writes it)."""
-    timings: dict[str, float] = {}
-    tick = time.perf_counter()
 
-    def lap(name: str) -> None:
-        nonlocal tick
+class _Timer:
+    """Wall time per stage of the main thread (a stage may be entered several times)."""
+
+    def __init__(self) -> None:
+        self.s: dict[str, float] = {}
+        self._tick = time.perf_counter()
+
+    def lap(self, name: str) -> None:
         now = time.perf_counter()
-        timings[name] = round(now - tick, 3)
-        tick = now
+        self.s[name] = self.s.get(name, 0.0) + now - self._tick
+        self._tick = now
+
+    def rounded(self) -> dict[str, float]:
+        return {k: round(v, 3) for k, v in self.s.items()}
+
+
+def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: bool | None = None) -> SimData:
+    """Simulate one recording in memory (see :func:`simulate`, which also writes it).
+
+    ``parallel``: run the arm (pybullet) in a child process while the laser is simulated here
+    (None: when :func:`sim.execute.can_run_in_child`). The result is the same either way.
+    """
+    clock = _Timer()
 
     def report(stage: str, frac: float) -> None:
         if progress is not None:
@@ -140,69 +196,49 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None) -> SimData:
 
     master = np.random.SeedSequence(cfg.seed)
     _rng_reserved, rng_clock, rng_noise, rng_bias = (np.random.default_rng(s) for s in master.spawn(4))
-    scene = load_scene(cfg.scene, seed=cfg.seed)
     arm = load_arm(cfg.robot)
-    lap("setup")
+    clock.lap("setup")
 
     # 1. plan and solve the program
     path = plan(cfg.program, cfg.time_scale, cfg.plan_rate_hz)
     q_plan = robot_ik.solve_path(arm, path.T_base_flange, arm.home_q_rad, path.stamps_s)
-    lap("ik")
+    clock.lap("ik")
     report("plan", 1.0)
 
-    # 2. execute in pybullet; the actual joint angles are the truth
-    truth = execute(arm, path.stamps_s, q_plan, rate_hz=cfg.control_rate_hz,
-                    progress=lambda f: report("execute", f))
-    lap("execute")
-
-    T_fs_nominal = default_T_flange_sensor()
-    err = np.asarray(cfg.calib_error, dtype=float)
-    T_fs_true = perturb_mount(T_fs_nominal, np.concatenate([err[:3], np.radians(err[3:])]))
-    track = _PoseTrack(truth.stamps_s, arm.fk(truth.q_rad) @ T_fs_true)
-    lap("fk")
-
-    # 3. the laser: every beam from the pose at its own time
-    angles = lms141.beam_angles_rad()
-    B = len(angles)
-    d_s = lms141.beam_directions_sensor()
-    beam_dt = lms141.BEAM_DT_S
-    t_first, laser_stamps = laser_times(truth.stamps_s[-1], (B - 1) * beam_dt, cfg.clocks, rng_clock)
-    N = len(t_first)
-    model = lms141.Lms141Model.from_rng(cfg.noise, rng_bias)
-    caster = lms141.RayCaster(scene)
-    ranges = np.empty((N, B), np.float32)
-    intens = np.empty((N, B), np.float32)
-    pts_chunks, prof_chunks, beam_chunks = [], [], []
-    chunk_seeds = rng_noise.integers(0, 2**63 - 1, size=(N + cfg.chunk_profiles - 1) // cfg.chunk_profiles)
-    d_tile = np.tile(d_s, (cfg.chunk_profiles, 1))
-    for c, n0 in enumerate(range(0, N, cfg.chunk_profiles)):
-        n1 = min(N, n0 + cfg.chunk_profiles)
-        tb = (t_first[n0:n1, None] + np.arange(B)[None, :] * beam_dt).ravel()
-        o, d = track.rays(tb, d_tile[: (n1 - n0) * B])
-        batch = model.measure(caster, o.reshape(n1 - n0, B, 3), d.reshape(n1 - n0, B, 3),
-                              np.random.default_rng(int(chunk_seeds[c])))
-        ranges[n0:n1] = batch.ranges_m
-        intens[n0:n1] = batch.intensities
-        r_true = batch.true_ranges_m.ravel()
-        ok = np.isfinite(r_true)
-        pts_chunks.append(o[ok] + d[ok] * r_true[ok][:, None])
-        nn, bb = np.divmod(np.nonzero(ok)[0], B)
-        prof_chunks.append((nn + n0).astype(np.int32))
-        beam_chunks.append(bb.astype(np.int32))
-        report("scan", n1 / N)
-    lap("scan")
+    # 2. execute in pybullet (the actual joint angles are the truth), 3. the laser: every beam
+    # from the pose at its own time, window by window of the truth as the arm produces it
+    with start_execution(arm, path.stamps_s, q_plan, cfg.control_rate_hz, parallel=parallel,
+                         progress=lambda f: report("execute", f)) as run:
+        clock.lap("execute" if not run.parallel else "arm_start")
+        scene = load_scene(cfg.scene, seed=cfg.seed)
+        T_fs_nominal = default_T_flange_sensor()
+        err = np.asarray(cfg.calib_error, dtype=float)
+        T_fs_true = perturb_mount(T_fs_nominal, np.concatenate([err[:3], np.radians(err[3:])]))
+        t_truth = run.stamps_s
+        angles = lms141.beam_angles_rad()
+        B = len(angles)
+        beam_dt = lms141.BEAM_DT_S
+        t_first, laser_stamps = laser_times(t_truth[-1], (B - 1) * beam_dt, cfg.clocks, rng_clock)
+        model = lms141.Lms141Model.from_rng(cfg.noise, rng_bias)
+        # with the arm on the other core, one thread here; else the cast overlaps the noise model
+        caster = lms141.RayCaster(scene, overlap=not run.parallel)
+        clock.lap("setup")
+        scan = _scan(cfg, arm, run, T_fs_true, t_first, model, caster, rng_noise, clock, report)
+        truth = run.result()
+        clock.lap("arm_wait" if run.parallel else "scan")
+    arm_wall_s = run.wall_s
 
     # 4. RSI stream, tool poses by direct kinematics with the nominal model (as the RSI handler)
     rsi = sample_rsi(truth.stamps_s, truth.q_rad, cfg.clocks, rng_clock)
     joints = JointStream(rsi.stamps_s, rsi.q_rad, arm.joint_names)
     tool = PoseStream(rsi.stamps_s, arm.fk(rsi.q_rad))
-    profiles = Profiles(stamps_s=laser_stamps, ranges_m=ranges, intensities=intens, angles_rad=angles,
+    profiles = Profiles(stamps_s=laser_stamps, ranges_m=scan.ranges, intensities=scan.intens, angles_rad=angles,
                         beam_dt_s=beam_dt, range_min_m=lms141.RANGE_MIN_M, range_max_m=lms141.RANGE_MAX_M)
-    truth_traj = Trajectory(laser_stamps, track.poses(t_first))
-    pts = np.concatenate(pts_chunks) if pts_chunks else np.empty((0, 3))
+    truth_traj = Trajectory(laser_stamps, scan.T_first)
+    N = len(t_first)
     t0m, t1m = path.moving_interval_s
     moving = (t_first >= t0m) & (t_first + (B - 1) * beam_dt <= t1m)
-    lap("streams")
+    clock.lap("streams")
 
     off = cfg.clocks.laser_clock_offset_s
     meta = {
@@ -213,7 +249,7 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None) -> SimData:
         "config": cfg.model_dump(mode="json"),
         "scene": scene.name,
         "counts": {"profiles": int(N), "profiles_moving": int(moving.sum()), "joint_samples": int(len(joints)),
-                   "points": int(len(pts)), "beams": int(B)},
+                   "points": int(len(scan.points)), "beams": int(B)},
         "truth": {
             "T_flange_sensor": T_fs_true,
             "rsi_delay_s": cfg.clocks.rsi_delay_s,
@@ -226,23 +262,129 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None) -> SimData:
         },
         "versions": _versions(),
     }
-    cat = (lambda xs: np.concatenate(xs) if xs else np.empty(0, np.int32))
-    return SimData(cfg=cfg, arm_name=arm.name, scene_name=scene.name, truth=truth, track=track, t_first_s=t_first,
-                   profiles=profiles, joints=joints, tool=tool, truth_trajectory=truth_traj, truth_points_m=pts,
-                   truth_profile=cat(prof_chunks), truth_beam=cat(beam_chunks), meta=meta, timings_s=timings)
+    timings = clock.rounded()
+    if run.parallel and arm_wall_s is not None:
+        timings["execute"] = round(arm_wall_s, 3)  # in the child, overlapping the scan
+    return SimData(cfg=cfg, arm_name=arm.name, scene_name=scene.name, truth=truth, t_first_s=t_first,
+                   profiles=profiles, joints=joints, tool=tool, truth_trajectory=truth_traj, truth_points_m=scan.points,
+                   truth_profile=scan.profile, truth_beam=scan.beam, T_flange_sensor_true=T_fs_true, meta=meta,
+                   timings_s=timings)
+
+
+@dataclass(frozen=True)
+class _Scan:
+    """The laser's output: ranges, intensities (N, B), the first-beam poses (N, 4, 4), truth points."""
+
+    ranges: np.ndarray
+    intens: np.ndarray
+    T_first: np.ndarray
+    points: np.ndarray
+    profile: np.ndarray
+    beam: np.ndarray
+
+
+def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, model: lms141.Lms141Model,
+          caster: lms141.RayCaster, rng_noise: np.random.Generator, clock: _Timer, report) -> _Scan:
+    """Every profile, in chunks of ``cfg.chunk_profiles`` (each with its own seeded stream).
+
+    With ``caster.overlap`` a worker thread computes the rays of the next chunk and casts them
+    while this thread turns the current one into measurements (numpy and embreex release the
+    GIL); the random streams are used here only, in chunk order: the same output either way.
+    """
+    t_truth = run.stamps_s
+    n_truth = len(t_truth)
+    t0, dt = float(t_truth[0]), float(t_truth[1] - t_truth[0])
+    d_s = lms141.beam_directions_sensor()
+    B = len(d_s)
+    N = len(t_first)
+    ranges = np.empty((N, B), np.float32)
+    intens = np.empty((N, B), np.float32)
+    T_first = np.empty((N, 4, 4))
+    pts_chunks, prof_chunks, beam_chunks = [], [], []
+    starts = list(range(0, N, cfg.chunk_profiles))
+    chunk_seeds = rng_noise.integers(0, 2**63 - 1, size=len(starts))
+    d_tile = np.tile(d_s, (cfg.chunk_profiles, 1))
+    beam_offsets = np.arange(B)[None, :] * lms141.BEAM_DT_S
+    threaded = caster.overlap and len(starts) > 1
+
+    def geometry(c: int):
+        """The truth window of chunk c (waiting for the arm if needed) and its beams' intervals."""
+        n0 = starts[c]
+        n1 = min(N, n0 + cfg.chunk_profiles)
+        tb = (t_first[n0:n1, None] + beam_offsets).ravel()
+        x = (tb - t0) / dt  # the interval of every beam as _PoseTrack.index finds it on the whole truth
+        k = np.clip(np.floor(x).astype(np.int64), 0, n_truth - 2)
+        a = np.clip(x - k, 0.0, 1.0)
+        k0, k1 = int(k.min()), int(k.max()) + 2
+        clock.lap("scan")
+        q = run.rows(k1)[k0:k1]
+        clock.lap("arm_wait")
+        win = _TrackWindow(t_truth[k0:k1], arm.fk(q) @ T_fs_true, k0, n_truth, t0, dt)
+        T_first[n0:n1] = win.poses(t_first[n0:n1])
+        return n0, n1, win, k, a
+
+    def cast(g):
+        """Origins and directions of every beam of a chunk (and embree's hits when threaded)."""
+        n0, n1, win, k, a = g
+        m = (n1 - n0) * B
+        o, d = np.empty((m, 3)), np.empty((m, 3))
+        for s0 in range(0, m, RAYS_BLOCK):  # blocks whose temporaries stay in the cache
+            sl = slice(s0, min(m, s0 + RAYS_BLOCK))
+            o[sl], d[sl] = win.rays(k[sl], a[sl], d_tile[sl])
+        o, d = o.reshape(n1 - n0, B, 3), d.reshape(n1 - n0, B, 3)
+        return n0, n1, o, d, caster.cast_profiles(o, d) if threaded else None
+
+    def finish(c: int, n0: int, n1: int, o: np.ndarray, d: np.ndarray, hits) -> None:
+        batch = model.measure(caster, o, d, np.random.default_rng(int(chunk_seeds[c])), hits=hits)
+        ranges[n0:n1] = batch.ranges_m
+        intens[n0:n1] = batch.intensities
+        r_true = batch.true_ranges_m.ravel()
+        ok = np.flatnonzero(np.isfinite(r_true))
+        o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+        pts_chunks.append(np.take(o, ok, axis=0) + np.take(d, ok, axis=0) * np.take(r_true, ok)[:, None])
+        nn, bb = np.divmod(ok, B)
+        prof_chunks.append((nn + n0).astype(np.int32))
+        beam_chunks.append(bb.astype(np.int32))
+        report("scan", n1 / N)
+
+    if threaded:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rays") as pool:
+            nxt = pool.submit(cast, geometry(0))
+            for c in range(len(starts)):
+                cur = nxt.result()
+                if c + 1 < len(starts):
+                    nxt = pool.submit(cast, geometry(c + 1))
+                finish(c, *cur)
+    else:
+        for c in range(len(starts)):
+            finish(c, *cast(geometry(c)))
+    cat = (lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype))
+    pts = np.concatenate(pts_chunks) if pts_chunks else np.empty((0, 3))
+    return _Scan(ranges, intens, T_first, pts, cat(prof_chunks, np.int32), cat(beam_chunks, np.int32))
 
 
 def write_dataset(data: SimData, out: Path | str, force: bool = False) -> None:
-    """Write ``data`` as a dataset folder (DESIGN.md, Files), atomically."""
+    """Write ``data`` as a dataset folder (DESIGN.md, Files), atomically.
+
+    The truth files are written in a second thread while the bag is (the bag's serialisation
+    holds the GIL; the PLY's copies and writes mostly do not).
+    """
     with atomic_output_dir(Path(out), force) as tmp:
-        write_ros1_bag(tmp / "recording.bag", data.profiles, data.joints, data.tool)
         (tmp / "truth").mkdir()
-        write_tum(tmp / "truth" / "trajectory.tum", data.truth_trajectory)
-        write_truth_points(tmp / "truth" / "points.ply", data.truth_points_m, data.truth_profile, data.truth_beam)
+
+        def truth_files() -> None:
+            write_truth_points(tmp / "truth" / "points.ply", data.truth_points_m, data.truth_profile, data.truth_beam)
+            write_tum(tmp / "truth" / "trajectory.tum", data.truth_trajectory)
+
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="truth-files") as pool:
+            side = pool.submit(truth_files)
+            write_ros1_bag(tmp / "recording.bag", data.profiles, data.joints, data.tool)
+            side.result()
         write_json(tmp / "dataset.json", data.meta)
 
 
-def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Progress | None = None) -> SimResult:
+def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Progress | None = None,
+             parallel: bool | None = None) -> SimResult:
     """Simulate one recording and write the dataset folder ``out`` (see DESIGN.md, Files).
 
     Parameters
@@ -251,6 +393,8 @@ def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Pro
     out : dataset folder; written atomically (a temporary sibling renamed at the end).
     force : replace an existing ``out``.
     progress : optional callback (stage name, fraction done of that stage).
+    parallel : run the arm in a child process while the laser is simulated (None: when the
+        process may and there is a second core); the same bytes either way.
 
     Raises
     ------
@@ -259,13 +403,15 @@ def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Pro
     """
     out = Path(out)
     check_output_dir(out, force)  # fail before minutes of work, not after
-    data = run_simulation(cfg, progress)
+    t_start = time.perf_counter()
+    data = run_simulation(cfg, progress, parallel=parallel)
     t0 = time.perf_counter()
     write_dataset(data, out, force)
-    timings = {**data.timings_s, "write": round(time.perf_counter() - t0, 3)}
+    now = time.perf_counter()
+    timings = {**data.timings_s, "write": round(now - t0, 3)}
     c = data.meta["counts"]
     log.info("simulated %s: %d profiles, %d points in %.1f s", cfg.program.name, c["profiles"], c["points"],
-             sum(timings.values()))
+             now - t_start)
     return SimResult(out_dir=out, n_profiles=c["profiles"], n_profiles_moving=c["profiles_moving"],
                      n_joint_samples=c["joint_samples"], n_points=c["points"],
-                     duration_s=float(data.truth.stamps_s[-1]), timings_s=timings)
+                     duration_s=float(data.truth.stamps_s[-1]), timings_s=timings, wall_s=round(now - t_start, 3))

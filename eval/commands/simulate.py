@@ -68,7 +68,7 @@ def register(app: typer.Typer) -> None:
                                rsi_jitter_ms, rsi_quantum_deg, calib_error, noise, param)
         with stage_progress() as cb:
             res = simulate(cfg, out, force=force, progress=cb)
-        wall = sum(res.timings_s.values())
+        wall = res.wall_s
         echo(f"simulated {cfg.program.name}: {res.n_profiles} profiles ({res.n_profiles_moving} moving), "
              f"{res.n_points} points, {res.n_joint_samples} RSI samples, {res.duration_s:.1f} s recorded "
              f"in {wall:.1f} s wall")

@@ -131,6 +131,16 @@ def test_same_seed_gives_the_same_bytes_and_another_seed_does_not(tmp_path):
     assert (a / "recording.bag").read_bytes() != (c / "recording.bag").read_bytes()
 
 
+def test_the_arm_in_a_child_process_or_in_this_one_gives_the_same_bytes(tmp_path):
+    cfg = build_sim_config("multiline", time_scale=0.1, seed=2, rsi_jitter_ms=0.2)
+    a, b = tmp_path / "child", tmp_path / "here"
+    ra = simulate(cfg, a, parallel=True)
+    rb = simulate(cfg, b, parallel=False)
+    assert "arm_wait" in ra.timings_s and rb.timings_s["arm_wait"] == 0.0
+    for f in ("recording.bag", "truth/points.ply", "truth/trajectory.tum", "dataset.json"):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
 def test_calibration_error_moves_the_true_mount_but_the_recording_keeps_the_nominal_one():
     from robots.mount import default_T_flange_sensor
 
