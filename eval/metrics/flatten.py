@@ -1,0 +1,98 @@
+"""Flattening metric results into the ``metrics.json`` keys."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from eval.metrics.cloud import C2CResult
+from eval.metrics.quality import MapQuality
+from eval.metrics.stats import Stats
+from eval.metrics.trajectory import ApeResult, RpeResult, TrajectoryErrors
+from eval.metrics.truth import SurfaceDistances, TruthPointErrors
+
+
+_DEG = 180.0 / math.pi
+
+
+def _put_stats(out: dict, prefix: str, st: Stats, unit: str, factor: float = 1.0, count: str = "n") -> None:
+    for name in ("max", "mean", "median", "rmse", "p95", "p99", "std", "min"):
+        out[f"{prefix}_{name}_{unit}"] = getattr(st, name) * factor
+    out[f"{prefix}_{count}"] = st.n
+
+
+def metrics_to_dict(
+    *,
+    trajectory: TrajectoryErrors | None = None,
+    ape_result: ApeResult | None = None,
+    rpe_result: RpeResult | None = None,
+    cloud: C2CResult | None = None,
+    truth_points: TruthPointErrors | None = None,
+    truth_surface: SurfaceDistances | None = None,
+    quality: MapQuality | None = None,
+    prefix: str = "",
+) -> dict[str, float | int | str | None]:
+    """Flatten results into ``{"section.name_stat_unit": value}`` (degrees for angles).
+
+    Sections: ``trajectory.`` (position_error, orientation_error, viewing_angle, per-axis
+    x/y/z/roll/pitch/yaw_error), ``ape.``, ``rpe.``, ``cloud.`` (c2c_*), ``truth.``
+    (point_error_*, surface_distance_*), ``map.`` (entropy, plane variance). ``prefix`` is put
+    before every key (e.g. "input." for the distorted survey).
+    """
+    out: dict[str, Any] = {}
+    if trajectory is not None:
+        t = trajectory
+        _put_stats(out, "trajectory.position_error", t.position, "m")
+        _put_stats(out, "trajectory.orientation_error", t.orientation, "deg", _DEG)
+        _put_stats(out, "trajectory.viewing_angle", t.viewing, "deg", _DEG)
+        for key, st in t.axes.items():
+            name, unit = key.rsplit("_", 1)
+            if unit == "rad":
+                _put_stats(out, f"trajectory.{name}_error", st, "deg", _DEG)
+            else:
+                _put_stats(out, f"trajectory.{name}_error", st, unit)
+        out["trajectory.matched_by"] = t.matched_by
+        out["trajectory.profiles"] = int(len(t.stamps_s))
+    if ape_result is not None:
+        _put_stats(out, "ape.translation", ape_result.translation, "m")
+        _put_stats(out, "ape.rotation", ape_result.rotation, "deg", _DEG)
+        out["ape.aligned"] = bool(ape_result.aligned)
+    if rpe_result is not None:
+        _put_stats(out, "rpe.translation", rpe_result.translation, "m")
+        _put_stats(out, "rpe.rotation", rpe_result.rotation, "deg", _DEG)
+        out["rpe.delta"] = rpe_result.delta
+        out["rpe.delta_unit"] = rpe_result.delta_unit
+        out["rpe.all_pairs"] = bool(rpe_result.all_pairs)
+    if cloud is not None:
+        _put_stats(out, "cloud.c2c", cloud.stats, "m", count="points")
+        out["cloud.c2c_beyond_max_points"] = cloud.n_beyond
+        out["cloud.c2c_max_distance_m"] = cloud.max_distance_m
+        out["cloud.c2c_local_model"] = cloud.local_model
+        out["cloud.c2c_subsample_step"] = cloud.step
+    if truth_points is not None:
+        _put_stats(out, "truth.point_error", truth_points.stats, "m", count="points")
+        out["truth.point_error_unmatched_points"] = truth_points.n_unmatched
+    if truth_surface is not None:
+        _put_stats(out, "truth.surface_distance", truth_surface.stats, "m", count="points")
+        out["truth.surface_distance_subsampled"] = bool(truth_surface.subsampled)
+    if quality is not None:
+        out["map.mean_map_entropy"] = quality.mean_map_entropy
+        out["map.mean_plane_variance_m2"] = quality.mean_plane_variance_m2
+        out["map.radius_m"] = quality.radius_m
+        out["map.min_neighbors"] = quality.min_neighbors
+        out["map.points_evaluated"] = quality.n_evaluated
+        out["map.points_solitary"] = quality.n_solitary
+        out["map.query_step"] = quality.query_step
+        out["map.cloud_step"] = quality.cloud_step
+    clean: dict[str, Any] = {}
+    for k, v in out.items():
+        if isinstance(v, (float, np.floating)) and not math.isfinite(float(v)):
+            v = None  # JSON has no NaN; null says "not defined" (e.g. no points)
+        elif isinstance(v, np.floating):
+            v = float(v)
+        elif isinstance(v, np.integer):
+            v = int(v)
+        clean[prefix + k] = v
+    return clean

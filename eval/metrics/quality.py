@@ -1,0 +1,138 @@
+"""Map quality without a reference: mean map entropy and mean plane variance."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from eval.metrics.stats import subsample_indices
+from slam.errors import InputError
+
+
+@dataclass(frozen=True)
+class MapQuality:
+    """Mean map entropy and mean plane variance (Razlaw et al. 2015).
+
+    mean_map_entropy : mean over evaluated points of h(p) = 0.5 ln |2 pi e Sigma(p)|, Sigma the
+        covariance of the points within ``radius_m`` (lower = crisper map; unit: nats, relative
+        to metres).
+    mean_plane_variance_m2 : mean over the same points of the smallest eigenvalue of Sigma(p), m^2.
+    n_evaluated : query points (every ``query_step``-th point); n_solitary of them had at most
+        ``min_neighbors`` neighbours in the cloud (or a degenerate covariance) and are left out;
+        n_used remain.
+    cloud_step : the covariances use every ``cloud_step``-th point of the cloud (see
+        :func:`map_quality`; covariances of surface patches do not depend on the sampling density).
+    """
+
+    mean_map_entropy: float
+    mean_plane_variance_m2: float
+    radius_m: float
+    min_neighbors: int
+    n_evaluated: int
+    n_used: int
+    n_solitary: int
+    query_step: int
+    cloud_step: int
+
+
+def _local_covariances(q: np.ndarray, tree: cKDTree, cloud: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Neighbour count (m,) and covariance (m, 3, 3) of the cloud points within radius of q (m, 3)."""
+    m = len(q)
+    # sparse neighbour lists as arrays (no Python list per point)
+    pairs = cKDTree(q).sparse_distance_matrix(tree, radius_m, output_type="ndarray")
+    i = pairs["i"].astype(np.int64)
+    nb = cloud[pairs["j"]] - q[i]  # centred on the query point: no cancellation in E[xx^T] - mu mu^T
+    n = np.bincount(i, minlength=m).astype(float)
+    s1 = np.stack([np.bincount(i, weights=nb[:, a], minlength=m) for a in range(3)], axis=1)
+    s2 = np.empty((m, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            s2[:, a, b] = s2[:, b, a] = np.bincount(i, weights=nb[:, a] * nb[:, b], minlength=m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = s1 / n[:, None]
+        cov = s2 / n[:, None, None] - np.einsum("ki,kj->kij", mu, mu)
+    return n, cov
+
+
+def map_quality(
+    xyz_m: np.ndarray,
+    *,
+    radius_m: float = 0.3,
+    min_neighbors: int = 15,
+    max_query_points: int | None = 20_000,
+    max_cloud_points: int | None = 4_000_000,
+    target_neighbors: int | None = 512,
+    cloud_step: int | None = None,
+    chunk: int = 2_000,
+) -> MapQuality:
+    """Mean map entropy (MME) and mean plane variance (MPV) of a cloud (P, 3) without reference.
+
+    Definitions from J. Razlaw, D. Droeschel, D. Holz, S. Behnke, "Evaluation of registration
+    methods for sparse 3D laser scans", ECMR 2015 (also the AIS-Bonn / Autoware
+    ``mean_map_entropy`` tool: radius 0.3 m, a point needs more than 15 neighbours, the
+    normalised covariance Sigma = 1/n sum (p - mu)(p - mu)^T, entropy 0.5 ln det(2 pi e Sigma)).
+    MPV here is the mean smallest eigenvalue of Sigma(p) (the variance of the patch along its
+    normal); the tool's "plane variance" variant (mean distance of the farthest quarter of the
+    points to a RANSAC plane) is not reproduced.
+
+    Cost control, reported in the result: the scores are averaged over every k-th point
+    (``max_query_points``); neighbour counts (the solitary test) use the whole cloud (up to
+    ``max_cloud_points``); the covariances use every ``cloud_step``-th point, the step chosen so
+    that a median neighbourhood keeps about ``target_neighbors`` points (None: all), because a
+    dense scan has thousands of points within 0.3 m and the covariance of a sampled surface
+    patch does not depend on the sampling density. Neighbourhoods left with fewer than 10
+    sampled points are computed from the whole cloud. The sampling biases the entropy slightly
+    low (log det of an estimated covariance: about -0.02 at 512 points, measured on a Multiline
+    cloud), so compare clouds at the same ``cloud_step``: pass the step of one result as
+    ``cloud_step`` (a stride over the input points) to evaluate another cloud the same way.
+    """
+    xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
+    if len(xyz) == 0:
+        raise InputError("map_quality: empty cloud")
+    qi = subsample_indices(len(xyz), max_query_points)
+    ci = subsample_indices(len(xyz), max_cloud_points)
+    cloud = xyz[ci]
+    tree = cKDTree(cloud, balanced_tree=False)
+    q_all = xyz[qi]
+    counts = np.asarray(tree.query_ball_point(q_all, radius_m, return_length=True, workers=-1), dtype=np.int64)
+    cstride = int(ci[1] - ci[0]) if len(ci) > 1 else 1
+    step = 1
+    if cloud_step is not None:
+        step = max(1, int(round(cloud_step / cstride)))
+    elif target_neighbors:
+        med = float(np.median(counts[counts > min_neighbors])) if np.any(counts > min_neighbors) else 0.0
+        step = max(1, int(med // target_neighbors))
+    sub = cloud[::step]
+    tree_sub = tree if step == 1 else cKDTree(sub, balanced_tree=False)
+    ent = np.full(len(qi), np.nan)
+    pv = np.full(len(qi), np.nan)
+    for s in range(0, len(qi), chunk):
+        sl = slice(s, min(s + chunk, len(qi)))
+        q = q_all[sl]
+        n, cov = _local_covariances(q, tree_sub, sub, radius_m)
+        redo = np.nonzero((counts[sl] > min_neighbors) & (n < 10))[0] if step > 1 else np.zeros(0, np.int64)
+        if len(redo):
+            _, cov[redo] = _local_covariances(q[redo], tree, cloud, radius_m)
+        ok = counts[sl] > min_neighbors
+        if np.any(ok):
+            c = cov[ok]
+            sign, logdet = np.linalg.slogdet(2.0 * math.pi * math.e * c)
+            good = sign > 0
+            lam = np.linalg.eigvalsh(c)[:, 0]
+            ent[sl][ok] = np.where(good, 0.5 * logdet, np.nan)
+            pv[sl][ok] = np.where(good, np.maximum(lam, 0.0), np.nan)
+    used = np.isfinite(ent)
+    return MapQuality(
+        mean_map_entropy=float(ent[used].mean()) if np.any(used) else float("nan"),
+        mean_plane_variance_m2=float(pv[used].mean()) if np.any(used) else float("nan"),
+        radius_m=float(radius_m),
+        min_neighbors=int(min_neighbors),
+        n_evaluated=int(len(qi)),
+        n_used=int(used.sum()),
+        n_solitary=int(len(qi) - used.sum()),
+        query_step=int(qi[1] - qi[0]) if len(qi) > 1 else 1,
+        cloud_step=int(step * cstride),
+    )
