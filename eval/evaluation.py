@@ -10,18 +10,27 @@ survey:
 - ``trajectory.*``, ``ape.*``, ``rpe.*``: the estimate's trajectory against the primary one;
 - ``cloud.*``: C2C of the estimate's cloud to the primary cloud (truth points or the reference
   survey's cloud);
-- ``truth.*`` (truth only): per-point error against the truth point of the same (profile, beam)
-  and the distance to the truth surface (the scene mesh, when it can be rebuilt);
+- ``truth.*`` (truth only): per-point error against the truth point of the same (profile, beam),
+  over the beams the simulator did not flag as mixed pixels (``truth.point_error_all_*`` over
+  every point; ``truth.mixed_pixel_share``, ``truth.dropout_share``), and the distance to the
+  truth surface (the scene mesh, when it can be rebuilt);
 - ``map.*``: mean map entropy / plane variance of the estimate (no reference needed);
 - ``input.*``: the same for the input (distorted) survey when given, so that the report can put
   distorted and corrected side by side; ``reference.*``: against the reference survey when a
   truth is the primary one.
+
+Speed: a survey is read as its trajectory, profile ids and stored cloud (:func:`read_survey_cloud`;
+the cloud file holds the points the survey's poses give, so nothing is recomputed); the truth is
+matched by a table of (profile, beam); the C2C kd-tree is built once and queried in its own
+order; map quality and the surface distance run in a second thread beside the C2C.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Mapping
@@ -35,9 +44,13 @@ from slam.types import PointCloud, Survey, Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvaluateOptions", "Truth", "Evaluation", "load_truth", "evaluate", "evaluate_dirs", "EvaluateDirsResult"]
+__all__ = ["EvaluateOptions", "Truth", "SurveyCloud", "read_survey_cloud", "Evaluation", "load_truth", "evaluate",
+           "evaluate_dirs", "EvaluateDirsResult"]
 
 Progress = Callable[[str, float], None]
+
+#: the rerun recording draws the arm at this rate (its joints come every 12 ms)
+ARM_RATE_HZ = 25.0
 
 
 class EvaluateOptions(BaseModel):
@@ -48,6 +61,12 @@ class EvaluateOptions(BaseModel):
     c2c_local_model: Literal["none", "plane"] = Field("none", description="CloudCompare's local model")
     c2c_k: int = Field(6, ge=3, description="neighbours of the plane model (CloudCompare's kNN default)")
     c2c_max_distance_m: float | None = Field(None, gt=0, description="points farther are counted apart")
+    c2c_exact_within_m: float = Field(
+        0.5, gt=0, description="C2C distances up to this are exact; farther ones (a badly distorted cloud) are "
+                               "measured to within c2c_far_tolerance at a bounded cost")
+    c2c_far_tolerance: float | None = Field(
+        0.05, gt=0, description="largest relative overestimate of a C2C distance beyond c2c_exact_within_m "
+                                "(None: exact everywhere, at a cost growing with the distance)")
     histogram_bins: int = Field(64, ge=2)
     input_c2c_max_points: int | None = Field(
         500_000, ge=1, description="C2C of the input (distorted) cloud on a systematic subsample of at most this many "
@@ -76,6 +95,8 @@ class Truth:
     xyz_m, profile, beam : truth hit points (T, 3), (T,), (T,).
     mesh : the scene (a :class:`scenes.Scene`) or None when it could not be rebuilt.
     meta : dataset.json.
+    mixed : (T,) bool, the beam's range was changed by a mixed pixel (``mixed`` property of
+        points.ply); None for a dataset without it.
     """
 
     trajectory: Trajectory
@@ -85,6 +106,14 @@ class Truth:
     scene: Any | None
     meta: Mapping[str, Any]
     path: Path | None = None
+    mixed: np.ndarray | None = None
+
+    @property
+    def dropout_share(self) -> float | None:
+        """Share of the beams hitting the scene whose return the simulator dropped (dataset.json)."""
+        c = self.meta.get("counts", {}) if isinstance(self.meta, Mapping) else {}
+        hit, dropped = c.get("beams_hit"), c.get("beams_dropped")
+        return float(dropped) / float(hit) if isinstance(hit, int) and isinstance(dropped, int) and hit else None
 
 
 def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Truth, list[str]]:
@@ -94,7 +123,7 @@ def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Tru
     when a truth file is missing or malformed.
     """
     from slam.io.outdir import read_json
-    from slam.io.ply import read_truth_points
+    from slam.io.ply import read_ply, read_truth_points
     from slam.io.tum import read_tum
 
     d = Path(dataset_dir)
@@ -105,8 +134,16 @@ def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Tru
             raise InputError(f"--truth {d}: {rel} is missing (is this a folder written by `ctbench simulate`?)")
     meta = read_json(d / "dataset.json")
     traj = read_tum(d / "truth" / "trajectory.tum")
-    xyz, prof, beam = read_truth_points(d / "truth" / "points.ply")
     notes: list[str] = []
+    cols = read_ply(d / "truth" / "points.ply")
+    mixed = None
+    if "mixed" in cols:
+        xyz, prof, beam = _truth_columns(d / "truth" / "points.ply", cols)
+        mixed = cols["mixed"].astype(bool)
+    else:
+        xyz, prof, beam = read_truth_points(d / "truth" / "points.ply")
+        notes.append("the truth points carry no mixed-pixel flags (a dataset of an older ctbench): the per-point "
+                     "truth error is over every point")
     scene = None
     if with_scene:
         cfg = meta.get("config", {}) if isinstance(meta, dict) else {}
@@ -120,7 +157,103 @@ def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Tru
             scene = load_scene(spec, seed=seed)
         except Exception as e:  # the truth surface is optional; say why it is missing
             notes.append(f"truth surface skipped: scene {spec!r} could not be rebuilt ({e})")
-    return Truth(traj, xyz, prof, beam, scene, meta, d), notes
+    return Truth(traj, xyz, prof, beam, scene, meta, d, mixed), notes
+
+
+def _truth_columns(p: Path, cols: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x y z, profile, beam of truth points from read_ply's columns (as read_truth_points)."""
+    for c in ("x", "y", "z", "profile", "beam"):
+        if c not in cols:
+            raise InputError(f"{p}: PLY file has no '{c}' property")
+    xyz = np.column_stack([cols[c].astype(np.float64) for c in ("x", "y", "z")])
+    out = []
+    for c in ("profile", "beam"):
+        a = cols[c]
+        if a.dtype.kind == "f":
+            if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+                raise InputError(f"{p}: property '{c}' holds non-integer values")
+        out.append(a.astype(np.int32))
+    return xyz, out[0], out[1]
+
+
+@dataclass(frozen=True)
+class SurveyCloud:
+    """A survey as the evaluation uses it: trajectory, profile ids (N,) and the world cloud.
+
+    ``survey`` is the full :class:`Survey` when there is one (given in memory, or read because
+    the folder has no survey.json); the rerun recording draws the scanner's rays from the cloud
+    otherwise.
+    """
+
+    trajectory: Trajectory
+    profile_id: np.ndarray
+    cloud: PointCloud
+    per_beam_poses: bool = False
+    survey: Survey | None = None
+
+    def __len__(self) -> int:
+        return len(self.trajectory)
+
+    @classmethod
+    def of(cls, s: "Survey | SurveyCloud") -> "SurveyCloud":
+        if isinstance(s, SurveyCloud):
+            return s
+        return cls(s.trajectory, s.profiles.profile_id, s.points_world(), bool(s.per_beam_poses), s)
+
+
+def read_survey_cloud(in_dir: Path | str) -> SurveyCloud:
+    """Read a survey folder for evaluation: ``trajectory.tum``, ``cloud.ply`` and ``survey.json``.
+
+    The cloud is the file's (what :meth:`Survey.points_world` gave when it was written), so the
+    per-beam poses need not be inverted into ranges and evaluated again. A folder without
+    survey.json (a TUM + PLY pair from another tool) is read with
+    :func:`slam.io.survey_io.read_survey`, which decides the profile ids. Raises
+    :class:`InputError` for missing or inconsistent files.
+    """
+    from slam.io import survey_io as sio
+    from slam.io.outdir import read_json
+    from slam.io.ply import read_cloud
+    from slam.io.tum import read_tum
+
+    d = Path(in_dir)
+    if not d.is_dir():
+        raise InputError(f"{d}: not a folder (expected {sio.TRAJECTORY} + {sio.CLOUD} [+ {sio.META}])")
+    if not (d / sio.META).exists():
+        s = sio.read_survey(d)
+        return SurveyCloud(s.trajectory, s.profiles.profile_id, read_cloud(d / sio.CLOUD), bool(s.per_beam_poses), s)
+    traj = read_tum(d / sio.TRAJECTORY, allow_empty=True)
+    cloud = read_cloud(d / sio.CLOUD)
+    where = str(d / sio.META)
+    meta = read_json(d / sio.META)
+    if not isinstance(meta, dict) or meta.get("format") != sio.FORMAT:
+        raise InputError(f"{where}: not a ctbench survey.json (no \"format\": \"{sio.FORMAT}\")")
+    runs = meta.get("profile_id_runs")
+    if not isinstance(runs, list) or not all(isinstance(r, list) and len(r) == 2 and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in r) and r[1] >= 0 for r in runs):
+        raise InputError(f"{where}: 'profile_id_runs' must be a list of [first_id, count] integer pairs")
+    ids = np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in runs]) if runs else np.zeros(0, np.int64)
+    n_beams, per_beam = meta.get("n_beams"), meta.get("per_beam_poses")
+    if not isinstance(n_beams, int) or not isinstance(per_beam, bool) or meta.get("n_profiles") != len(traj):
+        raise InputError(f"{where}: n_beams, per_beam_poses or n_profiles ({meta.get('n_profiles')}) do not fit "
+                         f"{sio.TRAJECTORY} ({len(traj)} poses)")
+    if len(ids) != len(traj) or (len(ids) > 1 and np.any(np.diff(ids) <= 0)):
+        raise InputError(f"{where}: {len(ids)} profile ids (increasing) needed for {len(traj)} trajectory poses")
+    pr, bm = cloud.profile.astype(np.int64), cloud.beam.astype(np.int64)
+    row = np.searchsorted(ids, pr)
+    ok = (row < len(ids)) & (ids[np.minimum(row, max(len(ids) - 1, 0))] == pr) if len(ids) else np.zeros(len(pr), bool)
+    if len(pr) and not ok.all():
+        k = int(np.flatnonzero(~ok)[0])
+        raise InputError(f"{d}: {sio.CLOUD} point {k} has profile id {int(pr[k])}, which is not in {sio.TRAJECTORY}")
+    if len(bm) and (bm.min() < 0 or bm.max() >= n_beams):
+        k = int(np.flatnonzero((bm < 0) | (bm >= n_beams))[0])
+        raise InputError(f"{d}: {sio.CLOUD} point {k} has beam {int(bm[k])}, outside 0..{n_beams - 1}")
+    flat = row * n_beams + bm
+    if len(flat) > 1 and not np.all(np.diff(flat) > 0):
+        cnt = np.bincount(flat, minlength=len(ids) * n_beams)
+        if cnt.max() > 1:
+            f = int(np.argmax(cnt > 1))
+            raise InputError(f"{d}: {sio.CLOUD} holds profile {int(ids[f // n_beams])} beam {f % n_beams} more than once")
+    return SurveyCloud(traj, ids, cloud, per_beam, None)
 
 
 @dataclass(frozen=True)
@@ -141,18 +274,19 @@ class Evaluation:
     notes: tuple[str, ...] = ()
 
 
-def _traj_vs(estimate: Survey, ref_traj: Trajectory, ref_ids: np.ndarray | None, opts: EvaluateOptions) -> tuple[M.TrajectoryErrors, dict]:
+def _traj_vs(estimate: SurveyCloud, ref_traj: Trajectory, ref_ids: np.ndarray | None,
+             opts: EvaluateOptions) -> tuple[M.TrajectoryErrors, dict]:
     """Trajectory errors, matching by stamp first and by profile id when the stamps differ."""
     kw: dict[str, Any] = {}
     try:
         e = M.trajectory_errors(estimate.trajectory, ref_traj, interpolate=opts.interpolate)
     except InputError:
-        kw = {"estimate_ids": estimate.profiles.profile_id, "reference_ids": ref_ids}
+        kw = {"estimate_ids": estimate.profile_id, "reference_ids": ref_ids}
         e = M.trajectory_errors(estimate.trajectory, ref_traj, **kw)
     return e, kw
 
 
-def _trajectory_metrics(estimate: Survey, ref_traj: Trajectory, ref_ids, opts: EvaluateOptions, prefix: str = ""):
+def _trajectory_metrics(estimate: SurveyCloud, ref_traj: Trajectory, ref_ids, opts: EvaluateOptions, prefix: str = ""):
     e, kw = _traj_vs(estimate, ref_traj, ref_ids, opts)
     if kw:  # APE/RPE on the id-matched reference poses
         idx, T_ref, _ = M.match_poses(estimate.trajectory, ref_traj, **kw)
@@ -170,16 +304,71 @@ def _trajectory_metrics(estimate: Survey, ref_traj: Trajectory, ref_ids, opts: E
     return e, out
 
 
+def _tree_order(tree, truth_rows: np.ndarray) -> np.ndarray | None:
+    """Query order of points matched to truth rows (-1: unmatched): the tree's own order of their
+    truth points (neighbouring queries touch neighbouring leaves), unmatched points last; None
+    when the matching is not one to one."""
+    ok = truth_rows >= 0
+    est_of = np.full(tree.n, -1, np.int64)
+    est_of[truth_rows[ok]] = np.flatnonzero(ok)
+    order = est_of[tree.indices]
+    order = np.concatenate([order[order >= 0], np.flatnonzero(~ok)])
+    return order if len(order) == len(truth_rows) else None
+
+
+def _c2c_notes(c2c: M.C2CResult, what: str, n_points: int) -> list[str]:
+    notes = []
+    if c2c.step > 1:
+        notes.append(f"{what} C2C on a systematic subsample: every {c2c.step}th of {n_points} points")
+    if c2c.n_approximate:
+        notes.append(f"{what} C2C: {c2c.n_approximate} of {len(c2c.distances_m)} points are farther than "
+                     f"{c2c.far_exact_m:g} m from the reference; their distances are measured on the reference "
+                     f"thinned to one point per voxel and are too large by at most {100 * c2c.far_tolerance:g} % "
+                     f"(the others are exact)")
+    return notes
+
+
+def _side_jobs(pool, est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth | None, opts: EvaluateOptions):
+    """Map quality and the truth-surface distance, in the pool's thread (cKDTree and numpy
+    release the GIL): futures of (result, wall time) keyed by name."""
+
+    def timed(fn, *a, **kw):
+        t0 = time.perf_counter()
+        return fn(*a, **kw), round(time.perf_counter() - t0, 3)
+
+    def quality():
+        q = M.map_quality(est_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
+                          max_query_points=opts.mme_max_query_points)
+        qi = None
+        if in_pc is not None and len(in_pc):
+            qi = M.map_quality(in_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
+                               max_query_points=opts.mme_max_query_points, cloud_step=q.cloud_step)
+        return q, qi
+
+    jobs = {}
+    if opts.map_quality and len(est_pc):
+        jobs["map"] = pool.submit(timed, quality)
+    if truth is not None and opts.truth_surface and truth.scene is not None:
+        mesh = getattr(truth.scene, "mesh", truth.scene)
+        jobs["surface"] = pool.submit(timed, M.surface_distances, est_pc.xyz_m, mesh, max_points=opts.surface_max_points)
+    return jobs
+
+
 def evaluate(
-    estimate: Survey,
+    estimate: Survey | SurveyCloud,
     *,
-    reference: Survey | None = None,
+    reference: Survey | SurveyCloud | None = None,
     truth: Truth | None = None,
-    input_survey: Survey | None = None,
+    input_survey: Survey | SurveyCloud | None = None,
     options: EvaluateOptions | None = None,
     progress: Progress | None = None,
 ) -> Evaluation:
-    """Compute all metrics of ``estimate`` (see the module docstring). Needs reference or truth."""
+    """Compute all metrics of ``estimate`` (see the module docstring). Needs reference or truth.
+
+    Surveys are :class:`Survey` objects or :class:`SurveyCloud` (as :func:`read_survey_cloud`
+    reads them). ``wall_time_s``: the stages of this thread; ``map`` and ``surface`` ran in a
+    second thread meanwhile (``side_wait``: time spent waiting for it at the end).
+    """
     opts = options or EvaluateOptions()
     if reference is None and truth is None:
         raise InputError("evaluate: give a reference survey (--reference) or a truth dataset (--truth), or both")
@@ -195,81 +384,92 @@ def evaluate(
         t = now
 
     primary = "truth" if truth is not None else "reference"
-    est_pc = estimate.points_world()
-    in_pc = input_survey.points_world() if input_survey is not None else None
+    est = SurveyCloud.of(estimate)
+    inp = SurveyCloud.of(input_survey) if input_survey is not None else None
+    ref = SurveyCloud.of(reference) if reference is not None else None
+    est_pc, in_pc = est.cloud, (inp.cloud if inp is not None else None)
     if truth is not None:
         ref_traj, ref_ids, ref_xyz = truth.trajectory, None, truth.xyz_m
     else:
-        assert reference is not None
-        ref_traj, ref_ids = reference.trajectory, reference.profiles.profile_id
-        ref_xyz = reference.points_world().xyz_m
+        assert ref is not None
+        ref_traj, ref_ids, ref_xyz = ref.trajectory, ref.profile_id, ref.cloud.xyz_m
     if len(ref_xyz) == 0:
         raise InputError(f"evaluate: the {primary} cloud is empty")
     lap("clouds")
-    report("trajectory", 0.0)
 
-    traj_e, metrics = _trajectory_metrics(estimate, ref_traj, ref_ids, opts)
-    in_traj_e = None
-    if input_survey is not None:
-        in_traj_e, m_in = _trajectory_metrics(input_survey, ref_traj, ref_ids, opts, prefix="input.")
-        metrics.update(m_in)
-    lap("trajectory")
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-side") as pool:
+        side = _side_jobs(pool, est_pc, in_pc, truth, opts)
+        report("trajectory", 0.0)
+        traj_e, metrics = _trajectory_metrics(est, ref_traj, ref_ids, opts)
+        in_traj_e = None
+        if inp is not None:
+            in_traj_e, m_in = _trajectory_metrics(inp, ref_traj, ref_ids, opts, prefix="input.")
+            metrics.update(m_in)
+        lap("trajectory")
 
-    report("c2c", 0.0)
-    from scipy.spatial import cKDTree
+        tp = None
+        rows_est = rows_in = None
+        if truth is not None:
+            report("truth", 0.0)
+            lookup = M.TruthLookup(truth.profile, truth.beam)
+            tp = M.truth_point_errors(est_pc.xyz_m, est_pc.profile, est_pc.beam, truth.xyz_m, truth.profile,
+                                      truth.beam, truth_flags=truth.mixed, lookup=lookup)
+            metrics.update(M.metrics_to_dict(truth_points=tp))
+            metrics["truth.dropout_share"] = truth.dropout_share
+            rows_est = tp.truth_index
+            if in_pc is not None:
+                tpi = M.truth_point_errors(in_pc.xyz_m, in_pc.profile, in_pc.beam, truth.xyz_m, truth.profile,
+                                           truth.beam, truth_flags=truth.mixed, lookup=lookup)
+                metrics.update(M.metrics_to_dict(truth_points=tpi, prefix="input."))
+                rows_in = tpi.truth_index
+            lap("truth")
 
-    tree = cKDTree(ref_xyz)
-    c2c_kw = dict(local_model=opts.c2c_local_model, k=opts.c2c_k, max_distance_m=opts.c2c_max_distance_m,
-                  bins=opts.histogram_bins, reference_tree=tree)
-    c2c = M.cloud_to_cloud(est_pc.xyz_m, ref_xyz, **c2c_kw)
-    metrics.update(M.metrics_to_dict(cloud=c2c))
-    report("c2c", 0.5)
-    if in_pc is not None and len(in_pc):
-        c2c_in = M.cloud_to_cloud(in_pc.xyz_m, ref_xyz, **c2c_kw, max_points=opts.input_c2c_max_points)
-        metrics.update(M.metrics_to_dict(cloud=c2c_in, prefix="input."))
-        if c2c_in.step > 1:
-            notes.append(f"input C2C on a systematic subsample: every {c2c_in.step}th of {len(in_pc)} points")
-    del tree
-    lap("c2c")
+        report("c2c", 0.0)
+        tree = M.build_reference_tree(ref_xyz)
+        lap("c2c_tree")
+        c2c_kw = dict(local_model=opts.c2c_local_model, k=opts.c2c_k, max_distance_m=opts.c2c_max_distance_m,
+                      bins=opts.histogram_bins, reference_tree=tree, far_exact_m=opts.c2c_exact_within_m,
+                      far_tolerance=opts.c2c_far_tolerance, near_m=min(0.05, opts.c2c_exact_within_m))
+        c2c = M.cloud_to_cloud(est_pc.xyz_m, ref_xyz, **c2c_kw,
+                               order=_tree_order(tree, rows_est) if rows_est is not None else None)
+        metrics.update(M.metrics_to_dict(cloud=c2c))
+        notes += _c2c_notes(c2c, "the estimate's", len(est_pc))
+        report("c2c", 0.5)
+        if in_pc is not None and len(in_pc):
+            step = max(1, -(-len(in_pc) // opts.input_c2c_max_points)) if opts.input_c2c_max_points else 1
+            order = _tree_order(tree, rows_in[::step]) if rows_in is not None else None
+            c2c_in = M.cloud_to_cloud(in_pc.xyz_m, ref_xyz, **c2c_kw, max_points=opts.input_c2c_max_points,
+                                      order=order)
+            metrics.update(M.metrics_to_dict(cloud=c2c_in, prefix="input."))
+            notes += _c2c_notes(c2c_in, "input", len(in_pc))
+        del tree
+        lap("c2c")
 
-    tp = ts = None
-    if truth is not None:
-        report("truth", 0.0)
-        tp = M.truth_point_errors(est_pc.xyz_m, est_pc.profile, est_pc.beam, truth.xyz_m, truth.profile, truth.beam)
-        metrics.update(M.metrics_to_dict(truth_points=tp))
-        if in_pc is not None:
-            tpi = M.truth_point_errors(in_pc.xyz_m, in_pc.profile, in_pc.beam, truth.xyz_m, truth.profile, truth.beam)
-            metrics.update(M.metrics_to_dict(truth_points=tpi, prefix="input."))
-        if opts.truth_surface and truth.scene is not None:
-            mesh = getattr(truth.scene, "mesh", truth.scene)
-            ts = M.surface_distances(est_pc.xyz_m, mesh, max_points=opts.surface_max_points)
+        if truth is not None and ref is not None:  # also against the reference survey, as the paper did
+            _, m_ref = _trajectory_metrics(est, ref.trajectory, ref.profile_id, opts, prefix="reference.")
+            metrics.update(m_ref)
+            metrics.update(M.metrics_to_dict(
+                cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **{**c2c_kw, "reference_tree": None}),
+                prefix="reference."))
+            lap("reference")
+
+        report("map", 0.0)
+        ts = q = None
+        if "surface" in side:
+            ts, wall["surface"] = side["surface"].result()
             metrics.update(M.metrics_to_dict(truth_surface=ts))
             if ts.subsampled:
                 notes.append(f"truth surface distance on a deterministic subsample: one point in "
                              f"{int(ts.index[1] - ts.index[0])} ({len(ts.index)} of {ts.n_total})")
-        if reference is not None:  # also against the reference survey, as the paper did
-            e_ref, m_ref = _trajectory_metrics(estimate, reference.trajectory, reference.profiles.profile_id, opts,
-                                               prefix="reference.")
-            metrics.update(m_ref)
-            metrics.update(M.metrics_to_dict(
-                cloud=M.cloud_to_cloud(est_pc.xyz_m, reference.points_world().xyz_m, **{**c2c_kw, "reference_tree": None}),
-                prefix="reference."))
-        lap("truth")
-
-    q = None
-    if opts.map_quality and len(est_pc):
-        report("map", 0.0)
-        q = M.map_quality(est_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
-                          max_query_points=opts.mme_max_query_points)
-        metrics.update(M.metrics_to_dict(quality=q))
-        if in_pc is not None and len(in_pc):
-            qi = M.map_quality(in_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
-                               max_query_points=opts.mme_max_query_points, cloud_step=q.cloud_step)
-            metrics.update(M.metrics_to_dict(quality=qi, prefix="input."))
-        lap("map")
+        if "map" in side:
+            (q, qi), wall["map"] = side["map"].result()
+            metrics.update(M.metrics_to_dict(quality=q))
+            if qi is not None:
+                metrics.update(M.metrics_to_dict(quality=qi, prefix="input."))
+        lap("side_wait")
     metrics["evaluation.primary"] = primary
     metrics["evaluation.points"] = int(len(est_pc))
-    metrics["evaluation.profiles"] = int(len(estimate))
+    metrics["evaluation.profiles"] = int(len(est))
     report("done", 1.0)
     return Evaluation(
         metrics=dict(sorted(metrics.items())),
@@ -326,7 +526,6 @@ def evaluate_dirs(
     """
     from eval import report as R
     from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
-    from slam.io.survey_io import read_survey
 
     opts = options or EvaluateOptions()
     if reference_dir is None and truth_dir is None:
@@ -336,34 +535,44 @@ def evaluate_dirs(
     if rrd is not None and not force and Path(rrd).exists():
         raise InputError(f"--rrd {rrd} exists; pass --force to overwrite it")
     t0 = time.perf_counter()
-    estimate = read_survey(estimate_dir)
-    reference = read_survey(reference_dir) if reference_dir is not None else None
-    input_survey = read_survey(input_dir) if input_dir is not None else None
+    warm = threading.Thread(target=_warm_imports, args=(opts.figures, rrd is not None), name="eval-imports", daemon=True)
+    warm.start()  # while the folders are read and the metrics computed (mostly outside the GIL)
+    estimate = read_survey_cloud(estimate_dir)
+    reference = read_survey_cloud(reference_dir) if reference_dir is not None else None
+    input_survey = read_survey_cloud(input_dir) if input_dir is not None else None
     truth, notes = (load_truth(truth_dir, with_scene=opts.truth_surface or rrd is not None) if truth_dir is not None
                     else (None, []))
     read_s = round(time.perf_counter() - t0, 3)
-    ev = evaluate(estimate, reference=reference, truth=truth, input_survey=input_survey, options=opts, progress=progress)
-    notes = list(notes) + list(ev.notes)
-    wall = {"read": read_s, **ev.wall_time_s}
     primary_name = "truth" if truth is not None else "reference survey"
-    meta = {
-        "estimate": str(estimate_dir),
-        "reference": str(reference_dir) if reference_dir is not None else None,
-        "truth": str(truth_dir) if truth_dir is not None else None,
-        "input": str(input_dir) if input_dir is not None else None,
-        "primary reference": primary_name,
-        "profiles": len(estimate),
-        "points": len(ev.estimate_cloud),
-    }
-    if truth is not None and isinstance(truth.meta, dict):
-        for k in ("program", "robot", "seed"):
-            if k in truth.meta:
-                meta[k] = truth.meta[k]
     rrd_final: Path | None = None
-    with atomic_output_dir(out, force) as tmp:
+    with atomic_output_dir(out, force) as tmp, ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-views") as pool:
+        # the reflectance figures need no metric: drawn (matplotlib, mostly under the GIL) while
+        # the metrics are computed (kd-trees and numpy, mostly outside it)
+        views = (pool.submit(R.draw_cloud_views, tmp, corrected=estimate, corrected_cloud=estimate.cloud,
+                             input_survey=input_survey, input_cloud=input_survey.cloud if input_survey else None,
+                             max_points=opts.figure_max_points) if opts.figures else None)
+        ev = evaluate(estimate, reference=reference, truth=truth, input_survey=input_survey, options=opts,
+                      progress=progress)
+        notes = list(notes) + list(ev.notes)
+        wall = {"read": read_s, **ev.wall_time_s}
+        meta = {
+            "estimate": str(estimate_dir),
+            "reference": str(reference_dir) if reference_dir is not None else None,
+            "truth": str(truth_dir) if truth_dir is not None else None,
+            "input": str(input_dir) if input_dir is not None else None,
+            "primary reference": primary_name,
+            "profiles": len(estimate),
+            "points": len(ev.estimate_cloud),
+        }
+        if truth is not None and isinstance(truth.meta, dict):
+            for k in ("program", "robot", "seed"):
+                if k in truth.meta:
+                    meta[k] = truth.meta[k]
         report_path = None
-        if opts.figures:
+        if views is not None:
             t1 = time.perf_counter()
+            v = views.result()
+            wall["figures_wait"] = round(time.perf_counter() - t1, 3)
             series = []
             if ev.input_trajectory is not None:
                 series.append(("distorted (input)", ev.input_trajectory))
@@ -382,6 +591,7 @@ def evaluate_dirs(
                 meta=meta,
                 notes=notes,
                 max_points=opts.figure_max_points,
+                views=v,
             )
             report_path = out / rep.markdown.name
             wall["figures"] = round(time.perf_counter() - t1, 3)
@@ -407,8 +617,59 @@ def evaluate_dirs(
                               rrd_path=rrd_final, evaluation=ev)
 
 
-def _write_rrd(path: Path, estimate: Survey, reference: Survey | None, truth: Truth | None,
-               input_survey: Survey | None, ev: Evaluation, opts: EvaluateOptions, notes: list[str]) -> None:
+def _warm_imports(figures: bool, rrd: bool) -> None:
+    """Import what the figures and the recording need (a second or two of module code)."""
+    try:
+        if figures:
+            from eval.report import _mpl
+
+            _mpl()
+        if rrd:
+            import rerun  # noqa: F401
+            from rosbags.rosbag1 import Reader  # noqa: F401
+            from rosbags.typesys import Stores, get_typestore
+
+            get_typestore(Stores.ROS1_NOETIC)
+    except Exception:  # the real import, later, reports any problem
+        log.debug("warm-up imports failed", exc_info=True)
+
+
+def _bag_joints(bag: Path, robot: str, offset_s: float, rate_hz: float):
+    """The arm and the joint samples of a bag's ``/rsi/joint_states`` that the recording draws
+    (:func:`eval.viz.arm_samples` at ``rate_hz``): only those messages are decoded (their
+    stamps are read from the raw header), the scans not at all."""
+    from rosbags.rosbag1 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from eval.viz import arm_samples
+    from robots import load_arm
+    from slam.io.bag import JOINT_TYPE, match_joint_names, sec_nsec_to_stamps
+    from slam.types import JointStream
+
+    arm = load_arm(robot)
+    store = get_typestore(Stores.ROS1_NOETIC)
+    with Reader(bag) as r:
+        conns = [c for c in r.connections if c.topic == "/rsi/joint_states" and c.msgtype == JOINT_TYPE]
+        if not conns:
+            return None, None
+        raws = [raw for _, _, raw in r.messages(connections=conns)]
+    if not raws:
+        return None, None
+    # ROS1 std_msgs/Header first: uint32 seq, uint32 sec, uint32 nsec (little-endian)
+    sn = np.frombuffer(b"".join(bytes(raw[4:12]) for raw in raws), dtype="<u4").reshape(-1, 2)
+    t_all = sec_nsec_to_stamps(sn[:, 0].astype(np.int64), sn[:, 1].astype(np.int64))
+    order = np.argsort(t_all, kind="stable")
+    keep = order[arm_samples(t_all[order] - offset_s, rate_hz)]
+    msgs = [store.deserialize_ros1(raws[int(i)], JOINT_TYPE) for i in keep]
+    cols = match_joint_names(list(msgs[0].name), tuple(arm.joint_names))
+    if cols is None:
+        raise InputError(f"{bag}: joint names {list(msgs[0].name)} do not match arm {robot}")
+    q = np.stack([np.asarray(m.position, dtype=float)[cols] for m in msgs])
+    return arm, JointStream(t_all[keep], q, tuple(arm.joint_names))
+
+
+def _write_rrd(path: Path, estimate: SurveyCloud, reference: SurveyCloud | None, truth: Truth | None,
+               input_survey: SurveyCloud | None, ev: Evaluation, opts: EvaluateOptions, notes: list[str]) -> None:
     from eval import viz
 
     trajs: dict[str, Trajectory] = {}
@@ -429,26 +690,24 @@ def _write_rrd(path: Path, estimate: Survey, reference: Survey | None, truth: Tr
     offset = 0.0
     if truth is not None and truth.path is not None and (truth.path / "recording.bag").is_file():
         try:  # the arm is a bonus: a dataset without a readable bag still gets a recording
-            from robots import load_arm
-            from slam.io.bag import read_recording
-
-            rec = read_recording(truth.path)
-            if rec.joints is not None:
-                arm, joints = load_arm(rec.robot), rec.joints
-                tm = truth.meta.get("truth", {}) if isinstance(truth.meta, dict) else {}
-                offset = float(tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0)))
+            robot = truth.meta.get("robot", "kr16") if isinstance(truth.meta, dict) else "kr16"
+            tm = truth.meta.get("truth", {}) if isinstance(truth.meta, dict) else {}
+            offset = float(tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0)))
+            arm, joints = _bag_joints(truth.path / "recording.bag", str(robot), offset, ARM_RATE_HZ)
         except Exception as e:
             notes.append(f"rerun: arm not shown ({e})")
+            arm = joints = None
     viz.write_recording(
         path,
         scene=truth.scene if truth is not None else None,
         arm=arm,
         joints=joints,
         joint_time_offset_s=offset,
-        scanner=estimate,
+        scanner=estimate.survey if estimate.survey is not None else estimate,
         trajectories=trajs,
         clouds=clouds,
         error_clouds={"corrected": (ev.estimate_cloud, ev.c2c.distances_m)},
         error_series=series,
         max_points=opts.rrd_max_points,
+        arm_rate_hz=ARM_RATE_HZ,
     )

@@ -40,6 +40,8 @@ __all__ = [
     "sensor_origins",
     "plot_cloud_views",
     "plot_trajectory_errors",
+    "CloudViews",
+    "draw_cloud_views",
     "write_report",
 ]
 
@@ -77,14 +79,72 @@ class Report:
     figures: Mapping[str, Path]
 
 
-def sensor_origins(survey: Survey, cloud: PointCloud) -> np.ndarray:
-    """(P, 3) position of the sensor that measured each point (pose of its profile), metres."""
-    pid = survey.profiles.profile_id
+def sensor_origins(survey, cloud: PointCloud) -> np.ndarray:
+    """(P, 3) position of the sensor that measured each point (pose of its profile), metres.
+
+    ``survey``: a :class:`Survey` or anything with ``trajectory`` and ``profile_id`` (N,)
+    (e.g. :class:`eval.evaluation.SurveyCloud`).
+    """
+    return _sensor_origins(survey, cloud.profile)
+
+
+def _sensor_origins(survey, profile: np.ndarray) -> np.ndarray:
+    pid = survey.profile_id if hasattr(survey, "profile_id") else survey.profiles.profile_id
     order = np.argsort(pid, kind="stable")
-    pos = np.clip(np.searchsorted(pid[order], cloud.profile), 0, len(pid) - 1)
-    if len(pid) and not np.array_equal(pid[order][pos], cloud.profile.astype(np.int64)):
+    pos = np.clip(np.searchsorted(pid[order], profile), 0, len(pid) - 1)
+    if len(pid) and not np.array_equal(pid[order][pos], np.asarray(profile).astype(np.int64)):
         raise InputError("sensor_origins: the cloud holds profile ids that the survey does not have")
     return survey.trajectory.positions_m[order[pos]]
+
+
+@dataclass(frozen=True)
+class _Raster:
+    """Where the nearest visible points of one view land: ``idx`` (K,) point indices and ``pix``
+    (K,) flat pixel indices of an image ``shape`` (H, W) with ``extent`` for imshow."""
+
+    shape: tuple[int, int]
+    extent: tuple[float, float, float, float]
+    pix: np.ndarray
+    idx: np.ndarray
+
+    def image(self, values: np.ndarray) -> np.ndarray:
+        img = np.full(self.shape[0] * self.shape[1], np.nan)
+        # ties (same depth, same pixel) resolve to the last point in input order: deterministic
+        img[self.pix] = np.asarray(values, dtype=float)[self.idx]
+        return img.reshape(self.shape)
+
+
+def _raster(xyz: np.ndarray, keep: np.ndarray, view: str, ray_dirs: np.ndarray | None,
+            bounds_m: tuple[np.ndarray, np.ndarray] | None, width_px: int) -> _Raster:
+    """The z-buffer of the points ``keep`` (P,) bool of xyz (P, 3) in ``view`` (see rasterize_view)."""
+    d, up = (np.asarray(a, dtype=float) for a in VIEWS[view])
+    right = np.cross(d, up)
+    if bounds_m is None:
+        lo, hi = (xyz.min(axis=0), xyz.max(axis=0)) if len(xyz) else (np.zeros(3), np.ones(3))
+    else:
+        lo, hi = (np.asarray(b, dtype=float) for b in bounds_m)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    u0, u1 = float((corners @ right).min()), float((corners @ right).max())
+    v0, v1 = float((corners @ up).min()), float((corners @ up).max())
+    span = max(u1 - u0, v1 - v0, 1e-6)
+    px = span / width_px
+    W = max(1, int(math.ceil((u1 - u0) / px)))
+    H = max(1, int(math.ceil((v1 - v0) / px)))
+    if ray_dirs is not None:
+        keep = keep & (np.asarray(ray_dirs, dtype=float) @ d > 0)  # seen from the viewer's side
+    sel = np.flatnonzero(keep)
+    pix = idx = np.zeros(0, np.int64)
+    if len(sel):
+        p = xyz[sel]
+        iu = np.clip(((p @ right - u0) / px).astype(np.int64), 0, W - 1)
+        iv = np.clip(((v1 - p @ up) / px).astype(np.int64), 0, H - 1)
+        pix = iv * W + iu
+        depth = p @ d  # smaller = nearer to the viewer
+        zbuf = np.full(H * W, np.inf)
+        np.minimum.at(zbuf, pix, depth)
+        win = np.flatnonzero(depth == zbuf[pix])
+        pix, idx = pix[win], sel[win]
+    return _Raster((H, W), (u0, u0 + W * px, v1 - H * px, v1), pix, idx)
 
 
 def rasterize_view(
@@ -105,37 +165,11 @@ def rasterize_view(
     """
     if view not in VIEWS:
         raise InputError(f"rasterize_view: unknown view {view!r}; use one of {', '.join(VIEWS)}")
-    d, up = (np.asarray(a, dtype=float) for a in VIEWS[view])
-    right = np.cross(d, up)
     xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
     val = np.asarray(values, dtype=float).ravel()
-    if bounds_m is None:
-        lo, hi = (xyz.min(axis=0), xyz.max(axis=0)) if len(xyz) else (np.zeros(3), np.ones(3))
-    else:
-        lo, hi = (np.asarray(b, dtype=float) for b in bounds_m)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    u0, u1 = float((corners @ right).min()), float((corners @ right).max())
-    v0, v1 = float((corners @ up).min()), float((corners @ up).max())
-    span = max(u1 - u0, v1 - v0, 1e-6)
-    px = span / width_px
-    W = max(1, int(math.ceil((u1 - u0) / px)))
-    H = max(1, int(math.ceil((v1 - v0) / px)))
-    img = np.full(H * W, np.nan)
-    keep = np.isfinite(val) & np.all(np.isfinite(xyz), axis=1)
-    if ray_dirs is not None:
-        keep &= np.asarray(ray_dirs, dtype=float) @ d > 0  # seen from the viewer's side
-    p, v = xyz[keep], val[keep]
-    if len(p):
-        iu = np.clip(((p @ right - u0) / px).astype(np.int64), 0, W - 1)
-        iv = np.clip(((v1 - p @ up) / px).astype(np.int64), 0, H - 1)
-        pix = iv * W + iu
-        depth = p @ d  # smaller = nearer to the viewer
-        zbuf = np.full(H * W, np.inf)
-        np.minimum.at(zbuf, pix, depth)
-        win = depth == zbuf[pix]
-        # ties (same depth, same pixel) resolve to the last point in input order: deterministic
-        img[pix[win]] = v[win]
-    return img.reshape(H, W), (u0, u0 + W * px, v1 - H * px, v1)
+    keep = np.isfinite(val) & np.isfinite(xyz).all(axis=1)
+    r = _raster(xyz, keep, view, ray_dirs, bounds_m, width_px)
+    return r.image(val), r.extent
 
 
 def _axis_labels(view: str) -> tuple[str, str]:
@@ -166,13 +200,16 @@ def plot_cloud_views(
     n_above: int = 0,
     width_px: int = 560,
     background: tuple[float, float, float] = (0.05, 0.07, 0.2),
+    raster_cache: dict | None = None,
 ) -> Path:
     """One row of top / front / side views; with ``histogram`` a colour bar + histogram beside.
 
     The histogram's bars share the colour bar's value axis, as CloudCompare draws it; ``n_above``
     points beyond ``vmax`` are drawn in the top colour and counted in the histogram title. The raster
     is coarser for small clouds (about one point per pixel of the visible half), so that sparse
-    clouds still read as surfaces; ``width_px`` is the upper bound.
+    clouds still read as surfaces; ``width_px`` is the upper bound. ``raster_cache``: a dict
+    shared by several figures of the same points with all their values finite (e.g. reflectance
+    and error of one cloud): the views are rasterised once.
     """
     plt = _mpl()
     from matplotlib import colors as mcolors
@@ -192,9 +229,16 @@ def plot_cloud_views(
     fig = plt.figure(figsize=(16.0 if side else 14.0, 4.6), dpi=110)
     gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.3)
     im = None
+    xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
+    val = np.asarray(values, dtype=float).ravel()
+    keep = np.isfinite(val) & np.isfinite(xyz).all(axis=1)
+    cache = raster_cache if raster_cache is not None and bool(keep.all()) else {}
     for k, view in enumerate(VIEWS):
         ax = fig.add_subplot(gs[0, k])
-        img, ext = rasterize_view(xyz_m, values, view, ray_dirs=ray_dirs, bounds_m=bounds_m, width_px=width_px)
+        if (view, width_px) not in cache:
+            cache[(view, width_px)] = _raster(xyz, keep, view, ray_dirs, bounds_m, width_px)
+        r = cache[(view, width_px)]
+        img, ext = r.image(val), r.extent
         im = ax.imshow(img, extent=ext, cmap=cm, norm=norm, interpolation="nearest", origin="upper")
         ax.set_title(view)
         xl, yl = _axis_labels(view)
@@ -340,6 +384,75 @@ def _markdown(
     return "\n".join(lines).rstrip() + "\n"
 
 
+@dataclass
+class CloudViews:
+    """The reflectance figures :func:`draw_cloud_views` drew and what the error figure shares
+    with them (the framing, the corrected cloud's subsample, rays and rasterised views)."""
+
+    figures: dict[str, Path]
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
+    corrected_sel: np.ndarray | None = None
+    corrected_xyz: np.ndarray | None = None
+    corrected_rays: np.ndarray | None = None
+    corrected_cache: dict | None = None
+
+
+def draw_cloud_views(
+    out_dir: Path | str,
+    *,
+    corrected: Survey | None = None,
+    corrected_cloud: PointCloud | None = None,
+    input_survey: Survey | None = None,
+    input_cloud: PointCloud | None = None,
+    max_points: int | None = 4_000_000,
+    width_px: int = 560,
+) -> CloudViews:
+    """The reflectance figures of the input and corrected clouds (``cloud_input.png``,
+    ``cloud_corrected.png``), framed on the corrected cloud; see :func:`write_report`. Needs
+    no metric, so it can run while they are computed."""
+    out = Path(out_dir)
+    figures: dict[str, Path] = {}
+    clouds: dict[str, tuple[PointCloud, Any]] = {}
+    for name, sv, pc in (("input", input_survey, input_cloud), ("corrected", corrected, corrected_cloud)):
+        if pc is None and sv is not None:
+            pc = sv.points_world()
+        if pc is not None:
+            clouds[name] = (pc, sv)
+    all_xyz = [c.xyz_m for c, _ in clouds.values() if len(c)]
+    views = CloudViews(figures)
+    if all_xyz:
+        # frame on the corrected cloud (robust percentiles: a badly distorted input may fly off)
+        ref_xyz = clouds["corrected"][0].xyz_m if "corrected" in clouds and len(clouds["corrected"][0]) else all_xyz[0]
+        lo, hi = np.percentile(ref_xyz, [0.5, 99.5], axis=0)
+        pad = 0.05 * (hi - lo) + 1e-3
+        views.bounds = (lo - pad, hi + pad)
+    for name, (pc, sv) in clouds.items():
+        if not len(pc):
+            continue
+        sel = subsample_indices(len(pc), max_points)
+        xyz = pc.xyz_m[sel] if len(sel) < len(pc) else pc.xyz_m
+        r = xyz - _sensor_origins(sv, pc.profile[sel]) if sv is not None else None
+        cache: dict = {}  # the corrected cloud's views, rasterised once for reflectance and error
+        inten = pc.intensity[sel].astype(float)
+        hi_i = float(np.percentile(inten, 99)) if inten.size else 1.0
+        figures[name] = plot_cloud_views(
+            out / FIGURE_NAMES[name],
+            xyz,
+            inten,
+            title=f"{'Input (distorted)' if name == 'input' else 'Corrected'} point cloud — reflectance",
+            ray_dirs=r,
+            bounds_m=views.bounds,
+            cmap="gray",
+            vmin=0.0,
+            vmax=hi_i if hi_i > 0 else 1.0,
+            width_px=width_px,
+            raster_cache=cache,
+        )
+        if name == "corrected":
+            views.corrected_sel, views.corrected_xyz, views.corrected_rays, views.corrected_cache = sel, xyz, r, cache
+    return views
+
+
 def write_report(
     out_dir: Path | str,
     metrics: Mapping[str, Any],
@@ -357,6 +470,7 @@ def write_report(
     notes: Sequence[str] = (),
     max_points: int | None = 4_000_000,
     width_px: int = 560,
+    views: CloudViews | None = None,
 ) -> Report:
     """Write ``report.md`` and the PNG figures into ``out_dir`` (which must exist).
 
@@ -366,77 +480,50 @@ def write_report(
         keys prefixed ``input.`` are shown beside the corrected ones).
     corrected, input_survey : surveys whose clouds are drawn (reflectance); the clouds may be
         passed precomputed as ``corrected_cloud`` / ``input_cloud`` (``Survey.points_world()``).
+        A survey may also be given as trajectory + profile ids (:class:`eval.evaluation.SurveyCloud`).
     point_errors_m : (P,) error of every corrected point (NaN = none), drawn as the heat map.
     error_vmax_m : top of the heat map's colour scale (default: the 99th percentile of the errors,
         so that a few outliers do not turn the whole map blue); points above are counted.
     trajectory_series : (label, TrajectoryErrors) to plot over time, e.g. distorted, corrected.
     max_points : clouds above this size are subsampled (every k-th point) for the figures only.
+    views : the reflectance figures drawn beforehand by :func:`draw_cloud_views` with the same
+        clouds (None: drawn here).
     """
     out = Path(out_dir)
     if not out.is_dir():
         raise InputError(f"write_report: output folder {out} does not exist")
-    figures: dict[str, Path] = {}
-    clouds: dict[str, tuple[PointCloud, np.ndarray | None]] = {}
-    for name, sv, pc in (("input", input_survey, input_cloud), ("corrected", corrected, corrected_cloud)):
-        if pc is None and sv is not None:
-            pc = sv.points_world()
-        if pc is not None:
-            rays = None
-            if sv is not None and len(pc):
-                rays = pc.xyz_m - sensor_origins(sv, pc)
-            clouds[name] = (pc, rays)
-    all_xyz = [c.xyz_m for c, _ in clouds.values() if len(c)]
-    bounds = None
-    if all_xyz:
-        # frame on the corrected cloud (robust percentiles: a badly distorted input may fly off)
-        ref_xyz = clouds["corrected"][0].xyz_m if "corrected" in clouds and len(clouds["corrected"][0]) else all_xyz[0]
-        lo, hi = np.percentile(ref_xyz, 0.5, axis=0), np.percentile(ref_xyz, 99.5, axis=0)
-        pad = 0.05 * (hi - lo) + 1e-3
-        bounds = (lo - pad, hi + pad)
-    for name, (pc, rays) in clouds.items():
-        if not len(pc):
-            continue
-        sel = subsample_indices(len(pc), max_points)
-        r = rays[sel] if rays is not None else None
-        inten = pc.intensity[sel].astype(float)
-        hi_i = float(np.percentile(inten, 99)) if inten.size else 1.0
-        figures[name] = plot_cloud_views(
-            out / FIGURE_NAMES[name],
-            pc.xyz_m[sel],
-            inten,
-            title=f"{'Input (distorted)' if name == 'input' else 'Corrected'} point cloud — reflectance",
-            ray_dirs=r,
-            bounds_m=bounds,
-            cmap="gray",
+    if views is None:
+        views = draw_cloud_views(out, corrected=corrected, corrected_cloud=corrected_cloud, input_survey=input_survey,
+                                 input_cloud=input_cloud, max_points=max_points, width_px=width_px)
+    figures = dict(views.figures)
+    if point_errors_m is not None and views.corrected_xyz is not None:
+        sel, xyz = views.corrected_sel, views.corrected_xyz
+        err = np.asarray(point_errors_m, dtype=float)
+        n_pts = len(corrected_cloud) if corrected_cloud is not None else len(corrected.points_world())
+        if err.shape != (n_pts,):
+            raise InputError(f"write_report: point_errors_m has shape {err.shape}, need ({n_pts},)")
+        fin = err[np.isfinite(err)]
+        top = float(error_vmax_m) if error_vmax_m is not None else (float(np.percentile(fin, 99)) if fin.size else 1.0)
+        top = top if top > 0 else (float(fin.max()) if fin.size and fin.max() > 0 else 1.0)
+        h = Histogram.of(err, bins=64, upper=top)
+        n_above = int((fin > top).sum())
+        figures["error"] = plot_cloud_views(
+            out / FIGURE_NAMES["error"],
+            xyz,
+            err[sel],
+            title="Error of the corrected cloud",
+            ray_dirs=views.corrected_rays,
+            bounds_m=views.bounds,
+            cmap="turbo",
             vmin=0.0,
-            vmax=hi_i if hi_i > 0 else 1.0,
+            vmax=top,
+            colorbar_label=error_label,
+            histogram=h,
+            n_above=n_above,
             width_px=width_px,
+            background=(1.0, 1.0, 1.0),
+            raster_cache=views.corrected_cache,
         )
-        if name == "corrected" and point_errors_m is not None:
-            err = np.asarray(point_errors_m, dtype=float)
-            if err.shape != (len(pc),):
-                raise InputError(f"write_report: point_errors_m has shape {err.shape}, need ({len(pc)},)")
-            fin = err[np.isfinite(err)]
-            top = float(error_vmax_m) if error_vmax_m is not None else (float(np.percentile(fin, 99)) if fin.size else 1.0)
-            top = top if top > 0 else (float(fin.max()) if fin.size and fin.max() > 0 else 1.0)
-            h = Histogram.of(err, bins=64, upper=top)
-            n_above = int((fin > top).sum())
-            figures["error"] = plot_cloud_views(
-                out / FIGURE_NAMES["error"],
-                pc.xyz_m[sel],
-                err[sel],
-                title="Error of the corrected cloud",
-                ray_dirs=r,
-                bounds_m=bounds,
-                cmap="turbo",
-                vmin=0.0,
-                vmax=top,
-                colorbar_label=error_label,
-                histogram=h,
-                n_above=n_above,
-                width_px=width_px,
-                background=(1.0, 1.0, 1.0),
-            )
     if trajectory_series:
         figures["trajectory"] = plot_trajectory_errors(out / FIGURE_NAMES["trajectory"], list(trajectory_series))
     md = out / "report.md"

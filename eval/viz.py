@@ -38,7 +38,8 @@ from slam.types import JointStream, PointCloud, Survey, Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ENTITY_PATHS", "TIMELINE", "RecordingInfo", "SpawnResult", "write_recording", "spawn_viewer", "find_viewer"]
+__all__ = ["ENTITY_PATHS", "TIMELINE", "RecordingInfo", "SpawnResult", "write_recording", "arm_samples", "spawn_viewer",
+           "find_viewer"]
 
 TIMELINE = "time"
 ENTITY_PATHS = {
@@ -112,6 +113,48 @@ def _name(s: str) -> str:
     return out or "_"
 
 
+def arm_samples(t_s: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Indices of the joint samples (stamps t_s (M,), increasing) that :func:`write_recording`
+    draws: about ``rate_hz`` of them per second, the first and the last included. A stream
+    reduced to these samples gives the same ones again."""
+    t = np.asarray(t_s, dtype=float)
+    if not len(t):
+        return np.zeros(0, np.int64)
+    if not rate_hz > 0:
+        return np.zeros(1, np.int64)
+    grid = np.arange(t[0], t[-1], 1.0 / rate_hz)
+    return np.unique(np.concatenate([np.searchsorted(t, grid), [len(t) - 1]])).astype(np.int64)
+
+
+def _scanner_rays(scanner, profile_step: int, beam_step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stamps (R,) of every profile_step-th profile, ray ends (S, 3) in its sensor frame (every
+    beam_step-th beam with a return) and the rays per profile (R,).
+
+    From a :class:`Survey`'s ranges; from a survey given as trajectory + profile ids + cloud
+    (:class:`eval.evaluation.SurveyCloud`) the ends are the cloud points in the frame of their
+    profile's pose, so that each ray ends on its drawn point.
+    """
+    tr = scanner.trajectory
+    rows = np.arange(0, len(tr), profile_step)
+    if hasattr(scanner, "profiles"):
+        P = scanner.profiles
+        beams = np.arange(0, P.n_beams, beam_step)
+        r = P.ranges_m[np.ix_(rows, beams)].astype(float)
+        ok = np.isfinite(r)
+        ca, sa = np.cos(P.angles_rad[beams]), np.sin(P.angles_rad[beams])
+        ends = np.stack([r * ca[None, :], r * sa[None, :], np.zeros_like(r)], axis=2)[ok]
+        return P.stamps_s[rows], ends, ok.sum(axis=1).astype(np.int64)
+    pc = scanner.cloud
+    row = np.searchsorted(scanner.profile_id, pc.profile.astype(np.int64))
+    pick = np.flatnonzero((row % profile_step == 0) & (pc.beam % beam_step == 0))
+    row = row[pick]
+    T = tr.T_world_sensor[row]
+    ends = np.einsum("pji,pj->pi", T[:, :3, :3], pc.xyz_m[pick] - T[:, :3, 3])  # R^T (x - t)
+    order = np.argsort(row, kind="stable")
+    counts = np.bincount(row // profile_step, minlength=len(rows)).astype(np.int64)
+    return tr.stamps_s[rows], ends[order], counts
+
+
 def write_recording(
     path: Path | str,
     *,
@@ -141,7 +184,8 @@ def write_recording(
     arm, joints : an arm with ``fk_links(q (M, J)) -> (M, L, 4, 4)`` and ``link_names`` (the
         robots contract) and the joint stream to animate; ``joint_time_offset_s`` is subtracted
         from the joint stamps (e.g. the RSI delay) to put them on the laser clock.
-    scanner : the survey whose poses move ``world/scanner`` and whose profiles are drawn as rays.
+    scanner : the survey whose poses move ``world/scanner`` and whose profiles are drawn as rays
+        (a :class:`Survey`, or trajectory + profile ids + cloud as :class:`eval.evaluation.SurveyCloud`).
     trajectories : name -> trajectory drawn as a static line (e.g. truth, distorted, corrected).
     clouds : name -> cloud coloured by reflectance; error_clouds : name -> (cloud, error (P,) m).
     error_series : name -> trajectory errors plotted over time.
@@ -156,7 +200,7 @@ def write_recording(
     error_clouds = dict(error_clouds or {})
     error_series = dict(error_series or {})
     if t0_s is None:
-        starts = [float(scanner.profiles.stamps_s[0])] if scanner is not None and len(scanner) else []
+        starts = [float(scanner.trajectory.stamps_s[0])] if scanner is not None and len(scanner) else []
         starts += [float(t.stamps_s[0]) for t in trajectories.values() if len(t)]
         starts += [float(e.stamps_s[0]) for e in error_series.values() if len(e.stamps_s)]
         if joints is not None and len(joints) and not starts:
@@ -200,11 +244,7 @@ def write_recording(
 
     if arm is not None and joints is not None and len(joints):
         t = joints.stamps_s - joint_time_offset_s
-        keep = [0]
-        if arm_rate_hz > 0:  # decimate to about arm_rate_hz (keeps the first and last sample)
-            grid = np.arange(t[0], t[-1], 1.0 / arm_rate_hz)
-            keep = np.unique(np.concatenate([np.searchsorted(t, grid), [len(t) - 1]]))
-        sel = np.asarray(keep, dtype=np.int64)
+        sel = arm_samples(t, arm_rate_hz)
         T_links = np.asarray(arm.fk_links(joints.q_rad[sel]))  # (M, L, 4, 4) in the base = world frame
         names = list(getattr(arm, "link_names"))
         if T_links.ndim != 4 or T_links.shape[1] != len(names):
@@ -226,19 +266,9 @@ def write_recording(
         q = se3.quat_xyzw_from_R(tr.T_world_sensor[:, :3, :3])
         columns(ENTITY_PATHS["scanner"], tr.stamps_s, rr.Transform3D.columns(translation=tr.positions_m, quaternion=q))
         static(ENTITY_PATHS["scanner"], rr.TransformAxes3D(0.15))
-        P = scanner.profiles
-        rows = np.arange(0, len(P), max(1, ray_profile_step))
-        beams = np.arange(0, P.n_beams, max(1, ray_beam_step))
-        r = P.ranges_m[np.ix_(rows, beams)].astype(float)
-        ok = np.isfinite(r)
-        ca, sa = np.cos(P.angles_rad[beams]), np.sin(P.angles_rad[beams])
-        ends = np.stack([r * ca[None, :], r * sa[None, :], np.zeros_like(r)], axis=2)[ok]  # (S, 3) sensor frame
+        stamps, ends, counts = _scanner_rays(scanner, max(1, ray_profile_step), max(1, ray_beam_step))
         strips = np.stack([np.zeros_like(ends), ends], axis=1)
-        columns(
-            ENTITY_PATHS["rays"],
-            P.stamps_s[rows],
-            rr.LineStrips3D.columns(strips=strips).partition(ok.sum(axis=1).astype(np.int64)),
-        )
+        columns(ENTITY_PATHS["rays"], stamps, rr.LineStrips3D.columns(strips=strips).partition(counts))
 
     for name, traj in trajectories.items():
         col = _TRAJ_COLOURS.get(name, (200, 200, 200))

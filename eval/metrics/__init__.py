@@ -15,14 +15,16 @@ Modules: :mod:`eval.metrics.stats` (statistics, subsamples, spatial order),
 (``metrics.json`` keys). Every public name is importable from here.
 """
 
-from eval.metrics.cloud import C2CResult, cloud_to_cloud
+from eval.metrics.cloud import C2CResult, build_reference_tree, cloud_to_cloud
 from eval.metrics.flatten import metrics_to_dict
 from eval.metrics.quality import MapQuality, map_quality
 from eval.metrics.stats import Histogram, Stats, spatial_order, subsample_indices
 from eval.metrics.trajectory import (
     ApeResult, RpeResult, TrajectoryErrors, ape, match_poses, rpe, trajectory_errors, umeyama_alignment,
 )
-from eval.metrics.truth import SurfaceDistances, TruthPointErrors, surface_distances, truth_point_errors
+from eval.metrics.truth import (
+    SurfaceDistances, TruthLookup, TruthPointErrors, surface_distances, truth_point_errors,
+)
 
 __all__ = [
     "Stats",
@@ -32,6 +34,7 @@ __all__ = [
     "RpeResult",
     "C2CResult",
     "TruthPointErrors",
+    "TruthLookup",
     "SurfaceDistances",
     "MapQuality",
     "match_poses",
@@ -40,6 +43,7 @@ __all__ = [
     "ape",
     "rpe",
     "cloud_to_cloud",
+    "build_reference_tree",
     "truth_point_errors",
     "surface_distances",
     "map_quality",

@@ -38,7 +38,8 @@ def metrics_to_dict(
 
     Sections: ``trajectory.`` (position_error, orientation_error, viewing_angle, per-axis
     x/y/z/roll/pitch/yaw_error), ``ape.``, ``rpe.``, ``cloud.`` (c2c_*), ``truth.``
-    (point_error_*, surface_distance_*), ``map.`` (entropy, plane variance). ``prefix`` is put
+    (point_error_* over the points the simulator did not flag as mixed pixels, point_error_all_*
+    over all, mixed_pixel_*, surface_distance_*), ``map.`` (entropy, plane variance). ``prefix`` is put
     before every key (e.g. "input." for the distorted survey).
     """
     out: dict[str, Any] = {}
@@ -71,9 +72,22 @@ def metrics_to_dict(
         out["cloud.c2c_max_distance_m"] = cloud.max_distance_m
         out["cloud.c2c_local_model"] = cloud.local_model
         out["cloud.c2c_subsample_step"] = cloud.step
+        out["cloud.c2c_far_points"] = cloud.n_far
+        out["cloud.c2c_approximate_points"] = cloud.n_approximate
+        # the approximation, when there is one: those points' distances are too large by at most
+        # this fraction of themselves (they are farther than far_exact_m; the others are exact)
+        out["cloud.c2c_approximate_tolerance"] = cloud.far_tolerance if cloud.n_approximate else None
+        out["cloud.c2c_exact_within_m"] = cloud.far_exact_m
     if truth_points is not None:
-        _put_stats(out, "truth.point_error", truth_points.stats, "m", count="points")
-        out["truth.point_error_unmatched_points"] = truth_points.n_unmatched
+        tp = truth_points
+        _put_stats(out, "truth.point_error", tp.stats, "m", count="points")
+        _put_stats(out, "truth.point_error_all", tp.stats_all if tp.stats_all is not None else tp.stats, "m",
+                   count="points")
+        out["truth.point_error_unmatched_points"] = tp.n_unmatched
+        matched = len(tp.errors_m) - tp.n_unmatched
+        out["truth.point_error_excludes"] = "mixed pixels" if tp.flagged is not None else "nothing (no flags in the truth)"
+        out["truth.mixed_pixel_points"] = tp.n_flagged if tp.flagged is not None else None
+        out["truth.mixed_pixel_share"] = (tp.n_flagged / matched if matched else None) if tp.flagged is not None else None
     if truth_surface is not None:
         _put_stats(out, "truth.surface_distance", truth_surface.stats, "m", count="points")
         out["truth.surface_distance_subsampled"] = bool(truth_surface.subsampled)

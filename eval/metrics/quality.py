@@ -38,6 +38,13 @@ class MapQuality:
     cloud_step: int
 
 
+#: points of the cloud's sample on which the median neighbour count is taken (see map_quality)
+PROBE_POINTS = 500_000
+#: samples of the cloud (steps s, 2s, 4s, 8s) among which each neighbourhood takes the sparsest
+#: that still holds about target_neighbors points (see map_quality)
+ADAPTIVE_LEVELS = 4
+
+
 def _local_covariances(q: np.ndarray, tree: cKDTree, cloud: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Neighbour count (m,) and covariance (m, 3, 3) of the cloud points within radius of q (m, 3)."""
     m = len(q)
@@ -79,15 +86,23 @@ def map_quality(
     points to a RANSAC plane) is not reproduced.
 
     Cost control, reported in the result: the scores are averaged over every k-th point
-    (``max_query_points``); neighbour counts (the solitary test) use the whole cloud (up to
-    ``max_cloud_points``); the covariances use every ``cloud_step``-th point, the step chosen so
-    that a median neighbourhood keeps about ``target_neighbors`` points (None: all), because a
-    dense scan has thousands of points within 0.3 m and the covariance of a sampled surface
-    patch does not depend on the sampling density. Neighbourhoods left with fewer than 10
-    sampled points are computed from the whole cloud. The sampling biases the entropy slightly
-    low (log det of an estimated covariance: about -0.02 at 512 points, measured on a Multiline
-    cloud), so compare clouds at the same ``cloud_step``: pass the step of one result as
-    ``cloud_step`` (a stride over the input points) to evaluate another cloud the same way.
+    (``max_query_points``); the cloud is every j-th point of the input (at most
+    ``max_cloud_points``); the covariances use every ``cloud_step``-th point of the input, the step
+    chosen so that a median neighbourhood keeps about ``target_neighbors`` points (None: all),
+    because a dense scan has thousands of points within 0.3 m and the covariance of a sampled
+    surface patch does not depend on the sampling density; a neighbourhood that would still hold
+    more than twice that (near the scanner the density is many times the median) uses every
+    2nd, 4th or 8th of those points instead (:data:`ADAPTIVE_LEVELS`), so that each keeps about
+    ``target_neighbors`` and the cost is that many per query point. The median neighbour count is taken
+    on every p-th point of the cloud (p chosen to keep about :data:`PROBE_POINTS` points) times p,
+    not counted point by point. A query point is solitary when the cloud holds at most
+    ``min_neighbors`` points within the radius: decided on the sampled points when they alone are
+    more, on the whole cloud otherwise (a subset has no more points than the whole). Neighbourhoods
+    left with fewer than 10 sampled points are computed from the whole cloud. The sampling biases
+    the entropy slightly low (log det of an estimated covariance: about -0.02 at 512 points,
+    measured on a Multiline cloud), so compare clouds at the same ``cloud_step``: pass the step of
+    one result as ``cloud_step`` (a stride over the input points) to evaluate another cloud the
+    same way.
     """
     xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
     if len(xyz) == 0:
@@ -95,35 +110,64 @@ def map_quality(
     qi = subsample_indices(len(xyz), max_query_points)
     ci = subsample_indices(len(xyz), max_cloud_points)
     cloud = xyz[ci]
-    tree = cKDTree(cloud, balanced_tree=False)
     q_all = xyz[qi]
-    counts = np.asarray(tree.query_ball_point(q_all, radius_m, return_length=True, workers=-1), dtype=np.int64)
     cstride = int(ci[1] - ci[0]) if len(ci) > 1 else 1
+    trees: dict[int, cKDTree] = {}
+
+    def tree_of(stride: int) -> cKDTree:  # the tree of every stride-th cloud point, built once
+        if stride not in trees:
+            trees[stride] = cKDTree(cloud[::stride], balanced_tree=False, compact_nodes=False)
+        return trees[stride]
+
+    def counts(stride: int, q: np.ndarray) -> np.ndarray:
+        return np.asarray(tree_of(stride).query_ball_point(q, radius_m, return_length=True, workers=-1), np.int64)
+
     step = 1
+    p = max(1, len(cloud) // PROBE_POINTS)
     if cloud_step is not None:
         step = max(1, int(round(cloud_step / cstride)))
     elif target_neighbors:
-        med = float(np.median(counts[counts > min_neighbors])) if np.any(counts > min_neighbors) else 0.0
+        est = counts(p, q_all) * p
+        med = float(np.median(est[est > min_neighbors])) if np.any(est > min_neighbors) else 0.0
         step = max(1, int(med // target_neighbors))
-    sub = cloud[::step]
-    tree_sub = tree if step == 1 else cKDTree(sub, balanced_tree=False)
+    # every neighbourhood from about target_neighbors points: a dense one from a sparser sample
+    lev = np.zeros(len(qi), np.int64)
+    if target_neighbors and ADAPTIVE_LEVELS > 1:
+        top = ADAPTIVE_LEVELS - 1
+        n_top = counts(step << top, q_all)
+        for j in range(1, ADAPTIVE_LEVELS):
+            lev[n_top * (1 << (top - j)) >= target_neighbors] = j
+    n_sub = np.empty(len(qi), np.int64)
+    cov = np.empty((len(qi), 3, 3))
+    for j in np.unique(lev):
+        stride = step << int(j)
+        sel = np.flatnonzero(lev == j)
+        for s in range(0, len(sel), chunk):
+            sl = sel[s:s + chunk]
+            n_sub[sl], cov[sl] = _local_covariances(q_all[sl], tree_of(stride), cloud[::stride], radius_m)
+    dense = n_sub > min_neighbors
+    if step > 1:
+        # a sample holds no more points than the whole cloud: only the queries it leaves at or
+        # below min_neighbors are counted again, on the probe's sample first, then on the cloud
+        open_ = np.flatnonzero(~dense)
+        for stride in ([p] if 1 < p < step else []) + [1]:
+            if len(open_) == 0:
+                break
+            dense[open_] = counts(stride, q_all[open_]) > min_neighbors
+            open_ = open_[~dense[open_]]
+        redo = np.flatnonzero(dense & (n_sub < 10))
+        if len(redo):
+            _, cov[redo] = _local_covariances(q_all[redo], tree_of(1), cloud, radius_m)
     ent = np.full(len(qi), np.nan)
     pv = np.full(len(qi), np.nan)
-    for s in range(0, len(qi), chunk):
-        sl = slice(s, min(s + chunk, len(qi)))
-        q = q_all[sl]
-        n, cov = _local_covariances(q, tree_sub, sub, radius_m)
-        redo = np.nonzero((counts[sl] > min_neighbors) & (n < 10))[0] if step > 1 else np.zeros(0, np.int64)
-        if len(redo):
-            _, cov[redo] = _local_covariances(q[redo], tree, cloud, radius_m)
-        ok = counts[sl] > min_neighbors
-        if np.any(ok):
-            c = cov[ok]
-            sign, logdet = np.linalg.slogdet(2.0 * math.pi * math.e * c)
-            good = sign > 0
-            lam = np.linalg.eigvalsh(c)[:, 0]
-            ent[sl][ok] = np.where(good, 0.5 * logdet, np.nan)
-            pv[sl][ok] = np.where(good, np.maximum(lam, 0.0), np.nan)
+    ok = np.flatnonzero(dense)
+    if len(ok):
+        c = cov[ok]
+        sign, logdet = np.linalg.slogdet(2.0 * math.pi * math.e * c)
+        good = sign > 0
+        lam = np.linalg.eigvalsh(c)[:, 0]
+        ent[ok] = np.where(good, 0.5 * logdet, np.nan)
+        pv[ok] = np.where(good, np.maximum(lam, 0.0), np.nan)
     used = np.isfinite(ent)
     return MapQuality(
         mean_map_entropy=float(ent[used].mean()) if np.any(used) else float("nan"),
