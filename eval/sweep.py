@@ -41,7 +41,9 @@ from slam.io.outdir import read_json, write_json
 log = logging.getLogger(__name__)
 
 #: metrics copied into results.csv, before (the uncorrected input) and after correction
+#: (truth.point_error_*: over the points the simulator did not flag as mixed pixels)
 RESULT_METRICS = ("cloud.c2c_mean_m", "cloud.c2c_p95_m", "cloud.c2c_max_m", "truth.point_error_mean_m",
+                  "truth.point_error_median_m", "truth.point_error_p95_m",
                   "truth.surface_distance_mean_m", "trajectory.position_error_max_m",
                   "trajectory.orientation_error_max_deg")
 SWEEP_FILE_KEYS = {"name", "description", "base", "grid", "cells"}

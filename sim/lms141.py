@@ -564,7 +564,6 @@ class Lms141Model:
         -------
         ScanBatch
         """
-        cfg = self.noise
         if self.bias_m is None:
             raise ScannerError(
                 "Lms141Model: the systematic bias is on but not drawn; use "

@@ -31,7 +31,7 @@ from sim.programs import Program, plan
 from slam import se3
 from slam.io.bag import write_ros1_bag
 from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
-from slam.io.ply import write_truth_points
+from slam.io.ply import write_ply
 from slam.io.tum import write_tum
 from slam.types import JointStream, PoseStream, Profiles, Trajectory
 
@@ -138,7 +138,8 @@ class SimData:
 
     truth : the arm's actual joint angles at the controller rate; t_first_s : (N,) true
     first-beam time of every profile (simulation time); truth_points_m (P,3) with truth_profile,
-    truth_beam (P,): noise-free hit of every valid beam; T_flange_sensor_true : (4, 4) the
+    truth_beam (P,): noise-free hit of every valid beam, truth_mixed (P,) bool: its range was
+    changed by a mixed pixel (the footprint on two surfaces); T_flange_sensor_true : (4, 4) the
     mount the laser was simulated with. ``track`` (built on first use) gives the true sensor
     pose at any time.
     """
@@ -155,6 +156,7 @@ class SimData:
     truth_points_m: np.ndarray
     truth_profile: np.ndarray
     truth_beam: np.ndarray
+    truth_mixed: np.ndarray
     T_flange_sensor_true: np.ndarray
     meta: dict
     timings_s: dict
@@ -249,7 +251,11 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
         "config": cfg.model_dump(mode="json"),
         "scene": scene.name,
         "counts": {"profiles": int(N), "profiles_moving": int(moving.sum()), "joint_samples": int(len(joints)),
-                   "points": int(len(scan.points)), "beams": int(B)},
+                   "points": int(len(scan.points)), "beams": int(B),
+                   # beams whose central ray hit the scene, of them those whose weak return was
+                   # dropped, and the valid ones whose range a mixed pixel changed (points.ply 'mixed')
+                   "beams_hit": scan.n_hit, "beams_dropped": scan.n_dropped,
+                   "beams_mixed": int(np.count_nonzero(scan.mixed))},
         "truth": {
             "T_flange_sensor": T_fs_true,
             "rsi_delay_s": cfg.clocks.rsi_delay_s,
@@ -267,13 +273,15 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
         timings["execute"] = round(arm_wall_s, 3)  # in the child, overlapping the scan
     return SimData(cfg=cfg, arm_name=arm.name, scene_name=scene.name, truth=truth, t_first_s=t_first,
                    profiles=profiles, joints=joints, tool=tool, truth_trajectory=truth_traj, truth_points_m=scan.points,
-                   truth_profile=scan.profile, truth_beam=scan.beam, T_flange_sensor_true=T_fs_true, meta=meta,
+                   truth_profile=scan.profile, truth_beam=scan.beam, truth_mixed=scan.mixed, T_flange_sensor_true=T_fs_true,
+                   meta=meta,
                    timings_s=timings)
 
 
 @dataclass(frozen=True)
 class _Scan:
-    """The laser's output: ranges, intensities (N, B), the first-beam poses (N, 4, 4), truth points."""
+    """The laser's output: ranges, intensities (N, B), the first-beam poses (N, 4, 4), truth points
+    with their mixed-pixel flag, and counts of the beams that hit the scene and were dropped."""
 
     ranges: np.ndarray
     intens: np.ndarray
@@ -281,6 +289,9 @@ class _Scan:
     points: np.ndarray
     profile: np.ndarray
     beam: np.ndarray
+    mixed: np.ndarray
+    n_hit: int
+    n_dropped: int
 
 
 def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, model: lms141.Lms141Model,
@@ -300,7 +311,8 @@ def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, 
     ranges = np.empty((N, B), np.float32)
     intens = np.empty((N, B), np.float32)
     T_first = np.empty((N, 4, 4))
-    pts_chunks, prof_chunks, beam_chunks = [], [], []
+    pts_chunks, prof_chunks, beam_chunks, mix_chunks = [], [], [], []
+    n_hit = n_dropped = 0
     starts = list(range(0, N, cfg.chunk_profiles))
     chunk_seeds = rng_noise.integers(0, 2**63 - 1, size=len(starts))
     d_tile = np.tile(d_s, (cfg.chunk_profiles, 1))
@@ -335,7 +347,10 @@ def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, 
         return n0, n1, o, d, caster.cast_profiles(o, d) if threaded else None
 
     def finish(c: int, n0: int, n1: int, o: np.ndarray, d: np.ndarray, hits) -> None:
+        nonlocal n_hit, n_dropped
         batch = model.measure(caster, o, d, np.random.default_rng(int(chunk_seeds[c])), hits=hits)
+        n_hit += int(np.count_nonzero(batch.face >= 0))
+        n_dropped += int(np.count_nonzero(batch.dropped))
         ranges[n0:n1] = batch.ranges_m
         intens[n0:n1] = batch.intensities
         r_true = batch.true_ranges_m.ravel()
@@ -345,6 +360,7 @@ def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, 
         nn, bb = np.divmod(ok, B)
         prof_chunks.append((nn + n0).astype(np.int32))
         beam_chunks.append(bb.astype(np.int32))
+        mix_chunks.append(np.take(batch.mixed.ravel(), ok))
         report("scan", n1 / N)
 
     if threaded:
@@ -360,7 +376,19 @@ def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, 
             finish(c, *cast(geometry(c)))
     cat = (lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype))
     pts = np.concatenate(pts_chunks) if pts_chunks else np.empty((0, 3))
-    return _Scan(ranges, intens, T_first, pts, cat(prof_chunks, np.int32), cat(beam_chunks, np.int32))
+    return _Scan(ranges, intens, T_first, pts, cat(prof_chunks, np.int32), cat(beam_chunks, np.int32),
+                 cat(mix_chunks, bool), n_hit, n_dropped)
+
+
+def write_truth(path: Path, data: SimData) -> None:
+    """``truth/points.ply``: the columns of :func:`slam.io.ply.write_truth_points` (x y z float64,
+    profile beam int32) and ``mixed`` (uchar, 1 where a mixed pixel changed the measured range:
+    such a beam may lie metres off its truth point; readers that do not know it ignore it)."""
+    xyz = np.asarray(data.truth_points_m, dtype=np.float64).reshape(-1, 3)
+    write_ply(path, {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "profile": data.truth_profile.astype(np.int32),
+                     "beam": data.truth_beam.astype(np.int32), "mixed": data.truth_mixed.astype(np.uint8)},
+              comments=("ctbench truth points: noise-free hit of every valid beam, metres, robot base frame; "
+                        "mixed = 1 where a mixed pixel changed the measured range",))
 
 
 def write_dataset(data: SimData, out: Path | str, force: bool = False) -> None:
@@ -373,7 +401,7 @@ def write_dataset(data: SimData, out: Path | str, force: bool = False) -> None:
         (tmp / "truth").mkdir()
 
         def truth_files() -> None:
-            write_truth_points(tmp / "truth" / "points.ply", data.truth_points_m, data.truth_profile, data.truth_beam)
+            write_truth(tmp / "truth" / "points.ply", data)
             write_tum(tmp / "truth" / "trajectory.tum", data.truth_trajectory)
 
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="truth-files") as pool:

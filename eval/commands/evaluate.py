@@ -61,8 +61,16 @@ def register(app: typer.Typer) -> None:
         echo(f"  cloud C2C: mean {_fmt(m.get('cloud.c2c_mean_m'), 'm')}, p95 {_fmt(m.get('cloud.c2c_p95_m'), 'm')}, "
              f"max {_fmt(m.get('cloud.c2c_max_m'), 'm')}")
         if "truth.point_error_mean_m" in m:
-            echo(f"  truth: point error mean {_fmt(m.get('truth.point_error_mean_m'), 'm')}, "
-                 f"max {_fmt(m.get('truth.point_error_max_m'), 'm')}")
+            left_out = "mixed pixels left out" if m.get("truth.mixed_pixel_share") is not None else "every point"
+            echo(f"  truth: point error ({left_out}) mean {_fmt(m.get('truth.point_error_mean_m'), 'm')}, "
+                 f"median {_fmt(m.get('truth.point_error_median_m'), 'm')}, "
+                 f"p95 {_fmt(m.get('truth.point_error_p95_m'), 'm')}; every point: mean "
+                 f"{_fmt(m.get('truth.point_error_all_mean_m'), 'm')}, max {_fmt(m.get('truth.point_error_all_max_m'), 'm')}")
+            share = m.get("truth.mixed_pixel_share")
+            drop = m.get("truth.dropout_share")
+            if share is not None or drop is not None:
+                echo(f"  truth: mixed pixels {_fmt(share, '%', 100.0)} of the points, dropouts "
+                     f"{_fmt(drop, '%', 100.0)} of the beams hitting the scene")
         echo(f"  {res.metrics_path}" + (f", {res.report_path}" if res.report_path else ""))
         if res.rrd_path is not None:
             echo(f"  rerun recording: {res.rrd_path}")

@@ -15,7 +15,10 @@ KEY_METRICS = (
     ("cloud.c2c_mean_m", "cloud C2C mean to truth", "m"),
     ("cloud.c2c_p95_m", "cloud C2C p95", "m"),
     ("cloud.c2c_max_m", "cloud C2C max", "m"),
-    ("truth.point_error_mean_m", "mean per-point error vs truth", "m"),
+    ("truth.point_error_mean_m", "point error vs truth, mean*", "m"),
+    ("truth.point_error_median_m", "point error vs truth, median*", "m"),
+    ("truth.point_error_p95_m", "point error vs truth, p95*", "m"),
+    ("truth.point_error_all_mean_m", "point error vs truth, mean, all", "m"),
 )
 
 
@@ -32,6 +35,11 @@ def print_summary(res) -> None:
         fb = "-" if b is None else f"{b:.4f}"
         fa = "-" if a is None else f"{a:.4f}"
         echo(f"  {label:34s} {fb:>9} -> {fa:>9} {unit}" if after else f"  {label:34s} {fb:>9} {unit}")
+    m = after or res.metrics_input
+    if m.get("truth.mixed_pixel_share") is not None:
+        drop = m.get("truth.dropout_share")
+        echo(f"  * mixed pixels left out: {100 * m['truth.mixed_pixel_share']:.1f} % of the points"
+             + (f"; dropouts {100 * drop:.2f} % of the beams hitting the scene" if drop is not None else ""))
     if res.report is not None:
         echo(f"  report: {res.report}")
     if res.rrd is not None:

@@ -90,3 +90,30 @@ def test_evaluate_reference_only_and_errors(folders, tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     with pytest.raises(InputError, match="--truth"):
         E.load_truth(tmp_path)
+
+
+def test_flagged_mixed_pixels_stay_out_of_the_headline_point_error_and_the_shares_are_reported(tmp_path):
+    from slam.io.ply import write_ply
+
+    truth_s = S.truth_survey(n_profiles=40, n_beams=31)
+    pc = truth_s.points_world()
+    ds = tmp_path / "ds"
+    (ds / "truth").mkdir(parents=True)
+    write_tum(ds / "truth" / "trajectory.tum", truth_s.trajectory)
+    mixed = np.zeros(len(pc), bool)
+    mixed[::10] = True
+    write_ply(ds / "truth" / "points.ply", {"x": pc.xyz_m[:, 0], "y": pc.xyz_m[:, 1], "z": pc.xyz_m[:, 2],
+                                            "profile": pc.profile, "beam": pc.beam, "mixed": mixed.astype(np.uint8)})
+    write_json(ds / "dataset.json", {"robot": "kr16", "seed": 0, "config": {"scene": "none.stl"}, "truth": {},
+                                     "counts": {"beams_hit": 1000, "beams_dropped": 25}})
+    truth, notes = E.load_truth(ds, with_scene=False)
+    assert np.array_equal(truth.mixed, mixed) and truth.dropout_share == pytest.approx(0.025)
+    # the estimate: every point 1 cm off its truth point, the flagged ones 2 m off
+    off = np.where(mixed, 2.0, 0.01)
+    est_pc = type(pc)(pc.xyz_m + off[:, None] * [0.0, 0.0, 1.0], pc.intensity, pc.profile, pc.beam, pc.stamp_s)
+    est = E.SurveyCloud(truth_s.trajectory, truth_s.profiles.profile_id, est_pc)
+    ev = E.evaluate(est, truth=truth, options=E.EvaluateOptions(map_quality=False, truth_surface=False))
+    m = ev.metrics
+    assert m["truth.point_error_mean_m"] == pytest.approx(0.01) and m["truth.point_error_max_m"] == pytest.approx(0.01)
+    assert m["truth.point_error_all_max_m"] == pytest.approx(2.0)
+    assert m["truth.mixed_pixel_share"] == pytest.approx(mixed.mean()) and m["truth.dropout_share"] == pytest.approx(0.025)

@@ -209,6 +209,50 @@ def test_c2c_brute_force_and_max_distance():
     assert d["cloud.c2c_subsample_step"] == 1
 
 
+def _plane_room(rng, n=20_000):
+    """Reference: points on the six faces of a 4 x 3 x 2.5 m box (a room's walls)."""
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([4.0, 3.0, 2.5])
+    pts = rng.uniform(lo, hi, (n, 3))
+    face = rng.integers(0, 6, n)
+    axis, side = face % 3, face // 3
+    pts[np.arange(n), axis] = np.where(side == 0, lo[axis], hi[axis])
+    return pts
+
+
+def test_c2c_far_points_exact_or_within_the_stated_tolerance():
+    rng = np.random.default_rng(12)
+    ref = _plane_room(rng)
+    # compared points: near the walls, 5-50 cm off and 0.5-3 m off (a badly distorted cloud)
+    near = ref[rng.choice(len(ref), 300)] + rng.normal(0, 0.01, (300, 3))
+    mid = rng.uniform([0.6, 0.6, 0.6], [3.4, 2.4, 1.9], (300, 3))
+    far = ref[rng.choice(len(ref), 400)] + rng.normal(0, 1.0, (400, 3)) * [1, 1, 1] + [0, 0, 3.0]
+    cmp_ = np.vstack([near, mid, far])
+    brute = np.sqrt(((cmp_[:, None, :] - ref[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+    exact = M.cloud_to_cloud(cmp_, ref, far_tolerance=None)
+    assert np.allclose(exact.distances_m, brute, rtol=0, atol=1e-12) and exact.n_approximate == 0
+    # default: few far points, all exact
+    dflt = M.cloud_to_cloud(cmp_, ref)
+    assert np.allclose(dflt.distances_m, brute, rtol=0, atol=1e-12) and dflt.n_approximate == 0
+    very_far = brute > 0.5
+    assert dflt.n_far == int((brute >= 0.05).sum()) and very_far.sum() > 100
+    # many far points (threshold lowered): those beyond far_exact_m are measured on thinned
+    # references, never too small and at most 5 % too large; the others stay exact
+    tol = 0.05
+    approx = M.cloud_to_cloud(cmp_, ref, far_exact_max_points=10, far_tolerance=tol)
+    d = approx.distances_m
+    assert approx.n_approximate == int(very_far.sum())
+    assert np.allclose(d[~very_far], brute[~very_far], rtol=0, atol=1e-12)
+    assert np.all(d[very_far] >= brute[very_far] - 1e-12) and np.all(d[very_far] <= brute[very_far] * (1 + tol))
+    m = M.metrics_to_dict(cloud=approx)
+    assert m["cloud.c2c_approximate_points"] == approx.n_approximate and m["cloud.c2c_approximate_tolerance"] == tol
+    assert m["cloud.c2c_exact_within_m"] == 0.5 and M.metrics_to_dict(cloud=dflt)["cloud.c2c_approximate_tolerance"] is None
+    # any query order gives the same distances
+    perm = rng.permutation(len(cmp_))
+    assert np.array_equal(M.cloud_to_cloud(cmp_, ref, order=perm).distances_m, dflt.distances_m)
+    with pytest.raises(InputError, match="order"):
+        M.cloud_to_cloud(cmp_, ref, order=perm[:5])
+
+
 def test_c2c_systematic_subsample():
     """Points on a line at x = 0..9 against a reference point at the origin: with max_points=4 the
     step is ceil(10/4) = 3, the points 0, 3, 6, 9 are measured, distances exactly 0, 3, 6, 9."""
@@ -265,6 +309,39 @@ def test_truth_point_errors_matching():
     assert M.metrics_to_dict(truth_points=r)["truth.point_error_mean_m"] == pytest.approx(np.linalg.norm(off, axis=1).mean())
     with pytest.raises(InputError, match="twice"):
         M.truth_point_errors(xyz, mp, mb, np.vstack([txyz, txyz[:1]]), np.append(prof, prof[0]), np.append(beam, beam[0]))
+
+
+def test_truth_point_errors_leave_the_flagged_beams_out_of_the_headline():
+    # 6 matched points: errors 0.01 .. 0.04 m on four, 3 m and 5 m on the two flagged mixed pixels
+    prof = np.array([0, 0, 1, 1, 2, 2])
+    beam = np.array([0, 1, 0, 1, 0, 1])
+    txyz = np.zeros((6, 3))
+    err = np.array([0.01, 0.02, 3.0, 0.03, 5.0, 0.04])
+    xyz = txyz + err[:, None] * [1.0, 0.0, 0.0]
+    flags = np.array([False, False, True, False, True, False])
+    # measured in another order, plus one point the truth does not have
+    order = np.array([5, 3, 1, 0, 2, 4])
+    xyz_m, p_m, b_m = np.vstack([xyz[order], [[9, 9, 9]]]), np.append(prof[order], 7), np.append(beam[order], 0)
+    lookup = M.TruthLookup(prof, beam)
+    r = M.truth_point_errors(xyz_m, p_m, b_m, txyz, prof, beam, truth_flags=flags, lookup=lookup)
+    assert np.array_equal(r.flagged, np.append(flags[order], False)) and r.n_flagged == 2
+    assert r.stats.n == 4 and r.stats.mean == pytest.approx(0.025) and r.stats.max == pytest.approx(0.04)
+    assert r.stats.median == pytest.approx(0.025) and r.stats.p95 == pytest.approx(0.0385)
+    assert r.stats_all.n == 6 and r.stats_all.mean == pytest.approx(8.1 / 6)
+    d = M.metrics_to_dict(truth_points=r)
+    assert d["truth.point_error_mean_m"] == pytest.approx(0.025) and d["truth.point_error_all_mean_m"] == pytest.approx(1.35)
+    assert d["truth.mixed_pixel_points"] == 2 and d["truth.mixed_pixel_share"] == pytest.approx(2 / 6)
+    assert d["truth.point_error_unmatched_points"] == 1 and d["truth.point_error_excludes"] == "mixed pixels"
+    # without flags every matched point counts, and the dict says so
+    r0 = M.truth_point_errors(xyz_m, p_m, b_m, txyz, prof, beam)
+    d0 = M.metrics_to_dict(truth_points=r0)
+    assert d0["truth.point_error_mean_m"] == pytest.approx(1.35) and d0["truth.mixed_pixel_share"] is None
+    # the sorted-key lookup (ids far apart) matches the same rows as the dense table
+    big = M.TruthLookup(prof * 10_000_000, beam)
+    assert big._table is None
+    assert np.array_equal(big.rows(p_m * 10_000_000, b_m), lookup.rows(p_m, b_m))
+    with pytest.raises(InputError, match="flags"):
+        M.truth_point_errors(xyz_m, p_m, b_m, txyz, prof, beam, truth_flags=flags[:3])
 
 
 def test_surface_distances_box_exact():
@@ -336,3 +413,26 @@ def test_map_quality_matches_brute_force():
     assert q.n_used == len(ents)
     assert q.mean_map_entropy == pytest.approx(np.mean(ents), rel=1e-9)
     assert q.mean_plane_variance_m2 == pytest.approx(np.mean(pvs), rel=1e-9)
+
+
+def test_map_quality_on_samples_decides_solitary_points_on_the_whole_cloud():
+    """A dense patch sampled every k-th point, a cluster of 20 points (not solitary: more than 15
+    neighbours in the cloud, though only a few in the sample) and one of 8 (solitary)."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(21)
+    dense = np.column_stack([rng.uniform(0, 1, 40_000), rng.uniform(0, 1, 40_000), rng.normal(0, 0.005, 40_000)])
+    c20 = np.array([5.0, 5.0, 0.0]) + rng.normal(0, 0.05, (20, 3))
+    c8 = np.array([-5.0, 5.0, 0.0]) + rng.normal(0, 0.05, (8, 3))
+    xyz = np.vstack([dense, c20, c8])
+    r = 0.3
+    q = M.map_quality(xyz, radius_m=r, max_query_points=None, target_neighbors=64)
+    assert q.cloud_step > 4  # the covariances come from a sample
+    full_counts = cKDTree(xyz).query_ball_point(xyz, r, return_length=True)
+    assert q.n_solitary == int((full_counts <= 15).sum()) == 8
+    # the sampled scores stay close to the scores from every point (covariances do not depend on density)
+    q_all = M.map_quality(xyz, radius_m=r, max_query_points=2000, target_neighbors=None)
+    q_s = M.map_quality(xyz, radius_m=r, max_query_points=2000, target_neighbors=64)
+    assert q_all.cloud_step == 1 and q_s.cloud_step > 1
+    assert q_s.mean_map_entropy == pytest.approx(q_all.mean_map_entropy, abs=0.05)
+    assert q_s.mean_plane_variance_m2 == pytest.approx(q_all.mean_plane_variance_m2, rel=0.1)

@@ -69,6 +69,33 @@ def test_each_beam_is_cast_from_the_pose_at_its_own_time(noise_free):
     assert np.allclose(data.truth_trajectory.T_world_sensor, data.track.poses(data.t_first_s), atol=1e-12)
 
 
+def test_the_truth_flags_every_beam_a_mixed_pixel_moved_beyond_the_noise_and_counts_dropouts(tmp_path):
+    from slam.io.ply import read_ply, read_truth_points
+
+    cfg = build_sim_config("circle", time_scale=0.05)
+    data = run_simulation(cfg)
+    n, b = data.truth_profile, data.truth_beam
+    o, d = _beam_rays(data, n, b)
+    r_true = np.einsum("pi,pi->p", data.truth_points_m - o, d)
+    dev = np.abs(data.profiles.ranges_m[n, b].astype(float) - r_true - data.meta["truth"]["range_bias_m"])
+    flagged = data.truth_mixed
+    assert 0.01 < flagged.mean() < 0.2
+    # noise alone (sigma <= 20 mm) never moves a range by 0.15 m: whatever did is a flagged mixed pixel
+    assert np.all(flagged[dev > 0.15]) and np.count_nonzero(dev > 0.15) > 50
+    assert np.median(dev[~flagged]) < 0.012 and np.max(dev[~flagged]) < 0.15
+    c = data.meta["counts"]
+    assert c["beams_mixed"] == int(flagged.sum())
+    assert c["beams_hit"] >= c["points"] + c["beams_dropped"] and c["beams_dropped"] > 0
+    write_dataset(data, tmp_path / "ds")
+    cols = read_ply(tmp_path / "ds" / "truth" / "points.ply")
+    assert cols["mixed"].dtype == np.uint8 and np.array_equal(cols["mixed"].astype(bool), flagged)
+    xyz, prof, beam = read_truth_points(tmp_path / "ds" / "truth" / "points.ply")  # the old reader still reads it
+    assert np.array_equal(xyz, data.truth_points_m) and np.array_equal(prof, n) and np.array_equal(beam, b)
+    # without noise nothing is mixed or dropped
+    clean = run_simulation(build_sim_config("x", time_scale=0.05, noise="none"))
+    assert not clean.truth_mixed.any() and clean.meta["counts"]["beams_dropped"] == 0
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds") / "x"
