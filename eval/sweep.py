@@ -15,16 +15,20 @@ Sweep file (TOML)::
 Keys are RunSpec fields; ``slam.NAME`` and ``params.NAME`` set one SLAM or program parameter.
 Every cell is one independent, seeded ``run`` in ``DIR/cells/<id>``; a finished cell (its
 ``cell.json`` with status ok and the same spec) is skipped, so an interrupted sweep resumes; a
-failed cell is recorded with its error and does not stop the others.
+failed cell is recorded with its error and does not stop the others. A worker that dies in the
+middle of a cell loses nothing and duplicates nothing: the cell runs again (at most
+``max_attempts`` starts, then it is recorded failed), see :func:`run_cell`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import itertools
 import logging
 import os
+import socket
 import time
 import tomllib
 import traceback
@@ -68,6 +72,12 @@ class CellResult:
     metrics_after: dict = field(default_factory=dict)
     wall_s: float = 0.0
     error: str = ""
+    attempts: int = 1
+    """Runs of the cell it took (more than 1: the process running it died before)."""
+
+
+#: runs of one cell whose process dies before the cell is given up as failed (see run_cell)
+MAX_ATTEMPTS = 3
 
 
 def builtin_sweep_path(name: str) -> Path | None:
@@ -154,36 +164,118 @@ def cell_id(index: int, spec: RunSpec) -> str:
     return f"cell-{spec_hash(spec.model_dump(mode='json'))[:12]}"
 
 
-def run_cell(spec_json: dict, cell_dir: str) -> dict:
-    """Run one cell (in a worker process) and return its CellResult as a dict. Never raises."""
+def run_cell(spec_json: dict, cell_dir: str, max_attempts: int = MAX_ATTEMPTS, in_worker: bool = False) -> dict:
+    """Run one cell (in a worker process) and return its CellResult as a dict. Never raises.
+
+    Safe to run again after the process running it died (a killed Dask or pool worker; the
+    scheduler then runs it again): the cell folder is locked while a run is in it; a cell
+    finished in the meantime is returned as it is, not run twice; leftovers of the dead run are
+    removed; and every start is counted in ``attempts.json``, so that after ``max_attempts``
+    starts that never finished the cell is recorded failed instead of being run forever.
+    ``in_worker``: this process is one of several running cells (the arm's pybullet loop then
+    stays in it: the other cores run other cells).
+    """
     from eval.run import run_pipeline
 
+    if in_worker:
+        from sim.execute import ARM_PROCESS_ENV
+
+        os.environ[ARM_PROCESS_ENV] = "0"
     spec = RunSpec(**spec_json)
     t0 = time.perf_counter()
     d = Path(cell_dir)
     if _WORKER["stopping"]:  # a pool worker told to stop takes no further cell
         os._exit(130)
-    _WORKER["busy"] = True
-    try:
+    d.mkdir(parents=True, exist_ok=True)
+    with _cell_lock(d):
+        done = _finished(d, spec_json)
+        if done is not None:
+            return done
+        attempts = _attempts(d)
+        if attempts >= max_attempts:
+            out = CellResult(cell_id=d.name, status="failed", spec=spec_json, attempts=attempts,
+                             error=f"the process running this cell died {attempts} times before it finished "
+                                   f"(last pids {_attempt_pids(d)}); given up after {max_attempts} attempts")
+            _write_cell(d, out)
+            return out.__dict__
+        _start_attempt(d, attempts + 1)
+        _remove_leftovers(d)
+        _WORKER["busy"] = True
         try:
-            res = run_pipeline(spec, d / "run")
-            out = CellResult(cell_id=d.name, status="ok", spec=spec_json, metrics_before=res.metrics_input,
-                             metrics_after=res.metrics_corrected, wall_s=round(time.perf_counter() - t0, 3))
-        except BaseException as e:  # a failed cell is recorded, the sweep goes on
-            if not isinstance(e, Exception):  # KeyboardInterrupt, the CLI's Interrupted, SystemExit: stop
-                if _WORKER["pool"] and _WORKER["stopping"]:
-                    os._exit(130)  # a stopped pool worker: its stage outputs are cleaned up by now
-                raise
-            log.debug("cell %s failed:\n%s", d.name, traceback.format_exc())
-            out = CellResult(cell_id=d.name, status="failed", spec=spec_json,
-                             wall_s=round(time.perf_counter() - t0, 3), error=f"{type(e).__name__}: {e}")
-        d.mkdir(parents=True, exist_ok=True)
-        tmp = d / ".cell.json.tmp"
-        write_json(tmp, out.__dict__)
-        os.replace(tmp, d / "cell.json")
-    finally:
-        _WORKER["busy"] = False
+            try:
+                res = run_pipeline(spec, d / "run")
+                out = CellResult(cell_id=d.name, status="ok", spec=spec_json, metrics_before=res.metrics_input,
+                                 metrics_after=res.metrics_corrected, wall_s=round(time.perf_counter() - t0, 3),
+                                 attempts=attempts + 1)
+            except BaseException as e:  # a failed cell is recorded, the sweep goes on
+                if not isinstance(e, Exception):  # KeyboardInterrupt, the CLI's Interrupted, SystemExit: stop
+                    _start_attempt(d, attempts)  # stopped on purpose: not a death of the process
+                    if _WORKER["pool"] and _WORKER["stopping"]:
+                        os._exit(130)  # a stopped pool worker: its stage outputs are cleaned up by now
+                    raise
+                log.debug("cell %s failed:\n%s", d.name, traceback.format_exc())
+                out = CellResult(cell_id=d.name, status="failed", spec=spec_json,
+                                 wall_s=round(time.perf_counter() - t0, 3), error=f"{type(e).__name__}: {e}",
+                                 attempts=attempts + 1)
+            _write_cell(d, out)
+        finally:
+            _WORKER["busy"] = False
     return out.__dict__
+
+
+@contextlib.contextmanager
+def _cell_lock(d: Path):
+    """An exclusive lock on the cell folder (released by the kernel if the process dies), so
+    that two runs of one cell never write into it at the same time."""
+    import fcntl
+
+    with open(d / ".lock", "a+") as f:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _attempts(d: Path) -> int:
+    try:
+        return int(read_json(d / "attempts.json").get("attempts", 0))
+    except (InputError, AttributeError, TypeError, ValueError):
+        return 0
+
+
+def _attempt_pids(d: Path) -> list:
+    try:
+        return list(read_json(d / "attempts.json").get("pids", []))
+    except (InputError, AttributeError):
+        return []
+
+
+def _start_attempt(d: Path, n: int) -> None:
+    """Record that run n of the cell starts here (n = 0: forget the runs)."""
+    if n <= 0:
+        (d / "attempts.json").unlink(missing_ok=True)
+        return
+    pids = (_attempt_pids(d) + [f"{socket.gethostname()}:{os.getpid()}"])[-n:]
+    tmp = d / ".attempts.json.tmp"
+    write_json(tmp, {"attempts": n, "pids": pids, "pid": os.getpid(), "host": socket.gethostname()})
+    os.replace(tmp, d / "attempts.json")
+
+
+def _remove_leftovers(d: Path) -> None:
+    """Temporary folders and files a run killed in the middle left behind (a live run never
+    leaves them: the stages remove their own on any exception)."""
+    import shutil
+
+    for p in [*d.glob(".*.tmp"), *(d / "run").glob(".tmp-*"), *(d / "run").glob("*/.stage.json.tmp")]:
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
+def _write_cell(d: Path, out: CellResult) -> None:
+    tmp = d / ".cell.json.tmp"
+    write_json(tmp, out.__dict__)
+    os.replace(tmp, d / "cell.json")
+    (d / "attempts.json").unlink(missing_ok=True)  # a resumed sweep starts the count again
 
 
 _WORKER = {"pool": False, "busy": False, "stopping": False}
@@ -219,7 +311,7 @@ def _finished(cell_dir: Path, spec_json: dict) -> dict | None:
 
 
 def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_address: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> list[CellResult]:
+              progress: Callable[[int, int], None] | None = None, max_attempts: int = MAX_ATTEMPTS) -> list[CellResult]:
     """Run every cell not yet finished in ``out``; write results.csv; return all cell results.
 
     Parameters
@@ -227,14 +319,22 @@ def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_ad
     workers : local process-pool size (default: all cores); 1 runs in this process.
     dask_address : address of an existing Dask distributed scheduler; cells go there instead.
     progress : callback (cells done, cells total).
+    max_attempts : starts of a cell whose process keeps dying before it is recorded failed.
+
+    A worker that dies in the middle of a cell (killed, out of memory) loses nothing: Dask runs
+    the task again elsewhere, a broken local pool is started again for the cells left, and
+    :func:`run_cell` makes the repeated run safe and bounded. Identical cells (the same spec)
+    share one folder and one row of results.csv.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a folder")
+    if max_attempts < 1:
+        raise InputError(f"--max-attempts must be at least 1, got {max_attempts}")
     (out / "cells").mkdir(parents=True, exist_ok=True)
     write_json(out / "sweep.json", {"name": sweep.name, "source": sweep.source, "varied": list(sweep.varied),
                                     "cells": [s.model_dump(mode="json") for s in sweep.cells]})
-    jobs = []
+    jobs: dict[str, dict] = {}
     results: dict[str, dict] = {}
     for i, spec in enumerate(sweep.cells):
         sj = spec.model_dump(mode="json")
@@ -243,45 +343,88 @@ def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_ad
         if done is not None:
             results[cid] = {**done, "status": "ok"}
         else:
-            jobs.append((cid, sj))
-    total = len(sweep.cells)
+            jobs.setdefault(cid, sj)
+    total = len({cell_id(i, s) for i, s in enumerate(sweep.cells)})
     if progress:
         progress(len(results), total)
+
+    def record(cid: str, r: dict) -> None:
+        results[cid] = r
+        if progress:
+            progress(len(results), total)
+
     if dask_address:
-        from dask.distributed import Client, as_completed as dask_completed
-
-        with Client(dask_address, timeout="30s") as client:
-            futs = [client.submit(run_cell, sj, str(out / "cells" / cid), key=f"ctbench-{sweep.name}-{cid}", pure=False)
-                    for cid, sj in jobs]
-            for f in dask_completed(futs):
-                r = f.result()
-                results[r["cell_id"]] = r
-                if progress:
-                    progress(len(results), total)
+        _run_dask(jobs, out, dask_address, sweep.name, max_attempts, record)
     elif (workers or os.cpu_count() or 1) <= 1 or len(jobs) <= 1:
-        for cid, sj in jobs:
-            r = run_cell(sj, str(out / "cells" / cid))
-            results[cid] = r
-            if progress:
-                progress(len(results), total)
+        for cid, sj in jobs.items():
+            record(cid, run_cell(sj, str(out / "cells" / cid), max_attempts))
     else:
-        import multiprocessing as mp
+        _run_pool(jobs, out, min(workers or os.cpu_count() or 1, len(jobs)), max_attempts, record)
+    ordered = [CellResult(**results[c]) for c in dict.fromkeys(cell_id(i, s) for i, s in enumerate(sweep.cells))]
+    write_results_csv(out / "results.csv", sweep, ordered)
+    return ordered
 
-        n = min(workers or os.cpu_count() or 1, len(jobs))
-        pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"), initializer=_worker_init)
-        futs = []
-        try:
-            futs = [pool.submit(run_cell, sj, str(out / "cells" / cid)) for cid, sj in jobs]
-            for f in as_completed(futs):
+
+def _failed(cid: str, sj: dict, cells: Path, error: str) -> dict:
+    """A cell that could not be run at all (its task failed outside run_cell), recorded as such."""
+    d = cells / cid
+    d.mkdir(parents=True, exist_ok=True)
+    res = CellResult(cell_id=cid, status="failed", spec=sj, error=error, attempts=max(1, _attempts(d)))
+    _write_cell(d, res)
+    return res.__dict__
+
+
+def _run_dask(jobs: dict, out: Path, address: str, name: str, max_attempts: int, record) -> None:
+    from dask.distributed import Client, as_completed as dask_completed
+
+    with Client(address, timeout="30s") as client:
+        futs = {client.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True,
+                              key=f"ctbench-{name}-{cid}", pure=False): cid for cid, sj in jobs.items()}
+        for f in dask_completed(list(futs)):
+            cid = futs[f]
+            try:
                 r = f.result()
-                results[r["cell_id"]] = r
-                if progress:
-                    progress(len(results), total)
+            except Exception as e:  # e.g. KilledWorker: the scheduler gave up on the cell's workers
+                r = _failed(cid, jobs[cid], out / "cells", f"{type(e).__name__}: {e}")
+            record(cid, r)
+
+
+def _run_pool(jobs: dict, out: Path, n: int, max_attempts: int, record) -> None:
+    """Cells on a local process pool; when a worker dies the pool breaks, and a new one takes the
+    cells left (run_cell counts each cell's starts, so this ends)."""
+    import multiprocessing as mp
+    from concurrent.futures.process import BrokenProcessPool
+
+    left = dict(jobs)
+    fruitless = 0  # pools in a row that broke before any cell ended (not the cells' fault)
+    while left:
+        if fruitless > max_attempts:
+            for cid in list(left):
+                record(cid, _failed(cid, left.pop(cid), out / "cells",
+                                    f"the local worker pool broke {fruitless} times in a row before any cell ended"))
+            break
+        pool = ProcessPoolExecutor(max_workers=min(n, len(left)), mp_context=mp.get_context("spawn"),
+                                   initializer=_worker_init)
+        futs = {}
+        broken = False
+        n_left = len(left)
+        try:
+            futs = {pool.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True): cid
+                    for cid, sj in left.items()}
+            for f in as_completed(futs):
+                try:
+                    r = f.result()
+                except BrokenProcessPool:
+                    broken = True  # a worker died: the others were stopped; start again below
+                    continue
+                cid = futs[f]
+                left.pop(cid, None)
+                record(cid, r)
         except BaseException:
-            # interrupted (or a worker died): leaving the pool normally would first run every
-            # queued cell. Cancel the queue and stop the running cells (SIGTERM, which a worker
-            # turns into KeyboardInterrupt so that its temporary outputs are removed); the
-            # finished cells keep their cell.json and a rerun resumes from them.
+            # interrupted: leaving the pool normally would first run every queued cell. Cancel
+            # the queue and stop the running cells (SIGTERM, which a worker turns into
+            # KeyboardInterrupt so that its temporary outputs are removed); the finished cells
+            # keep their cell.json and a rerun resumes from them.
             for f in futs:
                 f.cancel()
             for proc in list((getattr(pool, "_processes", None) or {}).values()):
@@ -290,9 +433,9 @@ def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_ad
             pool.shutdown(wait=True, cancel_futures=True)
             raise
         pool.shutdown(wait=True)
-    ordered = [CellResult(**results[cell_id(i, s)]) for i, s in enumerate(sweep.cells)]
-    write_results_csv(out / "results.csv", sweep, ordered)
-    return ordered
+        if broken:
+            fruitless = fruitless + 1 if len(left) == n_left else 0
+            log.warning("a sweep worker died; %d cell(s) left, starting the pool again", len(left))
 
 
 def write_results_csv(path: Path, sweep: Sweep, cells: list[CellResult]) -> None:
@@ -301,14 +444,14 @@ def write_results_csv(path: Path, sweep: Sweep, cells: list[CellResult]) -> None
     mcols = [f"{m}_before" for m in RESULT_METRICS] + [f"{m}_after" for m in RESULT_METRICS]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(cols + mcols + ["wall_s", "error"])
+    w.writerow(cols + mcols + ["wall_s", "attempts", "error"])
     for c in cells:
         flat = {**c.spec, **{f"slam.{k}": v for k, v in c.spec.get("slam", {}).items()},
                 **{f"params.{k}": v for k, v in c.spec.get("params", {}).items()}}
         row = [c.cell_id, c.status] + [_cell(flat.get(k)) for k in cols[2:]]
         row += [_cell(c.metrics_before.get(m)) for m in RESULT_METRICS]
         row += [_cell(c.metrics_after.get(m)) for m in RESULT_METRICS]
-        row += [f"{c.wall_s:.3f}", c.error]
+        row += [f"{c.wall_s:.3f}", str(c.attempts), c.error]
         w.writerow(row)
     tmp = path.with_suffix(".csv.tmp")
     tmp.write_text(buf.getvalue())

@@ -20,6 +20,8 @@ def register(app: typer.Typer) -> None:
         dask: Optional[str] = typer.Option(None, "--dask", help="Address of a Dask scheduler, e.g. tcp://host:8786."),
         quick: bool = typer.Option(False, "--quick", help="Use the -quick variant of the sweep."),
         plots: bool = typer.Option(True, "--plots/--no-plots"),
+        max_attempts: int = typer.Option(3, "--max-attempts", min=1,
+                                         help="Starts of a cell whose worker keeps dying before it is recorded failed."),
     ) -> None:
         """Run every cell of a sweep (finished cells are skipped) and write results.csv and plots."""
         from tqdm import tqdm
@@ -35,7 +37,7 @@ def register(app: typer.Typer) -> None:
             bar.refresh()
 
         try:
-            cells = run_sweep(sweep, out, workers=workers, dask_address=dask, progress=cb)
+            cells = run_sweep(sweep, out, workers=workers, dask_address=dask, progress=cb, max_attempts=max_attempts)
         finally:
             bar.close()
         n_ok = sum(c.status == "ok" for c in cells)

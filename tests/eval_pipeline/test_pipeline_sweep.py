@@ -117,3 +117,65 @@ def test_the_built_in_sweeps_parse():
     assert len(short.cells) == 45
     assert {(c.sync, c.correct) for c in short.cells} == {("none", False), ("standstill", False), ("none", True)}
     assert len(load_sweep("calibration-short").cells) == 7
+
+
+def _kill_attempts(cells: Path, plan: dict, stop, killed: dict) -> None:
+    """Watch the cells' attempts.json and SIGKILL the process of every start listed in ``plan``
+    (cell id -> how many of its starts to kill), as a crash or the OOM killer would."""
+    import os
+    import signal
+    import time
+
+    while not stop.is_set():
+        for cid, n in plan.items():
+            try:
+                a = json.loads((cells / cid / "attempts.json").read_text())
+            except (OSError, ValueError):
+                continue
+            start = (a["pid"], a["attempts"])
+            if len(killed[cid]) < n and start not in killed[cid]:
+                try:
+                    os.kill(int(a["pid"]), signal.SIGKILL)
+                    killed[cid].append(start)
+                except ProcessLookupError:
+                    pass
+        time.sleep(0.01)
+
+
+def test_a_killed_dask_worker_loses_no_cell_duplicates_none_and_a_cell_that_always_dies_is_failed(tiny_serial, tmp_path):
+    import threading
+
+    import dask
+    from dask.distributed import LocalCluster
+
+    from eval.sweep import cell_id
+
+    f, serial_out, _ = tiny_serial
+    sweep = load_sweep(f)
+    once, always = (cell_id(i, c) for i, c in enumerate(sweep.cells))
+    out = tmp_path / "out"
+    killed = {once: [], always: []}
+    stop = threading.Event()
+    # the scheduler's own retry limit set high: the cells' attempt count is what must stop it
+    with dask.config.set({"distributed.scheduler.allowed-failures": 20}), \
+            LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        watcher = threading.Thread(target=_kill_attempts, args=(out / "cells", {once: 1, always: 9}, stop, killed),
+                                   daemon=True)
+        watcher.start()
+        try:
+            cells = run_sweep(sweep, out, dask_address=cluster.scheduler_address, max_attempts=2)
+        finally:
+            stop.set()
+            watcher.join()
+    assert len(killed[once]) == 1 and len(killed[always]) == 2
+    rows = _rows(out / "results.csv")
+    assert [r["cell"] for r in rows] == [once, always]  # every cell once
+    by = {c.cell_id: c for c in cells}
+    assert by[once].status == "ok" and by[once].attempts == 2 and rows[0]["attempts"] == "2"
+    assert by[always].status == "failed" and "died 2 times" in by[always].error and rows[1]["status"] == "failed"
+    # the cell run again gives what an undisturbed run gave, and the dead runs left nothing behind
+    assert rows[0] == {**_rows(serial_out / "results.csv")[0], "attempts": "2"}
+    for cid in (once, always):
+        d = out / "cells" / cid
+        assert not (d / "attempts.json").exists() and not list(d.glob(".*.tmp"))
+        assert not list(d.glob("run/.tmp-*"))

@@ -109,3 +109,43 @@ def test_one_and_two_workers_give_the_same_cell_byte_for_byte(interrupted):
     ca, cb = load(a, "cell.json"), load(b, "cell.json")
     assert ca["status"] == cb["status"] == "ok"
     assert _without_wall(ca) == _without_wall(cb)
+
+
+def test_a_local_pool_worker_killed_in_a_cell_breaks_nothing(tmp_path):
+    """SIGKILL of the pool worker running a cell (as the OOM killer would): the pool is started
+    again for the cells left, the killed cell runs again, results.csv holds each cell once."""
+    import csv
+    import json
+    import os
+    import threading
+
+    f = tmp_path / "s.toml"
+    f.write_text(SWEEP.replace("rsi_delay_ms = [0, 12, 40]", "rsi_delay_ms = [0, 40]"))
+    sw = load_sweep(f)
+    victim = cell_id(0, sw.cells[0])
+    out = tmp_path / "out"
+    stop, killed = threading.Event(), []
+
+    def kill_first_start():
+        while not stop.is_set() and not killed:
+            try:
+                a = json.loads((out / "cells" / victim / "attempts.json").read_text())
+                os.kill(int(a["pid"]), signal.SIGKILL)
+                killed.append(a["pid"])
+            except (OSError, ValueError):
+                time.sleep(0.01)
+
+    th = threading.Thread(target=kill_first_start, daemon=True)
+    th.start()
+    try:
+        cells = run_sweep(sw, out, workers=2)
+    finally:
+        stop.set()
+        th.join()
+    assert killed
+    assert [c.status for c in cells] == ["ok", "ok"]
+    by = {c.cell_id: c for c in cells}
+    assert by[victim].attempts == 2
+    with open(out / "results.csv", newline="") as fh:
+        assert [r["cell"] for r in csv.DictReader(fh)] == [cell_id(i, c) for i, c in enumerate(sw.cells)]
+    assert leftovers(out) == []
