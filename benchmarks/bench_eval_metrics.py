@@ -1,67 +1,104 @@
-"""Speed of the evaluation on paper-sized clouds (prints seconds; not a test).
+"""Speed of the evaluation on a full run, as ratios to a kd-tree baseline measured in the same run.
 
-A Multiline run has ~12k profiles x 541 beams = ~6.6 M points; this uses points sampled on the
-procedural laboratory so that the clouds look like scans of it (default 2 M points; pass a
-number of millions as the first argument, e.g. ``python benchmarks/bench_eval_metrics.py 6``).
+Takes a run folder of ``ctbench run`` (``dataset/``, ``distorted/``, ``corrected/``; by default
+``demo-output`` as ``make demo`` writes it, else it is made there first with ``ctbench run
+--program multiline --distortion linear:x:1.0``) and prints:
+
+1. the kd-tree baseline: a scipy ``cKDTree`` with its defaults built on the truth points and one
+   exact nearest-neighbour query of every corrected point (``workers=-1``), build and query
+   timed apart; the machine is shared, so every figure below is also given as a multiple of
+   this baseline (build + query), measured within minutes of it;
+2. the demo's evaluation stage: ``evaluate_dirs`` with the input survey, the truth, figures and
+   the rerun recording, as ``ctbench run`` calls it: wall time, CPU time and every stage;
+3. the C2C of the badly distorted estimate (the distorted cloud itself, every point, as
+   ``ctbench evaluate --estimate distorted`` measures it): the default (exact to
+   ``c2c_exact_within_m``, farther points within ``c2c_far_tolerance`` at a bounded cost) and
+   exact everywhere, with the approximation actually made (points, largest and mean relative
+   overestimate against the exact distances).
+
+Usage: .venv/bin/python benchmarks/bench_eval_metrics.py [--run DIR] [--no-distorted]
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
-from eval import metrics as M
-from eval import report as R
-from eval import viz as V
-from scenes import laboratory
-from slam.types import PointCloud
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def lap(name: str, t0: float) -> float:
-    t = time.perf_counter()
-    print(f"{name:<44s} {t - t0:7.2f} s", flush=True)
-    return t
+def _load() -> str:
+    la = os.getloadavg()
+    return f"{la[0]:.2f} {la[1]:.2f} {la[2]:.2f} on {os.cpu_count()} cores"
+
+
+def _timed(fn):
+    t0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 def main() -> None:
-    n = int(float(sys.argv[1]) * 1e6) if len(sys.argv) > 1 else 2_000_000
-    t = time.perf_counter()
-    scene = laboratory(0)
-    t = lap(f"laboratory(0): {len(scene.mesh.faces)} faces", t)
-    pts, _ = trimesh.sample.sample_surface(scene.mesh, n, seed=0)
-    rng = np.random.default_rng(0)
-    truth = np.asarray(pts)
-    meas = truth + rng.normal(0, 0.012, truth.shape)  # LMS141 statistical error
-    drift = meas + np.linspace(0, 1, n)[:, None] * [0.0, 0.05, 0.0]
-    prof = (np.arange(n) // 541).astype(np.int32)
-    beam = (np.arange(n) % 541).astype(np.int32)
-    t = lap(f"sample {n} points", t)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, default=ROOT / "demo-output")
+    ap.add_argument("--no-distorted", action="store_true", help="skip part 3 (two C2C of ~6.6 M far-off points)")
+    args = ap.parse_args()
+    run = args.run
+    if not (run / "corrected" / "cloud.ply").is_file():
+        print(f"{run} holds no finished run; making it (ctbench run, several minutes)")
+        subprocess.run([sys.executable, "-m", "eval", "run", "--program", "multiline", "--distortion", "linear:x:1.0",
+                        "--out", str(run)], check=True, cwd=ROOT)
+    print(f"load average before: {_load()}")
 
-    c = M.cloud_to_cloud(drift, truth)
-    t = lap(f"C2C nearest, {n} vs {n}", t)
-    c = M.cloud_to_cloud(drift, truth, local_model="plane")
-    t = lap(f"C2C plane k=6, {n} vs {n} (mean {c.stats.mean:.4f} m)", t)
-    tp = M.truth_point_errors(drift, prof, beam, truth, prof, beam)
-    t = lap(f"truth point errors, {n}", t)
-    sd = M.surface_distances(drift, scene.mesh, max_points=1_000_000)
-    t = lap(f"surface distances, {len(sd.index)} points (p95 {sd.stats.p95:.4f} m)", t)
-    q = M.map_quality(drift)
-    t = lap(f"map quality, {q.n_evaluated} queries, cloud step {q.cloud_step}", t)
-    img, _ = R.rasterize_view(drift, c.distances_m, "top")
-    t = lap(f"z-buffer top view, {n} points", t)
-    pc = PointCloud(drift, np.full(n, 0.5, np.float32), prof, beam, np.arange(n) * 2.7e-5)
-    with tempfile.TemporaryDirectory() as d:
-        R.plot_cloud_views(Path(d) / "e.png", drift, c.distances_m, title="bench", cmap="turbo", histogram=c.histogram,
-                           colorbar_label="m")
-        t = lap("one figure (3 views + colour bar + histogram)", t)
-        V.write_recording(Path(d) / "b.rrd", scene=scene, clouds={"c": pc}, error_clouds={"c": (pc, c.distances_m)})
-        t = lap(f"rerun recording (scene + 2 x 500k points): {(Path(d) / 'b.rrd').stat().st_size / 1e6:.0f} MB", t)
-    del tp, img
+    from scipy.spatial import cKDTree
+
+    from eval import metrics as M
+    from eval.evaluation import evaluate_dirs, load_truth, read_survey_cloud
+
+    est = read_survey_cloud(run / "corrected")
+    truth, _ = load_truth(run / "dataset", with_scene=False)
+    tree, b_wall, _ = _timed(lambda: cKDTree(truth.xyz_m))
+    _, q_wall, _ = _timed(lambda: tree.query(est.cloud.xyz_m, k=1, workers=-1))
+    del tree
+    base = b_wall + q_wall
+    n_q = len(est.cloud)
+    print(f"1. kd-tree baseline: cKDTree of {len(truth.xyz_m) / 1e6:.2f} M truth points {b_wall:.2f} s, "
+          f"{n_q / 1e6:.2f} M nearest-neighbour queries {q_wall:.2f} s ({n_q / q_wall / 1e6:.2f} M queries/s); "
+          f"baseline {base:.2f} s")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "eval"
+        res, wall, cpu = _timed(lambda: evaluate_dirs(run / "corrected", out, truth_dir=run / "dataset",
+                                                      input_dir=run / "distorted", rrd=out / "recording.rrd"))
+        stages = json.loads(res.metrics_path.read_text())["wall_time_s"]
+    print(f"2. evaluation stage (metrics, figures, rerun recording): wall {wall:.2f} s = {wall / base:.2f}x the "
+          f"baseline, cpu {cpu:.2f} s")
+    print("   stages (s; map and surface ran in a second thread, the reflectance figures in a third): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+
+    if not args.no_distorted:
+        dist = read_survey_cloud(run / "distorted").cloud.xyz_m
+        tree = M.build_reference_tree(truth.xyz_m)
+        bounded, w_b, c_b = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree))
+        exact, w_e, c_e = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree, far_tolerance=None))
+        over = (bounded.distances_m - exact.distances_m) / np.maximum(exact.distances_m, 1e-12)
+        appr = over[over > 0]
+        print(f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {bounded.n_far} beyond 5 cm, "
+              f"{int(np.sum(exact.distances_m > 0.5))} beyond 0.5 m):")
+        print(f"   default: wall {w_b:.2f} s = {w_b / base:.2f}x the baseline (cpu {c_b:.2f} s); "
+              f"{bounded.n_approximate} points approximate (bound {bounded.far_tolerance}), their overestimate "
+              f"max {100 * (appr.max() if appr.size else 0):.2f} %, mean {100 * (appr.mean() if appr.size else 0):.3f} %; "
+              f"mean {bounded.stats.mean:.5f} m vs exact {exact.stats.mean:.5f} m")
+        print(f"   exact everywhere: wall {w_e:.2f} s = {w_e / base:.2f}x the baseline (cpu {c_e:.2f} s)")
+    print(f"load average after: {_load()}")
 
 
 if __name__ == "__main__":

@@ -354,6 +354,64 @@ def _side_jobs(pool, est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth 
     return jobs
 
 
+def _truth_metrics(est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth, metrics: dict):
+    """Per-point truth errors of the estimate (and the input) into ``metrics``; returns the
+    estimate's :class:`TruthPointErrors` and the input's truth rows (or None)."""
+    lookup = M.TruthLookup(truth.profile, truth.beam)
+    tp = M.truth_point_errors(est_pc.xyz_m, est_pc.profile, est_pc.beam, truth.xyz_m, truth.profile, truth.beam,
+                              truth_flags=truth.mixed, lookup=lookup)
+    metrics.update(M.metrics_to_dict(truth_points=tp))
+    metrics["truth.dropout_share"] = truth.dropout_share
+    rows_in = None
+    if in_pc is not None:
+        tpi = M.truth_point_errors(in_pc.xyz_m, in_pc.profile, in_pc.beam, truth.xyz_m, truth.profile, truth.beam,
+                                   truth_flags=truth.mixed, lookup=lookup)
+        metrics.update(M.metrics_to_dict(truth_points=tpi, prefix="input."))
+        metrics["input.truth.dropout_share"] = truth.dropout_share
+        rows_in = tpi.truth_index
+    return tp, rows_in
+
+
+def _c2c_metrics(est_pc, in_pc, ref_xyz, rows_est, rows_in, opts: EvaluateOptions, metrics: dict, notes: list, lap):
+    """C2C of the estimate (and of a subsample of the input) to the primary cloud into
+    ``metrics``, on one tree queried in its own order of the matching truth points (when the
+    truth is the primary); returns the estimate's result and the keyword arguments used."""
+    tree = M.build_reference_tree(ref_xyz)
+    lap("c2c_tree")
+    c2c_kw = dict(local_model=opts.c2c_local_model, k=opts.c2c_k, max_distance_m=opts.c2c_max_distance_m,
+                  bins=opts.histogram_bins, reference_tree=tree, far_exact_m=opts.c2c_exact_within_m,
+                  far_tolerance=opts.c2c_far_tolerance, near_m=min(0.05, opts.c2c_exact_within_m))
+    c2c = M.cloud_to_cloud(est_pc.xyz_m, ref_xyz, **c2c_kw,
+                           order=_tree_order(tree, rows_est) if rows_est is not None else None)
+    metrics.update(M.metrics_to_dict(cloud=c2c))
+    notes += _c2c_notes(c2c, "the estimate's", len(est_pc))
+    if in_pc is not None and len(in_pc):
+        step = max(1, -(-len(in_pc) // opts.input_c2c_max_points)) if opts.input_c2c_max_points else 1
+        order = _tree_order(tree, rows_in[::step]) if rows_in is not None else None
+        c2c_in = M.cloud_to_cloud(in_pc.xyz_m, ref_xyz, **c2c_kw, max_points=opts.input_c2c_max_points, order=order)
+        metrics.update(M.metrics_to_dict(cloud=c2c_in, prefix="input."))
+        notes += _c2c_notes(c2c_in, "input", len(in_pc))
+    lap("c2c")
+    return c2c, {**c2c_kw, "reference_tree": None}  # the tree (hundreds of MB) is not kept
+
+
+def _side_results(side: dict, metrics: dict, notes: list, wall: dict):
+    """Wait for the second thread's map quality and surface distance; into ``metrics``."""
+    ts = q = None
+    if "surface" in side:
+        ts, wall["surface"] = side["surface"].result()
+        metrics.update(M.metrics_to_dict(truth_surface=ts))
+        if ts.subsampled:
+            notes.append(f"truth surface distance on a deterministic subsample: one point in "
+                         f"{int(ts.index[1] - ts.index[0])} ({len(ts.index)} of {ts.n_total})")
+    if "map" in side:
+        (q, qi), wall["map"] = side["map"].result()
+        metrics.update(M.metrics_to_dict(quality=q))
+        if qi is not None:
+            metrics.update(M.metrics_to_dict(quality=qi, prefix="input."))
+    return ts, q
+
+
 def evaluate(
     estimate: Survey | SurveyCloud,
     *,
@@ -407,65 +465,25 @@ def evaluate(
             metrics.update(m_in)
         lap("trajectory")
 
-        tp = None
-        rows_est = rows_in = None
+        tp, rows_est, rows_in = None, None, None
         if truth is not None:
             report("truth", 0.0)
-            lookup = M.TruthLookup(truth.profile, truth.beam)
-            tp = M.truth_point_errors(est_pc.xyz_m, est_pc.profile, est_pc.beam, truth.xyz_m, truth.profile,
-                                      truth.beam, truth_flags=truth.mixed, lookup=lookup)
-            metrics.update(M.metrics_to_dict(truth_points=tp))
-            metrics["truth.dropout_share"] = truth.dropout_share
+            tp, rows_in = _truth_metrics(est_pc, in_pc, truth, metrics)
             rows_est = tp.truth_index
-            if in_pc is not None:
-                tpi = M.truth_point_errors(in_pc.xyz_m, in_pc.profile, in_pc.beam, truth.xyz_m, truth.profile,
-                                           truth.beam, truth_flags=truth.mixed, lookup=lookup)
-                metrics.update(M.metrics_to_dict(truth_points=tpi, prefix="input."))
-                rows_in = tpi.truth_index
             lap("truth")
 
         report("c2c", 0.0)
-        tree = M.build_reference_tree(ref_xyz)
-        lap("c2c_tree")
-        c2c_kw = dict(local_model=opts.c2c_local_model, k=opts.c2c_k, max_distance_m=opts.c2c_max_distance_m,
-                      bins=opts.histogram_bins, reference_tree=tree, far_exact_m=opts.c2c_exact_within_m,
-                      far_tolerance=opts.c2c_far_tolerance, near_m=min(0.05, opts.c2c_exact_within_m))
-        c2c = M.cloud_to_cloud(est_pc.xyz_m, ref_xyz, **c2c_kw,
-                               order=_tree_order(tree, rows_est) if rows_est is not None else None)
-        metrics.update(M.metrics_to_dict(cloud=c2c))
-        notes += _c2c_notes(c2c, "the estimate's", len(est_pc))
-        report("c2c", 0.5)
-        if in_pc is not None and len(in_pc):
-            step = max(1, -(-len(in_pc) // opts.input_c2c_max_points)) if opts.input_c2c_max_points else 1
-            order = _tree_order(tree, rows_in[::step]) if rows_in is not None else None
-            c2c_in = M.cloud_to_cloud(in_pc.xyz_m, ref_xyz, **c2c_kw, max_points=opts.input_c2c_max_points,
-                                      order=order)
-            metrics.update(M.metrics_to_dict(cloud=c2c_in, prefix="input."))
-            notes += _c2c_notes(c2c_in, "input", len(in_pc))
-        del tree
-        lap("c2c")
-
+        c2c, c2c_kw = _c2c_metrics(est_pc, in_pc, ref_xyz, rows_est, rows_in, opts, metrics, notes, lap)
         if truth is not None and ref is not None:  # also against the reference survey, as the paper did
             _, m_ref = _trajectory_metrics(est, ref.trajectory, ref.profile_id, opts, prefix="reference.")
             metrics.update(m_ref)
             metrics.update(M.metrics_to_dict(
-                cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **{**c2c_kw, "reference_tree": None}),
+                cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **c2c_kw),
                 prefix="reference."))
             lap("reference")
 
         report("map", 0.0)
-        ts = q = None
-        if "surface" in side:
-            ts, wall["surface"] = side["surface"].result()
-            metrics.update(M.metrics_to_dict(truth_surface=ts))
-            if ts.subsampled:
-                notes.append(f"truth surface distance on a deterministic subsample: one point in "
-                             f"{int(ts.index[1] - ts.index[0])} ({len(ts.index)} of {ts.n_total})")
-        if "map" in side:
-            (q, qi), wall["map"] = side["map"].result()
-            metrics.update(M.metrics_to_dict(quality=q))
-            if qi is not None:
-                metrics.update(M.metrics_to_dict(quality=qi, prefix="input."))
+        ts, q = _side_results(side, metrics, notes, wall)
         lap("side_wait")
     metrics["evaluation.primary"] = primary
     metrics["evaluation.points"] = int(len(est_pc))
