@@ -203,13 +203,13 @@ class Execution:
             "urdf": args[0], "arm": args[1], "joints": list(args[2]), "rate_hz": rate_hz,
             "gains": [gains.position_gain, gains.velocity_gain, gains.max_force_scale], "parent": os.getpid()}))
         r, w = os.pipe()
-        env = dict(os.environ)
+        # this very package first on the path: `python -c` would put the working directory
+        # there, and another checkout's sim/ in it would be imported instead
         root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        code = "import sys; sys.path.insert(0, sys.argv[1]); from sim.execute import _child; _child(sys.argv[2], int(sys.argv[3]))"
         try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-c", "import sys; from sim.execute import _child; _child(sys.argv[1], int(sys.argv[2]))",
-                 str(self._dir), str(w)], pass_fds=(w,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env)
+            self._proc = subprocess.Popen([sys.executable, "-c", code, root, str(self._dir), str(w)], pass_fds=(w,),
+                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         except BaseException:
             os.close(r)
             raise

@@ -77,3 +77,19 @@ def test_leaving_early_stops_the_child_and_removes_its_files():
             raise KeyboardInterrupt
     assert proc.poll() is not None  # stopped, not left running
     assert _leftovers() == before
+
+
+def test_the_child_imports_this_package_whatever_the_working_directory_holds(tmp_path, monkeypatch):
+    """Run from a folder with another project's sim/ (say, another checkout): the child must not
+    import that one (``python -c`` puts the working directory first on the path)."""
+    fake = tmp_path / "sim"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("")
+    (fake / "execute.py").write_text("raise ImportError('the wrong sim package')\n")
+    monkeypatch.chdir(tmp_path)
+    arm = load_arm("kr16")
+    t, q = _plan(arm, 0.5)
+    with start_execution(arm, t, q, 1000.0, parallel=True) as run:
+        child = run.result()
+    with start_execution(arm, t, q, 1000.0, parallel=False) as run:
+        assert np.array_equal(child.q_rad, run.result().q_rad)
