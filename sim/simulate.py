@@ -26,7 +26,7 @@ from robots.mount import default_T_flange_sensor, perturb_mount
 from scenes import load_scene
 from sim import lms141
 from sim.clocks import ClockConfig, laser_times, sample_rsi
-from sim.execute import ArmTruth, start_execution
+from sim.execute import ArmTruth, can_run_in_child, start_execution
 from sim.programs import Program, plan
 from slam import se3
 from slam.io.bag import write_ros1_bag
@@ -209,8 +209,11 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
 
     # 2. execute in pybullet (the actual joint angles are the truth), 3. the laser: every beam
     # from the pose at its own time, window by window of the truth as the arm produces it
+    if parallel is None:
+        parallel = can_run_in_child()
+    # with the arm in a child, the scan's progress is the one to show (it follows the arm's)
     with start_execution(arm, path.stamps_s, q_plan, cfg.control_rate_hz, parallel=parallel,
-                         progress=lambda f: report("execute", f)) as run:
+                         progress=None if parallel else (lambda f: report("execute", f))) as run:
         clock.lap("execute" if not run.parallel else "arm_start")
         scene = load_scene(cfg.scene, seed=cfg.seed)
         T_fs_nominal = default_T_flange_sensor()
