@@ -5,9 +5,10 @@ Takes a run folder of ``ctbench run`` (``dataset/``, ``distorted/``, ``corrected
 --program multiline --distortion linear:x:1.0``) and prints:
 
 1. the kd-tree baseline: a scipy ``cKDTree`` with its defaults built on the truth points and one
-   exact nearest-neighbour query of every corrected point (``workers=-1``), build and query
-   timed apart; the machine is shared, so every figure below is also given as a multiple of
-   this baseline (build + query), measured within minutes of it;
+   exact nearest-neighbour query of every corrected point (``workers=-1``, the points in Morton
+   order, sorted before the clock starts, as a kd-tree is best queried), build and query timed
+   apart; the machine is shared, so every figure below is also given as a multiple of this
+   baseline (build + query), measured within minutes of it;
 2. the demo's evaluation stage: ``evaluate_dirs`` with the input survey, the truth, figures and
    the rerun recording, as ``ctbench run`` calls it: wall time, CPU time and every stage;
 3. the C2C of the badly distorted estimate (the distorted cloud itself, every point, as
@@ -66,7 +67,9 @@ def main() -> None:
     est = read_survey_cloud(run / "corrected")
     truth, _ = load_truth(run / "dataset", with_scene=False)
     tree, b_wall, _ = _timed(lambda: cKDTree(truth.xyz_m))
-    _, q_wall, _ = _timed(lambda: tree.query(est.cloud.xyz_m, k=1, workers=-1))
+    q = est.cloud.xyz_m[M.spatial_order(est.cloud.xyz_m)]
+    _, q_wall, _ = _timed(lambda: tree.query(q, k=1, workers=-1))
+    del q
     del tree
     base = b_wall + q_wall
     n_q = len(est.cloud)
@@ -92,7 +95,7 @@ def main() -> None:
         over = (bounded.distances_m - exact.distances_m) / np.maximum(exact.distances_m, 1e-12)
         appr = over[over > 0]
         print(f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {bounded.n_far} beyond 5 cm, "
-              f"{int(np.sum(exact.distances_m > 0.5))} beyond 0.5 m):")
+              f"{int(np.sum(exact.distances_m > 0.5))} beyond 0.5 m, {int(np.sum(exact.distances_m > 2.0))} beyond 2 m):")
         print(f"   default: wall {w_b:.2f} s = {w_b / base:.2f}x the baseline (cpu {c_b:.2f} s); "
               f"{bounded.n_approximate} points approximate (bound {bounded.far_tolerance}), their overestimate "
               f"max {100 * (appr.max() if appr.size else 0):.2f} %, mean {100 * (appr.mean() if appr.size else 0):.3f} %; "

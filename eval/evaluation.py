@@ -62,8 +62,9 @@ class EvaluateOptions(BaseModel):
     c2c_k: int = Field(6, ge=3, description="neighbours of the plane model (CloudCompare's kNN default)")
     c2c_max_distance_m: float | None = Field(None, gt=0, description="points farther are counted apart")
     c2c_exact_within_m: float = Field(
-        0.5, gt=0, description="C2C distances up to this are exact; farther ones (a badly distorted cloud) are "
-                               "measured to within c2c_far_tolerance at a bounded cost")
+        2.0, gt=0, description="C2C distances up to this are exact; farther ones (a failed correction, metres "
+                               "off) are measured to within c2c_far_tolerance at a bounded cost when there are "
+                               "more than 200 000 of them")
     c2c_far_tolerance: float | None = Field(
         0.05, gt=0, description="largest relative overestimate of a C2C distance beyond c2c_exact_within_m "
                                 "(None: exact everywhere, at a cost growing with the distance)")

@@ -69,8 +69,9 @@ def register(app: typer.Typer) -> None:
             share = m.get("truth.mixed_pixel_share")
             drop = m.get("truth.dropout_share")
             if share is not None or drop is not None:
-                echo(f"  truth: mixed pixels {_fmt(share, '%', 100.0)} of the points, dropouts "
-                     f"{_fmt(drop, '%', 100.0)} of the beams hitting the scene")
+                pct = (lambda v, d: "—" if v is None else f"{100 * v:.{d}f} %")
+                echo(f"  truth: mixed pixels {pct(share, 1)} of the points, dropouts {pct(drop, 2)} of the beams "
+                     f"hitting the scene")
         echo(f"  {res.metrics_path}" + (f", {res.report_path}" if res.report_path else ""))
         if res.rrd_path is not None:
             echo(f"  rerun recording: {res.rrd_path}")

@@ -155,7 +155,7 @@ def cloud_to_cloud(
     max_points: int | None = None,
     order: np.ndarray | None = None,
     near_m: float = 0.05,
-    far_exact_m: float = 0.5,
+    far_exact_m: float = 2.0,
     far_tolerance: float | None = 0.05,
     far_exact_max_points: int = 200_000,
 ) -> C2CResult:

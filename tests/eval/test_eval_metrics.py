@@ -230,15 +230,15 @@ def test_c2c_far_points_exact_or_within_the_stated_tolerance():
     brute = np.sqrt(((cmp_[:, None, :] - ref[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
     exact = M.cloud_to_cloud(cmp_, ref, far_tolerance=None)
     assert np.allclose(exact.distances_m, brute, rtol=0, atol=1e-12) and exact.n_approximate == 0
-    # default: few far points, all exact
-    dflt = M.cloud_to_cloud(cmp_, ref)
+    # default: few far points (and none beyond 2 m), all exact
+    dflt = M.cloud_to_cloud(cmp_, ref, far_exact_m=0.5)
     assert np.allclose(dflt.distances_m, brute, rtol=0, atol=1e-12) and dflt.n_approximate == 0
     very_far = brute > 0.5
     assert dflt.n_far == int((brute >= 0.05).sum()) and very_far.sum() > 100
     # many far points (threshold lowered): those beyond far_exact_m are measured on thinned
     # references, never too small and at most 5 % too large; the others stay exact
     tol = 0.05
-    approx = M.cloud_to_cloud(cmp_, ref, far_exact_max_points=10, far_tolerance=tol)
+    approx = M.cloud_to_cloud(cmp_, ref, far_exact_m=0.5, far_exact_max_points=10, far_tolerance=tol)
     d = approx.distances_m
     assert approx.n_approximate == int(very_far.sum())
     assert np.allclose(d[~very_far], brute[~very_far], rtol=0, atol=1e-12)
@@ -248,7 +248,7 @@ def test_c2c_far_points_exact_or_within_the_stated_tolerance():
     assert m["cloud.c2c_exact_within_m"] == 0.5 and M.metrics_to_dict(cloud=dflt)["cloud.c2c_approximate_tolerance"] is None
     # any query order gives the same distances
     perm = rng.permutation(len(cmp_))
-    assert np.array_equal(M.cloud_to_cloud(cmp_, ref, order=perm).distances_m, dflt.distances_m)
+    assert np.array_equal(M.cloud_to_cloud(cmp_, ref, far_exact_m=0.5, order=perm).distances_m, dflt.distances_m)
     with pytest.raises(InputError, match="order"):
         M.cloud_to_cloud(cmp_, ref, order=perm[:5])
 
