@@ -12,10 +12,10 @@ Takes a run folder of ``ctbench run`` (``dataset/``, ``distorted/``, ``corrected
 2. the demo's evaluation stage: ``evaluate_dirs`` with the input survey, the truth, figures and
    the rerun recording, as ``ctbench run`` calls it: wall time, CPU time and every stage;
 3. the C2C of the badly distorted estimate (the distorted cloud itself, every point, as
-   ``ctbench evaluate --estimate distorted`` measures it): the default (exact to
-   ``c2c_exact_within_m``, farther points within ``c2c_far_tolerance`` at a bounded cost) and
-   exact everywhere, with the approximation actually made (points, largest and mean relative
-   overestimate against the exact distances).
+   ``ctbench evaluate --estimate distorted`` measures it; exact: no point is farther than
+   ``c2c_exact_within_m``), and of a failed correction, an 8 m drift of every 4th corrected point, with the default (points
+   beyond 2 m within ``c2c_far_tolerance`` at a bounded cost) and exact everywhere, with the
+   approximation actually made (points, largest and mean overestimate against the exact ones).
 
 Usage: .venv/bin/python benchmarks/bench_eval_metrics.py [--run DIR] [--no-distorted]
 """
@@ -90,17 +90,22 @@ def main() -> None:
     if not args.no_distorted:
         dist = read_survey_cloud(run / "distorted").cloud.xyz_m
         tree = M.build_reference_tree(truth.xyz_m)
-        bounded, w_b, c_b = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree))
-        exact, w_e, c_e = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree, far_tolerance=None))
+        c, w, c_cpu = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree))
+        print(f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {c.n_far} beyond 5 cm, "
+              f"{int(np.sum(c.distances_m > 0.5))} beyond 0.5 m, max {c.stats.max:.2f} m): wall {w:.2f} s = "
+              f"{w / base:.2f}x the baseline (cpu {c_cpu:.2f} s), {c.n_approximate} points approximate")
+        # a failed correction, metres off: every 4th corrected point with a drift growing to 8 m
+        q = est.cloud.xyz_m[::4] + np.linspace(0.0, 8.0, len(est.cloud.xyz_m[::4]))[:, None] * [1.0, 0.0, 0.0]
+        bounded, w_b, c_b = _timed(lambda: M.cloud_to_cloud(q, truth.xyz_m, reference_tree=tree))
+        exact, w_e, c_e = _timed(lambda: M.cloud_to_cloud(q, truth.xyz_m, reference_tree=tree, far_tolerance=None))
         over = (bounded.distances_m - exact.distances_m) / np.maximum(exact.distances_m, 1e-12)
         appr = over[over > 0]
-        print(f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {bounded.n_far} beyond 5 cm, "
-              f"{int(np.sum(exact.distances_m > 0.5))} beyond 0.5 m, {int(np.sum(exact.distances_m > 2.0))} beyond 2 m):")
-        print(f"   default: wall {w_b:.2f} s = {w_b / base:.2f}x the baseline (cpu {c_b:.2f} s); "
-              f"{bounded.n_approximate} points approximate (bound {bounded.far_tolerance}), their overestimate "
-              f"max {100 * (appr.max() if appr.size else 0):.2f} %, mean {100 * (appr.mean() if appr.size else 0):.3f} %; "
-              f"mean {bounded.stats.mean:.5f} m vs exact {exact.stats.mean:.5f} m")
-        print(f"   exact everywhere: wall {w_e:.2f} s = {w_e / base:.2f}x the baseline (cpu {c_e:.2f} s)")
+        tol = f"within {100 * bounded.far_tolerance:g} %" if bounded.n_approximate else "(none: all exact)"
+        print(f"   an 8 m drift ({len(q) / 1e6:.2f} M points, {int(np.sum(exact.distances_m > 2.0))} beyond 2 m): default "
+              f"wall {w_b:.2f} s = {w_b / base:.2f}x (cpu {c_b:.2f} s), {bounded.n_approximate} points {tol}, observed "
+              f"overestimate max {100 * (appr.max() if appr.size else 0):.2f} %, mean "
+              f"{100 * (appr.mean() if appr.size else 0):.3f} %; exact everywhere wall {w_e:.2f} s = {w_e / base:.2f}x "
+              f"(cpu {c_e:.2f} s)")
     print(f"load average after: {_load()}")
 
 
