@@ -224,37 +224,45 @@ def read_survey_cloud(in_dir: Path | str) -> SurveyCloud:
         return SurveyCloud(s.trajectory, s.profiles.profile_id, read_cloud(d / sio.CLOUD), bool(s.per_beam_poses), s)
     traj = read_tum(d / sio.TRAJECTORY, allow_empty=True)
     cloud = read_cloud(d / sio.CLOUD)
-    where = str(d / sio.META)
     meta = read_json(d / sio.META)
+    checked = _check_survey_cloud(traj, cloud, meta)
+    if checked is None:  # something does not fit: the full reader says what, in its own words
+        sio.read_survey(d)
+        raise InputError(f"{d}: {sio.CLOUD}, {sio.TRAJECTORY} and {sio.META} do not fit together")
+    ids, per_beam = checked
+    return SurveyCloud(traj, ids, cloud, per_beam, None)
+
+
+def _check_survey_cloud(traj: Trajectory, cloud: PointCloud, meta) -> tuple[np.ndarray, bool] | None:
+    """Profile ids (N,) and the per-beam flag of a survey folder, or None when its files do not
+    fit together (what read_survey checks: format, counts, ids, every point's profile and beam
+    known, no beam twice)."""
+    from slam.io import survey_io as sio
+
     if not isinstance(meta, dict) or meta.get("format") != sio.FORMAT:
-        raise InputError(f"{where}: not a ctbench survey.json (no \"format\": \"{sio.FORMAT}\")")
-    runs = meta.get("profile_id_runs")
+        return None
+    runs, B, per_beam = meta.get("profile_id_runs"), meta.get("n_beams"), meta.get("per_beam_poses")
     if not isinstance(runs, list) or not all(isinstance(r, list) and len(r) == 2 and all(
             isinstance(v, int) and not isinstance(v, bool) for v in r) and r[1] >= 0 for r in runs):
-        raise InputError(f"{where}: 'profile_id_runs' must be a list of [first_id, count] integer pairs")
+        return None
+    if not isinstance(B, int) or isinstance(B, bool) or B < 0 or not isinstance(per_beam, bool):
+        return None
     ids = np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in runs]) if runs else np.zeros(0, np.int64)
-    n_beams, per_beam = meta.get("n_beams"), meta.get("per_beam_poses")
-    if not isinstance(n_beams, int) or not isinstance(per_beam, bool) or meta.get("n_profiles") != len(traj):
-        raise InputError(f"{where}: n_beams, per_beam_poses or n_profiles ({meta.get('n_profiles')}) do not fit "
-                         f"{sio.TRAJECTORY} ({len(traj)} poses)")
-    if len(ids) != len(traj) or (len(ids) > 1 and np.any(np.diff(ids) <= 0)):
-        raise InputError(f"{where}: {len(ids)} profile ids (increasing) needed for {len(traj)} trajectory poses")
+    N = len(traj)
+    if meta.get("n_profiles") != N or len(ids) != N or (N > 1 and np.any(np.diff(ids) <= 0)):
+        return None
     pr, bm = cloud.profile.astype(np.int64), cloud.beam.astype(np.int64)
+    if not len(pr):
+        return ids, per_beam
+    if not N or bm.min() < 0 or bm.max() >= B:
+        return None
     row = np.searchsorted(ids, pr)
-    ok = (row < len(ids)) & (ids[np.minimum(row, max(len(ids) - 1, 0))] == pr) if len(ids) else np.zeros(len(pr), bool)
-    if len(pr) and not ok.all():
-        k = int(np.flatnonzero(~ok)[0])
-        raise InputError(f"{d}: {sio.CLOUD} point {k} has profile id {int(pr[k])}, which is not in {sio.TRAJECTORY}")
-    if len(bm) and (bm.min() < 0 or bm.max() >= n_beams):
-        k = int(np.flatnonzero((bm < 0) | (bm >= n_beams))[0])
-        raise InputError(f"{d}: {sio.CLOUD} point {k} has beam {int(bm[k])}, outside 0..{n_beams - 1}")
-    flat = row * n_beams + bm
-    if len(flat) > 1 and not np.all(np.diff(flat) > 0):
-        cnt = np.bincount(flat, minlength=len(ids) * n_beams)
-        if cnt.max() > 1:
-            f = int(np.argmax(cnt > 1))
-            raise InputError(f"{d}: {sio.CLOUD} holds profile {int(ids[f // n_beams])} beam {f % n_beams} more than once")
-    return SurveyCloud(traj, ids, cloud, per_beam, None)
+    if np.any(row >= N) or not np.array_equal(ids[np.minimum(row, N - 1)], pr):
+        return None
+    flat = row * B + bm
+    if len(flat) > 1 and not np.all(np.diff(flat) > 0) and np.bincount(flat, minlength=N * B).max() > 1:
+        return None
+    return ids, per_beam
 
 
 @dataclass(frozen=True)

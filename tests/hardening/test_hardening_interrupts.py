@@ -129,7 +129,7 @@ def test_an_exception_while_simulate_writes_leaves_nothing(tmp_path, monkeypatch
     def fail(*a, **k):
         raise MemoryError("out of memory")
 
-    monkeypatch.setattr(simmod, "write_truth_points", fail)
+    monkeypatch.setattr(simmod, "write_truth", fail)
     r = cli("simulate", "--program", "x", "--time-scale", "0.05", "--out", tmp_path / "D")
     assert r.rc == 3 and "MemoryError: out of memory" in r.err_lines[0] and len(r.err_lines) == 1
     assert list(tmp_path.iterdir()) == []
