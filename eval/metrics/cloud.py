@@ -142,6 +142,31 @@ class _ThinnedLevels:
         return dist, ref_row, lev < 0
 
 
+def _far_pass(tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, far_exact_max_points, chunk) -> int:
+    """Distances (in place) of the points ``far`` that the first pass left beyond ``near_m``:
+    exact up to ``far_exact_m``, beyond it on thinned references when there are more than
+    ``far_exact_max_points`` (see cloud_to_cloud); returns how many are approximate."""
+    n_approx = 0
+    bound = ub if far_tolerance is None else min(ub, far_exact_m)
+    for s in range(0, len(far), chunk):
+        sl = far[s:s + chunk]
+        dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=bound)
+    very_far = far[~np.isfinite(dist_s[far])]
+    if len(very_far) > far_exact_max_points and ub > bound:
+        d_f, i_f, exact = _ThinnedLevels(ref).distances(qs[very_far], bound, far_tolerance)
+        approx = very_far[~exact]
+        dist_s[approx], nn_s[approx] = d_f[~exact], i_f[~exact]
+        n_approx = len(approx)
+        very_far = very_far[exact]
+    if len(very_far) and ub > bound:  # few enough (or no tolerance): exact, however far
+        for s in range(0, len(very_far), chunk):
+            sl = very_far[s:s + chunk]
+            dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=ub)
+    beyond = dist_s[far] > ub  # an approximate distance beyond the max distance counts as beyond
+    dist_s[far[beyond]] = np.inf
+    return n_approx
+
+
 def cloud_to_cloud(
     compared_xyz_m: np.ndarray,
     reference_xyz_m: np.ndarray,
@@ -209,23 +234,8 @@ def cloud_to_cloud(
     far = np.flatnonzero(~np.isfinite(dist_s))
     n_approx = 0
     if ub > near_m and len(far):
-        bound = ub if far_tolerance is None else min(ub, far_exact_m)
-        for s in range(0, len(far), chunk):
-            sl = far[s:s + chunk]
-            dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=bound)
-        very_far = far[~np.isfinite(dist_s[far])]
-        if len(very_far) > far_exact_max_points and ub > bound:
-            d_f, i_f, exact = _ThinnedLevels(ref).distances(qs[very_far], bound, far_tolerance)
-            approx = very_far[~exact]
-            dist_s[approx], nn_s[approx] = d_f[~exact], i_f[~exact]
-            n_approx = len(approx)
-            very_far = very_far[exact]
-        if len(very_far) and ub > bound:  # few enough (or no tolerance): exact, however far
-            for s in range(0, len(very_far), chunk):
-                sl = very_far[s:s + chunk]
-                dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=ub)
-        beyond = dist_s[far] > ub  # an approximate distance beyond the max distance counts as beyond
-        dist_s[far[beyond]] = np.inf
+        n_approx = _far_pass(tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, far_exact_max_points,
+                             chunk)
     if local_model == "plane":
         ok = np.flatnonzero(np.isfinite(dist_s))
         for s in range(0, len(ok), chunk):
