@@ -630,3 +630,110 @@ def test_bad_dataset_and_options(tmp_path, streams):
         read_recording(d / "recording.bag", tf_frames=("base",))
     with pytest.raises(InputError, match=r"no arm stream selected"):
         read_recording(d / "recording.bag", joint_topic=None, T_flange_sensor=I4)
+
+
+# ---------------------------------------------------------------------------------------------
+# whole topics decoded at once (slam.io.bag.batch) give what the per-message path gives
+
+
+def _two_publisher_bag(path, P, J, *, frames=None, intensities=True):
+    """LaserScan + JointState; every 7th joint message is another publisher's (a gripper); with
+    ``frames`` each scan takes frames[k % len(frames)] as its frame id."""
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    with Writer1(path) as w:
+        c = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
+        cj = w.add_connection("/rsi/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
+        ev = sorted([(t, 0, k) for k, t in enumerate(P.stamps_s)] + [(t, 1, k) for k, t in enumerate(J.stamps_s)])
+        for t, kind, k in ev:
+            s, n = stamps_to_sec_nsec(np.array([t]))
+            frame = "laser" if frames is None or kind else frames[k % len(frames)]
+            h = T["std_msgs/msg/Header"](seq=k, stamp=T["builtin_interfaces/msg/Time"](sec=int(s[0]), nanosec=int(n[0])),
+                                         frame_id=frame)
+            rt = int(round(t * 1e6)) * 1000
+            if kind == 0:
+                m = T["sensor_msgs/msg/LaserScan"](
+                    header=h, angle_min=float(P.angles_rad[0]), angle_max=float(P.angles_rad[-1]),
+                    angle_increment=float(P.angles_rad[1] - P.angles_rad[0]), time_increment=P.beam_dt_s, scan_time=0.02,
+                    range_min=0.5, range_max=40.0, ranges=P.ranges_m[k],
+                    intensities=P.intensities[k] if intensities else np.zeros(0, np.float32))
+                w.write(c, rt, ts.serialize_ros1(m, "sensor_msgs/msg/LaserScan"))
+            else:
+                gripper = k % 7 == 3
+                m = T["sensor_msgs/msg/JointState"](
+                    header=h, name=["finger"] if gripper else list(J.names),
+                    position=np.zeros(1) if gripper else J.q_rad[k], velocity=np.zeros(0), effort=np.zeros(0))
+                w.write(cj, rt, ts.serialize_ros1(m, "sensor_msgs/msg/JointState"))
+
+
+@pytest.mark.parametrize("case", ["written", "recorded_with_repairs", "no_intensities", "two_publishers",
+                                  "varying_frame_id"])
+def test_topic_decoding_equals_the_per_message_path(tmp_path, monkeypatch, streams, case):
+    import slam.io.bag.read as rd
+
+    P, J, T = streams
+    path = tmp_path / "t.bag"
+    if case == "written":
+        write_ros1_bag(path, P, J, T)
+    elif case == "recorded_with_repairs":
+        order = list(range(len(P)))
+        order.insert(10, 9)  # a duplicated message
+        st = P.stamps_s[order].copy()
+        st[20] = st[19] - 0.5  # a stamp going backwards
+        _recorded_bag(path, Profiles(st, P.ranges_m[order], P.intensities[order], P.angles_rad, P.beam_dt_s), J)
+    elif case == "no_intensities":
+        _two_publisher_bag(path, P, J, intensities=False)
+    elif case == "two_publishers":
+        _two_publisher_bag(path, P, J)
+    else:
+        _two_publisher_bag(path, P, J, frames=("laser", "laser2"))
+    decoded = []
+
+    def spy(fn):
+        def wrapped(raws):
+            out = fn(raws)
+            decoded.append(out is not None)
+            return out
+        return wrapped
+
+    monkeypatch.setattr(rd, "decode_scans", spy(rd.decode_scans))
+    monkeypatch.setattr(rd, "decode_joints", spy(rd.decode_joints))
+    fast = read_recording(path, robot="kr16", T_flange_sensor=I4)
+    # the topics that share one layout were decoded at once, the others message by message
+    # (the joint topics of _two_publisher_bag hold a gripper's messages too: another layout)
+    assert decoded == {"written": [True, True], "recorded_with_repairs": [True, True], "no_intensities": [True, False],
+                       "two_publishers": [True, False], "varying_frame_id": [False, False]}[case]
+    monkeypatch.setattr(rd, "_batchable", lambda *a: False)
+    slow = read_recording(path, robot="kr16", T_flange_sensor=I4)
+    _same_recording(fast, slow)
+    assert fast.meta == slow.meta
+    if case == "no_intensities":
+        assert not fast.profiles.intensities.any()
+    if case == "two_publishers":
+        assert len(fast.joints) == len(J) - len(range(3, len(J), 7))
+        assert any("skipped" in w for w in fast.meta["warnings"])
+
+
+def test_topic_decoding_of_raw_messages():
+    from slam.io.bag.batch import decode_joints, decode_scans
+    from slam.io.bag.messages import MessageBuilder
+
+    b = MessageBuilder(1)
+    r = np.array([[1.5, np.nan, 3.25], [2.0, 0.75, 39.5]], np.float32)
+    raws = [b.serialize(b.LaserScan(header=b.header(k, 100 + k, 5 * k, "scanner"), angle_min=-0.5, angle_max=0.5,
+                                    angle_increment=0.5, time_increment=1e-4, scan_time=0.02, range_min=0.1,
+                                    range_max=30.0, ranges=r[k], intensities=np.array([7, 8, 9], np.float32) * k),
+                        "sensor_msgs/msg/LaserScan") for k in range(2)]
+    s = decode_scans(raws)
+    assert s.frame_id == "scanner" and s.sec.tolist() == [100, 101] and s.nsec.tolist() == [0, 5]
+    assert np.array_equal(s.ranges, r, equal_nan=True) and s.intensities[1].tolist() == [7, 8, 9]
+    assert np.array_equal(s.params, np.float32([[-0.5, 0.5, 1e-4, 0.1, 30.0]] * 2).astype(float))
+    assert decode_scans(raws[:1] + [raws[1][:-4]]) is None  # a shorter message: another layout
+    q = np.arange(12.0).reshape(2, 6)
+    jr = [b.serialize(b.JointState(header=b.header(k, 7, k, ""), name=list(KR16), position=q[k], velocity=np.zeros(0),
+                                   effort=np.ones(2)), "sensor_msgs/msg/JointState") for k in range(2)]
+    j = decode_joints(jr)
+    assert j.names == KR16 and np.array_equal(j.position, q) and j.nsec.tolist() == [0, 1]
+    other = b.serialize(b.JointState(header=b.header(2, 7, 2, ""), name=list(KR16[::-1]), position=q[0],
+                                     velocity=np.zeros(0), effort=np.ones(2)), "sensor_msgs/msg/JointState")
+    assert decode_joints(jr + [other]) is None  # same size, other names

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slam.errors import InputError
+from slam.io.bag.batch import Joints, Scans
 from slam.io.bag.messages import POSE_TYPE, TRANSFORM_TYPE
 
 
@@ -27,6 +28,14 @@ class _Grow:
         self.list: list = []
         self.a = None if self.small else np.empty((max(cap, 1),) + tail, dtype=dtype)
         self.n = 0
+        self.whole: np.ndarray | None = None
+
+    def put(self, values: np.ndarray) -> None:
+        """All the values at once (rows (n,) + tail), into an empty collector."""
+        if self.n:
+            raise ValueError("_Grow.put: the collector is not empty")
+        self.whole = np.asarray(values, dtype=self.dtype).reshape((len(values),) + self.tail)
+        self.n = len(self.whole)
 
     def append(self, v) -> None:
         if self.small:
@@ -38,6 +47,8 @@ class _Grow:
         self.n += 1
 
     def get(self) -> np.ndarray:
+        if self.whole is not None:
+            return self.whole
         if self.small:
             return np.array(self.list, dtype=self.dtype).reshape((self.n,) + self.tail)
         return self.a[: self.n]
@@ -133,6 +144,20 @@ class ScanAcc:
         self.params.append((msg.angle_min, msg.angle_increment, msg.time_increment, msg.range_min, msg.range_max))
         self.n_msgs += 1
 
+    def add_all(self, scans: Scans) -> None:
+        """A whole topic decoded at once (:func:`slam.io.bag.batch.decode_scans`), into an empty
+        accumulator: the same arrays as :meth:`add` of every message."""
+        n, self.B = scans.ranges.shape
+        self.ranges = _Grow(1, (self.B,), np.float32)
+        self.inten = _Grow(1, (self.B,), np.float32)
+        self.frame_id = scans.frame_id
+        self.sec.put(scans.sec)
+        self.nsec.put(scans.nsec)
+        self.ranges.put(scans.ranges)
+        self.inten.put(np.zeros((n, self.B), np.float32) if scans.intensities is None else scans.intensities)
+        self.params.put(scans.params)
+        self.n_msgs = n
+
 
 @dataclass
 class JointAcc:
@@ -200,6 +225,26 @@ class JointAcc:
         self.nsec.append(int(msg.header.stamp.nanosec))
         self.msg_index.append(i)
         self.q.append(pos[cols])
+
+    def add_all(self, joints: Joints, where: str) -> None:
+        """A whole topic decoded at once (:func:`slam.io.bag.batch.decode_joints`: one set of
+        names), into an empty accumulator: the same arrays as :meth:`add` of every message;
+        ``where`` names the first message in errors."""
+        m = len(joints.sec)
+        names = joints.names
+        cols = self.cache.get(names, False)
+        if cols is False:
+            cols = self.cache[names] = self._columns(names, where)
+        self.n_msgs = m
+        if cols is None:
+            self.skipped += m
+            self.seen_names = names
+            return
+        self.q = _Grow(1, (len(cols),), np.float64)
+        self.q.put(joints.position[:, cols])
+        self.sec.put(joints.sec)
+        self.nsec.put(joints.nsec)
+        self.msg_index.put(np.arange(m))
 
 
 @dataclass

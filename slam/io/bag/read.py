@@ -22,6 +22,7 @@ from robots.errors import CtbenchError
 from slam import se3
 from slam.errors import InputError
 from slam.io.bag.accumulate import JointAcc, PoseAcc, ScanAcc, frame
+from slam.io.bag.batch import JOINT_MD5, LASER_MD5, decode_joints, decode_scans
 from slam.io.bag.messages import JOINT_TYPE, LASER_TYPE, POSE_TYPES, TF_TYPE, typestore
 from slam.io.bag.repair import repair_order, repair_ranges
 from slam.io.bag.source import Source, resolve, size_bytes
@@ -310,9 +311,46 @@ def _accumulators(index: _Index, sel: Topics, arm_type: str, robot: str, bag: Pa
 
 def _stream(reader, index: _Index, sel: Topics, scan: ScanAcc, arm: JointAcc | PoseAcc, bagname: str,
             progress: Progress | None) -> None:
-    """Every message of the two topics into its accumulator, in record order."""
+    """Every message of the two topics into its accumulator, in record order.
+
+    A ROS1 bag whose two topics hold the standard LaserScan and JointState definitions is read raw
+    and each topic decoded at once (:mod:`slam.io.bag.batch`) when its messages share one layout;
+    otherwise (or to find the message an error is in) every message is decoded on its own.
+    """
     conns = [c for c in index.conns if c.topic in (sel.scan_topic, sel.arm_topic)]
     total = index.topics[sel.scan_topic][1] + index.topics[sel.arm_topic][1]
+    if _batchable(reader, conns, sel):
+        raws: list[tuple[Any, bytes]] = []
+        try:
+            _iterate(reader, conns, bagname, total, progress, lambda conn, raw: raws.append((conn, raw)))
+        except InputError:
+            _replay(reader, raws, sel, scan, arm, bagname)  # a message before the damage may be the error
+            raise
+        scans = decode_scans([raw for conn, raw in raws if conn.topic == sel.scan_topic])
+        joints = decode_joints([raw for conn, raw in raws if conn.topic == sel.arm_topic])
+        if scans is not None and joints is not None:
+            scan.add_all(scans)
+            arm.add_all(joints, f"{bagname}: topic {sel.arm_topic!r} message 0")  # type: ignore[union-attr]
+        else:
+            _replay(reader, raws, sel, scan, arm, bagname)
+    else:
+        _iterate(reader, conns, bagname, total, progress,
+                 lambda conn, raw: _add(reader, conn, raw, sel, scan, arm, bagname))
+    for acc in (scan, arm):
+        if acc.n_msgs == 0:
+            raise InputError(f"{bagname}: topic {acc.topic!r} has no messages")
+
+
+def _batchable(reader, conns: list, sel: Topics) -> bool:
+    """Whether the topics may be decoded at once: a ROS1 bag, a joint stream, standard definitions."""
+    if getattr(reader, "is2", True) or sel.use_poses:
+        return False
+    want = {sel.scan_topic: LASER_MD5, sel.arm_topic: JOINT_MD5}
+    return all(getattr(c, "digest", None) == want[c.topic] for c in conns)
+
+
+def _iterate(reader, conns: list, bagname: str, total: int, progress: Progress | None, sink) -> None:
+    """``sink(connection, raw bytes)`` for every message of ``conns`` in record order."""
     done = 0
     it = reader.messages(connections=conns)
     while True:
@@ -324,21 +362,29 @@ def _stream(reader, index: _Index, sel: Topics, scan: ScanAcc, arm: JointAcc | P
             raise InputError(f"{bagname}: message {done} of the selected topics: cannot read it: "
                              f"{_explain_reader_error(e)}") from None
         conn, _t, raw = item
-        acc = scan if conn.topic == sel.scan_topic else arm
-        where = f"{bagname}: topic {conn.topic!r} message {acc.n_msgs}"
-        try:
-            # (a pose topic may mix PoseStamped / TransformStamped)
-            acc.add(reader.deserialize(raw, conn.msgtype), where, conn.msgtype)
-        except CtbenchError:
-            raise
-        except Exception as e:  # noqa: BLE001 - damaged message bytes or definitions
-            raise InputError(f"{where}: cannot decode {conn.msgtype}: {_short(e)}") from None
+        sink(conn, raw)
         done += 1
         if progress is not None and (done % 500 == 0 or done == total):
             progress(done, total)
-    for acc in (scan, arm):
-        if acc.n_msgs == 0:
-            raise InputError(f"{bagname}: topic {acc.topic!r} has no messages")
+
+
+def _add(reader, conn, raw: bytes, sel: Topics, scan: ScanAcc, arm: JointAcc | PoseAcc, bagname: str) -> None:
+    """One message decoded (rosbags) into its accumulator."""
+    acc = scan if conn.topic == sel.scan_topic else arm
+    where = f"{bagname}: topic {conn.topic!r} message {acc.n_msgs}"
+    try:
+        # (a pose topic may mix PoseStamped / TransformStamped)
+        acc.add(reader.deserialize(raw, conn.msgtype), where, conn.msgtype)
+    except CtbenchError:
+        raise
+    except Exception as e:  # noqa: BLE001 - damaged message bytes or definitions
+        raise InputError(f"{where}: cannot decode {conn.msgtype}: {_short(e)}") from None
+
+
+def _replay(reader, raws: list, sel: Topics, scan: ScanAcc, arm: JointAcc | PoseAcc, bagname: str) -> None:
+    """The per-message path over messages read raw, in their record order."""
+    for conn, raw in raws:
+        _add(reader, conn, raw, sel, scan, arm, bagname)
 
 
 def _read_open(reader, src: Source, sel: Topics, arm: Arm, warnings: list[str],
