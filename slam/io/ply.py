@@ -49,6 +49,7 @@ _TYPES = {
 _NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
           "f4": "float", "f8": "double"}
 _MAX_HEADER = 1 << 16  # a header longer than 64 KiB is not a PLY header
+_BLOCK_BYTES = 4 << 20  # the writer interleaves and writes this much at a time (it stays in the cache)
 
 
 def write_ply(path: Path | str, columns: dict[str, np.ndarray], comments: tuple[str, ...] = ()) -> None:
@@ -60,6 +61,9 @@ def write_ply(path: Path | str, columns: dict[str, np.ndarray], comments: tuple[
     columns : property name -> (N,) array; the dtype picks the PLY type (int8..uint32,
         float32, float64; bool is written as uchar, int64 is refused). Order is kept.
     comments : header comment lines.
+
+    The records are interleaved and written a block of rows at a time: no copy of the whole
+    table, whose fresh pages cost as much as the filling (a 290 MB cloud of 6.7 M points).
     """
     if not columns:
         raise InputError(f"{path}: write_ply needs at least one column")
@@ -80,17 +84,22 @@ def write_ply(path: Path | str, columns: dict[str, np.ndarray], comments: tuple[
             raise InputError(f"{path}: column {name!r} has dtype {a.dtype}, which PLY cannot store")
         fields.append((name, "<" + base))
     assert n is not None
-    rec = np.empty(n, dtype=fields)
-    for name, _ in fields:
-        rec[name] = columns[name]
     head = ["ply", "format binary_little_endian 1.0"]
     head += [f"comment {c}" for c in comments]
     head.append(f"element vertex {n}")
     head += [f"property {_NAMES[t[1:]]} {name}" for name, t in fields]
     head.append("end_header")
+    dtype = np.dtype(fields)
+    rows = max(1, _BLOCK_BYTES // dtype.itemsize)
+    block = np.empty(min(n, rows), dtype=dtype)
     with open(path, "wb") as f:
         f.write(("\n".join(head) + "\n").encode("ascii"))
-        rec.tofile(f)
+        for start in range(0, n, rows):
+            stop = min(start + rows, n)
+            rec = block[:stop - start]
+            for name, _ in fields:
+                rec[name] = columns[name][start:stop]
+            f.write(memoryview(rec).cast("B"))
 
 
 class _Element:
@@ -303,14 +312,14 @@ def write_cloud(path: Path | str, cloud: PointCloud) -> None:
     time float64 (s)."""
     write_ply(
         path,
-        {
-            "x": cloud.xyz_m[:, 0].astype(np.float64),
-            "y": cloud.xyz_m[:, 1].astype(np.float64),
-            "z": cloud.xyz_m[:, 2].astype(np.float64),
-            "intensity": cloud.intensity.astype(np.float32),
-            "profile": cloud.profile.astype(np.int32),
-            "beam": cloud.beam.astype(np.int32),
-            "time": cloud.stamp_s.astype(np.float64),
+        {  # (views where the dtype is already right: write_ply converts a block at a time)
+            "x": cloud.xyz_m[:, 0],
+            "y": cloud.xyz_m[:, 1],
+            "z": cloud.xyz_m[:, 2],
+            "intensity": cloud.intensity.astype(np.float32, copy=False),
+            "profile": cloud.profile.astype(np.int32, copy=False),
+            "beam": cloud.beam.astype(np.int32, copy=False),
+            "time": cloud.stamp_s.astype(np.float64, copy=False),
         },
         comments=("ctbench survey cloud: metres, robot base frame; profile = /scan message index",),
     )

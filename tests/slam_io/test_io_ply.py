@@ -113,6 +113,22 @@ def test_truth_points_round_trip(tmp_path):
     assert [p.name for p in v.properties] == ["x", "y", "z", "profile", "beam"]
 
 
+def test_written_in_blocks_the_bytes_of_one_record_array(tmp_path, monkeypatch):
+    import slam.io.ply as ply
+
+    cols = _columns(1003) | {"flag": np.arange(1003) % 3 == 0}
+    rec = np.empty(1003, [(k, "<" + ("u1" if v.dtype == bool else v.dtype.str[1:])) for k, v in cols.items()])
+    for k, v in cols.items():
+        rec[k] = v
+    head = "ply\nformat binary_little_endian 1.0\nelement vertex 1003\n" + "".join(
+        f"property {t} {k}\n" for k, t in zip(cols, ["char", "uchar", "short", "ushort", "int", "uint", "float",
+                                                       "double", "uchar"])) + "end_header\n"
+    for block in (1, 100, 1 << 20):  # one row, a few rows, everything at a time
+        monkeypatch.setattr(ply, "_BLOCK_BYTES", block)
+        write_ply(tmp_path / "b.ply", cols)
+        assert (tmp_path / "b.ply").read_bytes() == head.encode() + rec.tobytes()
+
+
 def test_same_input_same_bytes(tmp_path):
     write_cloud(tmp_path / "a.ply", _cloud(seed=5))
     write_cloud(tmp_path / "b.ply", _cloud(seed=5))
