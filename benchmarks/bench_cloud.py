@@ -20,11 +20,11 @@ Printed figures:
 - wall time of reading, assembling (kinematics, sync, poses) and building the cloud.
 
 ``--speed DATASET`` times ``ctbench cloud DATASET --per-beam-poses`` (with the sync): the whole
-command in a fresh process (imports included), then its stages in this one, each as a share of the
-command and in units of a kd-tree baseline measured in the same run (the queries per second of a
-scipy cKDTree, all cores, on 1 M points of the dataset's own cloud queried with 1 M others): a
-stage of S seconds costs S x (queries per second) kd-tree queries, a figure that holds when the
-machine is shared. ``--interpolators`` compares slam.se3's interpolators with scipy's.
+command in a fresh process (imports included; wall and CPU time, user + system), then its stages in
+this one, each as a share of the command, in units of a kd-tree baseline measured in the same run
+(the queries per second of a scipy cKDTree, all cores, on 1 M points of the dataset's own cloud
+queried with 1 M others: a stage of S seconds costs S x (queries per second) kd-tree queries) and
+in CPU seconds (every thread). On a shared machine the CPU time moves least with the others' load. ``--interpolators`` compares slam.se3's interpolators with scipy's.
 """
 
 from __future__ import annotations
@@ -154,8 +154,10 @@ def kd_tree_rate(xyz: np.ndarray, n: int = 1_000_000) -> float:
 
 
 def speed(dataset: Path, work: Path) -> None:
-    """The wall time of `ctbench cloud DATASET --per-beam-poses` and its stages against the kd-tree baseline."""
+    """The wall and CPU time of `ctbench cloud DATASET --per-beam-poses` and its stages against the
+    kd-tree baseline."""
     import os
+    import resource
     import subprocess
 
     from eval.commands.cloud import run_cloud
@@ -163,33 +165,42 @@ def speed(dataset: Path, work: Path) -> None:
     out = work / "speed-cloud"
     ctbench = Path(sys.executable).with_name("ctbench")
     cmd = [str(ctbench), "cloud", str(dataset), "--out", str(out), "--per-beam-poses", "--force"]
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True)
     t_cmd = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    user, system = ru1.ru_utime - ru0.ru_utime, ru1.ru_stime - ru0.ru_stime
     xyz = __import__("slam.io.ply", fromlist=["read_cloud"]).read_cloud(out / "cloud.ply").xyz_m
     qps = kd_tree_rate(xyz)
-    marks: list[tuple[str, float, float]] = []
-    t0 = time.perf_counter()
+    marks: list[tuple[str, float, float, float]] = []
+    t0, c0 = time.perf_counter(), time.process_time()
     run = run_cloud(dataset, out, per_beam_poses=True, force=True,
-                    progress=lambda stage, f: marks.append((stage, f, time.perf_counter())))
-    t_lib = time.perf_counter() - t0
-    read_end = max(t for s, _, t in marks if s == "read")
-    w0 = min(t for s, f, t in marks if s == "write")
-    w1 = max(t for s, f, t in marks if s == "write")
+                    progress=lambda stage, f: marks.append((stage, f, time.perf_counter(), time.process_time())))
+    t_lib, c_lib = time.perf_counter() - t0, time.process_time() - c0
+    read_end = max(m for m in marks if m[0] == "read")
+    w0 = min((m for m in marks if m[0] == "write"), key=lambda m: m[2])
+    w1 = max((m for m in marks if m[0] == "write"), key=lambda m: m[2])
     tm = dict(run.result.meta["timings_s"])
+    cpu = dict(run.result.cpu_s)
     survey = run.result.survey
+    c1 = time.process_time()
     t_pts, _ = best_of(survey.points_world, 1)
+    c_pts = time.process_time() - c1
     qps = 0.5 * (qps + kd_tree_rate(xyz))  # before and after: the load may change meanwhile
     load = os.getloadavg()
-    rows = [("read", read_end - t0)] + [(k, v) for k, v in tm.items()] + \
-        [("write (cloud points, PLY, TUM, JSON)", w1 - w0), ("  of it: the cloud's points", t_pts)]
-    print(f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall (a fresh process; in this one "
-          f"{t_lib:.2f} s), load average {load[0]:.1f} / {load[1]:.1f}")
+    rows = [("read", read_end[2] - t0, read_end[3] - c0)] + [(k, v, cpu.get(k, float("nan"))) for k, v in tm.items()] + \
+        [("write (cloud points, PLY, TUM, JSON)", w1[2] - w0[2], w1[3] - w0[3]),
+         ("  of it: the cloud's points", t_pts, c_pts)]
+    print(f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall, CPU {user + system:.2f} s "
+          f"(user {user:.2f} + sys {system:.2f}; a fresh process, imports included; in this one {t_lib:.2f} s wall, "
+          f"{c_lib:.2f} s CPU), load average {load[0]:.1f} / {load[1]:.1f}")
     print(f"kd-tree baseline: {qps / 1e6:.2f} M queries/s (cKDTree, all cores, 1 M points of the cloud); "
           f"the command costs {t_cmd * qps / 1e6:.1f} M kd-tree queries "
           f"({t_cmd * qps / 0.75e6:.1f} s at the idle machine's 0.75 M queries/s)")
-    for name, sec in rows:
-        print(f"  {name:40s} {sec:7.2f} s  {sec / t_lib * 100:5.1f} %  {sec * qps / 1e6:6.2f} M queries")
+    print(f"  {'stage':40s} {'wall':>7s}    share  {'kd-tree':>8s}   {'CPU':>6s}")
+    for name, sec, cs in rows:
+        print(f"  {name:40s} {sec:7.2f} s  {sec / t_lib * 100:5.1f} %  {sec * qps / 1e6:6.2f} M  {cs:6.2f} s")
     s = run.result.sync
     print(f"  sync: {s.rsi_delay_s * 1e3:.6f} ms +- {s.uncertainty_s * 1e3:.6f} ms ({s.method}), "
           f"{run.n_points} points")

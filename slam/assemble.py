@@ -78,12 +78,14 @@ class AssembleResult:
     """The survey, the sync that placed it in time, and what happened on the way.
 
     meta : counts (profiles in / kept / outside the arm stream / outside the moving interval),
-        robot, mount, arm stream kind, interpolation, warnings, timings.
+        robot, mount, arm stream kind, interpolation, warnings, wall time per stage (``timings_s``).
+    cpu_s : CPU time per stage (every thread, seconds; the sync's stages as ``sync.<stage>``).
     """
 
     survey: Survey
     sync: SyncResult | None
     meta: dict[str, Any] = field(default_factory=dict)
+    cpu_s: dict[str, float] = field(default_factory=dict)
 
 
 def _arm_columns(names: tuple[str, ...], arm_names: tuple[str, ...], robot: str) -> np.ndarray:
@@ -233,6 +235,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     clock.report("sync", 1.0)
     clock.lap("sync")
     clock.timings_s.update({f"sync.{k}": v for k, v in sync.timings_s.items()})
+    clock.cpu_s.update({f"sync.{k}": v for k, v in sync.cpu_s.items()})
     t_l = arm.stamps_s - sync.rsi_delay_s  # arm samples on the laser clock
     kept, n_standstill, n_outside = _profiles_kept(P, t_l, moving, o.keep_all, sync.rsi_delay_s, warnings)
     T, interp = _profile_poses(kept.stamps_s, arm, t_l, T_fs, o.interpolation)
@@ -259,4 +262,4 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     }
     log.info("assemble: %d of %d profiles kept, offset %.3f ms (%s)", len(kept), len(P), sync.rsi_delay_s * 1e3,
              sync.method)
-    return AssembleResult(survey=survey, sync=sync, meta=meta)
+    return AssembleResult(survey=survey, sync=sync, meta=meta, cpu_s=clock.cpu_s)

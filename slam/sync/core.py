@@ -80,4 +80,5 @@ def _synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np
     log.info("sync: rsi_delay %.3f ms +- %.3f ms (%s)", est.delay_s * 1e3, est.uncertainty_s * 1e3, est.method)
     return SyncResult(rsi_delay_s=float(est.delay_s), uncertainty_s=float(est.uncertainty_s), method=est.method,
                       arm=ss.arm, laser=ss.laser, moving_interval_s=(float(moving[0]), float(moving[1])),
-                      estimates=record.estimates, counts=record.counts, timings_s=clock.timings_s)
+                      estimates=record.estimates, counts=record.counts, timings_s=clock.timings_s,
+                      cpu_s=clock.cpu_s)

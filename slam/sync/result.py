@@ -52,7 +52,7 @@ class SyncResult:
         by the offset: the arm sees the motion start and end more sharply than the laser), or None.
     estimates : the partial estimates (coarse start / end, fit start / end with their sigmas).
     counts : sample counts and fit sizes.
-    timings_s : wall time of each stage that ran.
+    timings_s, cpu_s : wall and CPU time (seconds) of each stage that ran.
     """
 
     rsi_delay_s: float
@@ -64,10 +64,11 @@ class SyncResult:
     estimates: dict[str, Any] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    cpu_s: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (the content of sync.json; without the timings, so that the same input
-        gives the same bytes)."""
+        """A JSON-ready dict (the content of sync.json; without the wall and CPU times, so that the
+        same input gives the same bytes)."""
         return {
             "rsi_delay_s": float(self.rsi_delay_s),
             "rsi_delay_ms": float(self.rsi_delay_s * 1e3),

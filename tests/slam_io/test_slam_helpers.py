@@ -71,3 +71,20 @@ def test_stopwatch_laps_and_progress():
     assert 0.015 <= clock.timings_s["a"] < 1.0 and clock.timings_s["b"] < clock.timings_s["a"]
     assert round(clock.timings_s["a"], 4) == clock.timings_s["a"]
     Stopwatch().report("x", 0.5)  # no callback: nothing to call
+
+
+def test_stopwatch_cpu_time_counts_work_not_waiting():
+    import time
+
+    from slam.timing import Stopwatch
+
+    clock = Stopwatch(digits=4)
+    time.sleep(0.05)  # waiting: wall time only
+    clock.lap("sleep")
+    t_end = time.process_time() + 0.05
+    while time.process_time() < t_end:  # work: CPU time too
+        pass
+    clock.lap("work")
+    assert list(clock.cpu_s) == ["sleep", "work"]
+    assert clock.cpu_s["sleep"] < 0.02 <= 0.045 <= clock.timings_s["sleep"]
+    assert clock.cpu_s["work"] >= 0.045
