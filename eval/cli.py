@@ -16,7 +16,6 @@ import click
 import typer
 
 from robots.errors import CtbenchError
-from scenes import SceneError
 
 try:  # typer >= 0.20 ships its own copy of click: its exceptions are not click's
     from typer._click import exceptions as _tx
@@ -61,6 +60,12 @@ for _name in COMMANDS:
             raise
         continue
     _mod.register(app)
+
+
+def _is_scene_error(e: BaseException) -> bool:
+    """Whether ``e`` is a :class:`scenes.SceneError`, told by its class, without importing
+    ``scenes`` (and trimesh with it, 1.2 s) for the commands that never load a scene."""
+    return any(c.__name__ == "SceneError" and c.__module__ == "scenes" for c in type(e).__mro__)
 
 
 class Interrupted(BaseException):
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             return _interrupted(_signalled[0])
         if debug:
             raise
-        if isinstance(e, (CtbenchError, SceneError)):
+        if isinstance(e, CtbenchError) or _is_scene_error(e):
             typer.echo(f"ctbench: error: {e}", err=True)
             return 2
         typer.echo(f"ctbench: internal error: {type(e).__name__}: {e} (run with --debug for the traceback)", err=True)
