@@ -28,7 +28,7 @@ _NO_ARGS = getattr(_tx, "NoArgsIsHelpError", ())
 _EXITS = tuple({click.exceptions.Exit, typer.Exit, getattr(_tx, "Exit", typer.Exit)})
 _ABORTS = tuple({click.exceptions.Abort, typer.Abort, getattr(_tx, "Abort", typer.Abort)})
 
-COMMANDS = ("simulate", "cloud", "distort", "correct", "evaluate", "run", "table", "sweep")
+COMMANDS = ("simulate", "cloud", "calibrate", "distort", "correct", "evaluate", "run", "table", "sweep")
 
 app = typer.Typer(
     name="ctbench",

@@ -51,6 +51,8 @@ class AssembleOptions(BaseModel):
     no_sync : take the stamps as they are (offset 0).
     per_beam_poses : every beam takes the pose at its own time (else one pose per profile).
     keep_all : keep every profile the arm stream covers (else only the moving interval).
+    range_offset_m : the scanner's constant range error (measured minus true range, as a
+        calibration file's ``range_offset_m``), subtracted from every range, metres.
     interpolation : "joint" (cubic spline of the joints, then FK; joint streams) or "pose".
     sync : options of the standstill sync.
     """
@@ -62,6 +64,7 @@ class AssembleOptions(BaseModel):
     no_sync: bool = False
     per_beam_poses: bool = False
     keep_all: bool = False
+    range_offset_m: float = Field(0.0, allow_inf_nan=False, description="subtracted from every measured range, m")
     interpolation: Literal["joint", "pose"] = "joint"
     sync: SyncOptions = Field(default_factory=SyncOptions)
 
@@ -146,6 +149,10 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
     P = recording.profiles
     if len(P) == 0:
         raise InputError("the recording has no laser profiles")
+    if o.range_offset_m != 0.0:
+        from dataclasses import replace
+
+        P = replace(P, ranges_m=P.ranges_m - np.float32(o.range_offset_m))
     T_fs = np.asarray(recording.T_flange_sensor, dtype=float)
     robot_name = o.robot or recording.robot
     arm = None
@@ -243,6 +250,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
         "interpolation": interp,
         "per_beam_poses": bool(o.per_beam_poses),
         "rsi_delay_s": float(sync.rsi_delay_s),
+        "range_offset_m": float(o.range_offset_m),
         "counts": {
             "profiles_in": int(len(P)),
             "profiles_kept": int(len(kept)),

@@ -3,6 +3,11 @@
 Writes into ``--out``: ``trajectory.tum``, ``cloud.ply``, ``survey.json`` (or, with ``--format
 uos``, the 3DTK ``scanNNN.3d`` / ``scanNNN.pose`` files), ``sync.json`` (the offset found, the
 standstills of both streams, counts) and ``config.json`` (the resolved options).
+
+Every beam takes the pose of its own time by default (``--per-profile-poses``: one pose per
+profile). A ``--calibration`` file gives the arm and the mount and, when it holds them, the time
+offset (used as ``--offset-ms``, unless ``--offset-ms`` or ``--no-sync`` is given) and the range
+offset (subtracted from every range).
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ def _parse_tf_frames(text: str | None) -> tuple[str, str] | None:
 
 
 def build_options(*, robot: str | None = None, offset_ms: float | None = None, no_sync: bool = False,
-                  per_beam_poses: bool = False, keep_all: bool = False):
+                  per_beam_poses: bool = True, keep_all: bool = False, range_offset_m: float = 0.0):
     """CLI-style options into :class:`slam.assemble.AssembleOptions` (errors name the option)."""
     from slam.assemble import AssembleOptions
 
@@ -48,7 +53,8 @@ def build_options(*, robot: str | None = None, offset_ms: float | None = None, n
         raise InputError(f"--offset-ms must be a finite number, got {offset_ms}")
     try:
         return AssembleOptions(robot=robot, offset_s=None if offset_ms is None else offset_ms / 1000.0,
-                               no_sync=no_sync, per_beam_poses=per_beam_poses, keep_all=keep_all)
+                               no_sync=no_sync, per_beam_poses=per_beam_poses, keep_all=keep_all,
+                               range_offset_m=range_offset_m)
     except ValidationError as e:
         first = e.errors()[0]
         raise InputError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
@@ -57,7 +63,7 @@ def build_options(*, robot: str | None = None, offset_ms: float | None = None, n
 def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", joint_topic: str | None = None,
               pose_topic: str | None = None, tf_frames: str | tuple[str, str] | None = None,
               robot: str | None = None, calibration: Path | str | None = None, offset_ms: float | None = None,
-              no_sync: bool = False, per_beam_poses: bool = False, keep_all: bool = False, fmt: str = "ply",
+              no_sync: bool = False, per_beam_poses: bool = True, keep_all: bool = False, fmt: str = "ply",
               force: bool = False, progress: Callable[[str, float], None] | None = None) -> CloudRun:
     """Read ``inp``, assemble it (:func:`slam.assemble.assemble`) and write the outputs into ``out``.
 
@@ -72,8 +78,21 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
     if joint_topic is not None and pose_topic is not None:
         raise InputError("give either --joint-topic or --pose-topic, not both")
     frames = _parse_tf_frames(tf_frames) if isinstance(tf_frames, str) or tf_frames is None else tuple(tf_frames)
+    cal_notes: list[str] = []
+    range_offset_m = 0.0
+    if calibration is not None:
+        from slam.io.calib import read_calibration_file
+
+        cal = read_calibration_file(calibration)
+        if cal.time_offset_s is not None:
+            if offset_ms is None and not no_sync:
+                offset_ms = cal.time_offset_s * 1e3
+            else:
+                cal_notes.append(f"the calibration's time offset {cal.time_offset_s * 1e3:.3f} ms is not used: "
+                                 + ("--no-sync" if no_sync else f"--offset-ms {offset_ms:g}") + " given")
+        range_offset_m = cal.range_offset_m or 0.0
     opts = build_options(robot=robot, offset_ms=offset_ms, no_sync=no_sync, per_beam_poses=per_beam_poses,
-                         keep_all=keep_all)
+                         keep_all=keep_all, range_offset_m=range_offset_m)
     out = Path(out)
     check_output_dir(out, force)  # fail before reading a large bag, not after
 
@@ -116,12 +135,14 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
                                              "rsi_delay_s": res.sync.rsi_delay_s if res.sync else 0.0})
         sync = res.sync.to_dict() if res.sync is not None else {"method": "none", "rsi_delay_s": 0.0}
         sync["assemble"] = res.meta["counts"]
-        sync["warnings"] = list(rec.meta.get("warnings", [])) + list(res.meta.get("warnings", []))
+        sync["warnings"] = list(rec.meta.get("warnings", [])) + cal_notes + list(res.meta.get("warnings", []))
         write_json(tmp / "sync.json", sync)
         write_json(tmp / "config.json", config)
     report("write", 1.0)
     n_points = int(res.meta["counts"]["valid_points"])
-    return CloudRun(out_dir=out, result=res, n_points=n_points, recording_meta=dict(rec.meta))
+    meta = dict(rec.meta)
+    meta["warnings"] = list(meta.get("warnings", [])) + cal_notes
+    return CloudRun(out_dir=out, result=res, n_points=n_points, recording_meta=meta)
 
 
 def register(app: typer.Typer) -> None:
@@ -136,12 +157,14 @@ def register(app: typer.Typer) -> None:
                                                  help="Flange pose topic (PoseStamped, TransformStamped or /tf)."),
         tf_frames: Optional[str] = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
         robot: Optional[str] = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
-        calibration: Optional[Path] = typer.Option(None, "--calibration",
-                                                   help="YAML/JSON file with robot and T_flange_sensor."),
+        calibration: Optional[Path] = typer.Option(
+            None, "--calibration", help="YAML/JSON file with robot and T_flange_sensor, optionally time_offset_s "
+                                        "and range_offset_m (applied; from ctbench calibrate)."),
         offset_ms: Optional[float] = typer.Option(None, "--offset-ms",
                                                   help="Force the arm stream's delay behind the laser, ms."),
         no_sync: bool = typer.Option(False, "--no-sync", help="Take the stamps as they are (no time sync)."),
-        per_beam_poses: bool = typer.Option(False, "--per-beam-poses", help="Every beam at the pose of its own time."),
+        per_beam_poses: bool = typer.Option(True, "--per-beam-poses/--per-profile-poses",
+                                            help="Every beam at the pose of its own time, or one pose per profile."),
         keep_all: bool = typer.Option(False, "--keep-all", help="Keep the standstills too (not only the motion)."),
         fmt: str = typer.Option("ply", "--format", help="'ply' (trajectory.tum + cloud.ply) or 'uos' (3DTK)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),

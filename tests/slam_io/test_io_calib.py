@@ -37,7 +37,7 @@ I4 = np.eye(4).tolist()
 
 
 @pytest.mark.parametrize("data, match", [
-    ({"robot": "kr16", "T_flange_sensor": I4, "offset": 1}, r"unknown key\(s\) offset \(allowed: robot, T_flange_sensor\)"),
+    ({"robot": "kr16", "T_flange_sensor": I4, "offset": 1}, r"unknown key\(s\) offset \(allowed: robot, T_flange_sensor, time_offset_s"),
     ({"robot": "kr16"}, r"missing key\(s\) T_flange_sensor"),
     ({"robot": "kr16", "T_flange_sensor": np.eye(3).tolist()}, r"must be a 4x4 matrix"),
     ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, 0]] * 3 + [[0, 0, 0]]}, r"must be a 4x4 matrix"),

@@ -1,0 +1,276 @@
+"""The estimation: world points and their derivatives, pairs, robust Gauss-Newton, jackknife.
+
+Model. A sample (a group of beams, :mod:`slam.calibrate.motion`) measured at laser-clock time
+``t`` with the sensor-frame mean point ``y`` and mean beam direction ``u`` lies in the base frame
+at ``P = T_base_flange(t + time) @ T0 @ D @ (y - range * u)``, ``T0`` the initial mount and
+``D = make_T(R_D, t_D)`` the mount correction in the sensor frame. The derivatives: by ``t_D``
+``R_A`` (``R_A`` the rotation of ``T_base_flange @ T0``), by a right rotation ``R_D exp(w)``
+``-R_A R_D [y - range u]x``, by the time offset the point's velocity ``v + omega x (P - p)``
+(flange velocity and angular velocity from the splines), by the range offset ``-R_A R_D u``.
+
+Pairs. The motion is cut into time blocks; block k belongs to class k mod 4. The queries of
+class c + 2 are matched to the reference samples of class c (so a query never pairs with its
+own neighbourhood in time: the nearest reference is at least one block away, and the wrist has
+turned in between): nearest reference sample, then the local plane of that sample's
+``plane_neighbours`` nearest references (PCA; a plane only where the smallest eigenvalue is
+well below the middle one). The plane is taken around the reference sample, not around the
+query: the neighbours nearest a noisy query lie on its side of the surface. Residual: the query's
+distance to the plane; its derivative: the normal times the difference between the query's
+derivative and the mean derivative of the plane's samples (both sides move with the parameters).
+
+Solve. Cauchy-weighted Gauss-Newton on the fixed pairs (a few reweighting passes on the 8x8
+normal matrix), with the prior of the initial guess while the determined components are not yet
+known; then new pairs at the new parameters. The standard deviation is a delete-one-block
+jackknife over the time blocks of the queries at the final pairs (residuals of one block share
+their planes and their systematic errors; the formal covariance of independent residuals is far
+too small).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.spatial import cKDTree
+
+from slam import se3
+from slam.calibrate.motion import FlangeMotion, Samples
+
+
+@dataclass
+class State:
+    """Current parameters: mount correction (R_D, t_D) in the sensor frame, time and range offsets."""
+
+    R_D: np.ndarray
+    t_D: np.ndarray
+    time_s: float
+    range_m: float
+
+    def copy(self) -> "State":
+        return State(self.R_D.copy(), self.t_D.copy(), float(self.time_s), float(self.range_m))
+
+    def vector(self) -> np.ndarray:
+        """(8,) x, y, z (m), rotation vector of R_D (rad), time (s), range (m)."""
+        return np.concatenate([self.t_D, se3.rotvec_from_R(self.R_D), [self.time_s, self.range_m]])
+
+    def apply(self, x: np.ndarray) -> None:
+        """Add a step (8,): translation and offsets added, rotation right-multiplied."""
+        self.t_D = self.t_D + x[:3]
+        self.R_D = self.R_D @ se3.R_from_rotvec(x[3:6])
+        self.time_s += float(x[6])
+        self.range_m += float(x[7])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) cross-product matrices of vectors (M, 3)."""
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def world_points(samples: Samples, motion: FlangeMotion, T0: np.ndarray, st: State,
+                 jacobian: bool = True, chunk: int = 200_000) -> tuple[np.ndarray, np.ndarray | None]:
+    """Base-frame points (S, 3) of the samples at the state, and their derivatives (S, 3, 8)."""
+    S = len(samples)
+    P = np.empty((S, 3))
+    J = np.empty((S, 3, 8)) if jacobian else None
+    R0, t0 = T0[:3, :3], T0[:3, 3]
+    for a in range(0, S, chunk):
+        sl = slice(a, min(S, a + chunk))
+        p, R, v, w = motion.at(samples.t_s[sl] + st.time_s)
+        y = samples.y_m[sl] - st.range_m * samples.u[sl]
+        RA = R @ R0
+        s = y @ st.R_D.T + st.t_D
+        pa = p + R @ t0
+        Pc = np.einsum("mij,mj->mi", RA, s) + pa
+        P[sl] = Pc
+        if jacobian:
+            RAD = RA @ st.R_D
+            J[sl, :, 0:3] = RA
+            J[sl, :, 3:6] = -RAD @ skew(y)
+            J[sl, :, 6] = v + np.cross(w, Pc - p)
+            J[sl, :, 7] = -np.einsum("mij,mj->mi", RAD, samples.u[sl])
+    return P, J
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """Point-to-plane residuals at one state.
+
+    e_m : (M,) signed distance of each query to its plane, m.
+    J : (M, 8) derivative of e by the parameters.
+    block : (M,) time block of the query; ref_block : (M,) of the reference sample hit.
+    query : (M,) sample index of the query.
+    n_queries : queries tried.
+    """
+
+    e_m: np.ndarray
+    J: np.ndarray
+    block: np.ndarray
+    ref_block: np.ndarray
+    query: np.ndarray
+    n_queries: int
+
+
+def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask: np.ndarray, *,
+               hit_radius_m: float, plane_radius_m: float, neighbours: int, plane_ratio: float) -> Pairs:
+    """Residuals of the queries (``query_mask``) against the planes of the references two
+    classes away (see the module docstring)."""
+    cls = samples.block % 4
+    es, Js, bs, rbs, qs = [], [], [], [], []
+    nq = 0
+    for c in range(4):
+        ref = np.nonzero(cls == c)[0]
+        qry = np.nonzero(query_mask & (cls == (c + 2) % 4))[0]
+        nq += len(qry)
+        if len(ref) < neighbours or not len(qry):
+            continue
+        Pr = P[ref]
+        tree = cKDTree(Pr, balanced_tree=False, compact_nodes=False)
+        d, h = tree.query(P[qry], k=1, distance_upper_bound=hit_radius_m, workers=-1)
+        hit = np.isfinite(d)
+        qry, h = qry[hit], h[hit]
+        if not len(qry):
+            continue
+        uh, inv = np.unique(h, return_inverse=True)
+        dist, nb = tree.query(Pr[uh], k=neighbours, distance_upper_bound=plane_radius_m, workers=-1)
+        ok = np.isfinite(dist)
+        cnt = ok.sum(axis=1)
+        nb = np.where(ok, nb, 0)
+        wk = ok[..., None].astype(float)
+        den = np.maximum(cnt, 1)[:, None]
+        X = Pr[nb]
+        m = (X * wk).sum(axis=1) / den
+        D = (X - m[:, None]) * wk
+        ev, evec = np.linalg.eigh(np.einsum("uki,ukj->uij", D, D) / den[..., None])
+        planar = (cnt >= 6) & (ev[:, 0] <= plane_ratio * ev[:, 1])
+        n = evec[:, :, 0]
+        good = planar[inv]
+        qry, h, iu = qry[good], h[good], inv[good]
+        e = np.einsum("qi,qi->q", n[iu], P[qry] - m[iu])
+        es.append(e)
+        bs.append(samples.block[qry])
+        rbs.append(samples.block[ref[h]])
+        qs.append(qry)
+        if J is not None:
+            # mean derivative of each plane's samples: a sparse averaging matrix over the references
+            rows = np.repeat(np.arange(len(uh)), neighbours)[ok.ravel()]
+            cols = nb.ravel()[ok.ravel()]
+            vals = (1.0 / den[:, 0]).repeat(neighbours)[ok.ravel()]
+            A = sparse.csr_matrix((vals, (rows, cols)), shape=(len(uh), len(ref)))
+            Jm = (A @ J[ref].reshape(len(ref), 24)).reshape(len(uh), 3, 8)
+            Js.append(np.einsum("qi,qij->qj", n[iu], J[qry] - Jm[iu]))
+    if not es:
+        z = np.zeros(0)
+        return Pairs(z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq)
+    return Pairs(np.concatenate(es), np.concatenate(Js) if J is not None else np.zeros((0, 8)),
+                 np.concatenate(bs), np.concatenate(rbs), np.concatenate(qs), nq)
+
+
+def robust_scale(e: np.ndarray) -> float:
+    """1.4826 x median absolute residual (the standard deviation for Gaussian residuals)."""
+    return float(1.4826 * np.median(np.abs(e))) if len(e) else float("nan")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One Gauss-Newton step on fixed pairs.
+
+    x : (8,) the step (zero for inactive components); w : (M,) the final Cauchy weights;
+    H : (8, 8) weighted normal matrix of the data (J^T W J, all components); g : (8,) J^T W e at
+    the start; scale_m : robust residual scale; c_m : Cauchy scale.
+    """
+
+    x: np.ndarray
+    w: np.ndarray
+    H: np.ndarray
+    scale_m: float
+    c_m: float
+
+
+def gauss_newton(pairs: Pairs, active: np.ndarray, prior_info: np.ndarray | None, prior_offset: np.ndarray,
+                 cauchy_c: float, passes: int = 5) -> Step:
+    """Robust step on fixed pairs, ``active`` (8,) bool the components that move.
+
+    prior_info : (8,) inverse prior variances, or None for no prior; prior_offset : (8,) the
+    current parameters minus the initial ones (the prior pulls them back by prior_info).
+    """
+    e, J = pairs.e_m, pairs.J
+    s = robust_scale(e)
+    c = cauchy_c * max(s, 1e-6)
+    a = np.nonzero(active)[0]
+    x = np.zeros(8)
+    w = np.ones(len(e))
+    for _ in range(passes):
+        r = e + J @ x
+        w = 1.0 / (1.0 + (r / c) ** 2)
+        Ja = J[:, a]
+        Ha = np.einsum("q,qi,qj->ij", w, Ja, Ja)
+        ga = Ja.T @ (w * e)
+        if prior_info is not None:
+            # the prior is on the parameters themselves: info * (offset + x) joins the gradient,
+            # in the units of the data term (squared residuals): times the residual variance
+            pi = prior_info[a] * max(s, 1e-3) ** 2
+            Ha = Ha + np.diag(pi)
+            ga = ga + pi * prior_offset[a]
+        x = np.zeros(8)
+        x[a] = -np.linalg.solve(Ha + 1e-18 * np.eye(len(a)), ga)
+    r = e + J @ x
+    w = 1.0 / (1.0 + (r / c) ** 2)
+    H = np.einsum("q,qi,qj->ij", w, J, J)
+    return Step(x=x, w=w, H=H, scale_m=s, c_m=c)
+
+
+def information(pairs: Pairs, step: Step) -> np.ndarray:
+    """(8, 8) formal information of the data (inverse covariance for independent residuals):
+    J^T W J divided by the weighted residual variance."""
+    r = pairs.e_m + pairs.J @ step.x
+    var = float(np.sum(step.w * r * r) / max(np.sum(step.w), 1.0))
+    return step.H / max(var, 1e-18)
+
+
+def jackknife(pairs: Pairs, step: Step, active: np.ndarray, use_ref_block: bool = True) -> np.ndarray:
+    """(8,) delete-one-block jackknife standard deviations of the step (inactive: 0).
+
+    Deleting block k removes every residual whose query lies in block k, and (``use_ref_block``)
+    every residual whose reference sample does: both sides of a pair carry the block's errors.
+    """
+    a = np.nonzero(active)[0]
+    out = np.zeros(8)
+    if not len(a) or not len(pairs.e_m):
+        return out
+    blocks = np.unique(np.concatenate([pairs.block, pairs.ref_block]) if use_ref_block else pairs.block)
+    nb = len(blocks)
+    if nb < 3:
+        return np.full(8, np.inf) * active
+    r = pairs.e_m + pairs.J @ step.x  # residuals after the step: the jackknife re-solves around it
+    w = step.w
+    Ja = pairs.J[:, a]
+    na = len(a)
+    bq = np.searchsorted(blocks, pairs.block)
+    Hb = np.zeros((nb, na, na))
+    gb = np.zeros((nb, na))
+    WJ = w[:, None] * Ja
+    flat = np.einsum("qi,qj->qij", WJ, Ja).reshape(len(r), na * na)
+    g_all = WJ * r[:, None]
+    for i in range(na * na):
+        Hb[:, i // na, i % na] = np.bincount(bq, flat[:, i], minlength=nb)
+    for i in range(na):
+        gb[:, i] = np.bincount(bq, g_all[:, i], minlength=nb)
+    if use_ref_block:
+        br = np.searchsorted(blocks, pairs.ref_block)
+        other = br != bq  # a pair inside one block is removed once
+        for i in range(na * na):
+            Hb[:, i // na, i % na] += np.bincount(br[other], flat[other, i], minlength=nb)
+        for i in range(na):
+            gb[:, i] += np.bincount(br[other], g_all[other, i], minlength=nb)
+    H = np.einsum("qi,qj->ij", WJ, Ja)
+    g = g_all.sum(axis=0)
+    Hk = H[None] - Hb + 1e-18 * np.eye(na)[None]
+    xk = -np.linalg.solve(Hk, (g[None] - gb)[..., None])[..., 0]
+    var = (nb - 1) / nb * np.sum((xk - xk.mean(axis=0)) ** 2, axis=0)
+    out[a] = np.sqrt(var)
+    return out
