@@ -1,8 +1,10 @@
 """``ctbench run``: simulate -> cloud -> distort -> correct -> evaluate in one go.
 
 Each stage writes its own subfolder of the run folder (``dataset/``, ``cloud/``, ``distorted/``,
-``corrected/``, ``eval/``) atomically, then a ``stage.json`` marker holding the hash of the part
-of the configuration it depends on. A stage whose folder carries the marker of the same
+``corrected/``, ``eval/``; with ``calibrate`` also ``calibration/``, the output of ``ctbench
+calibrate`` started from the cloud's time offset, and ``calibrated/``, the cloud built again with
+that calibration, which distort / correct / evaluate then take) atomically, then a
+``stage.json`` marker holding the hash of the part of the configuration it depends on. A stage whose folder carries the marker of the same
 configuration is skipped, so re-running a run (or resuming an interrupted one) only does what is
 missing; a folder without a marker (or with another configuration) is rebuilt, and so is every
 stage after a rebuilt one (its input changed).
@@ -24,7 +26,7 @@ from slam.io.outdir import read_json, write_json
 log = logging.getLogger(__name__)
 
 Progress = Callable[[str, float], None]
-STAGES = ("dataset", "cloud", "distorted", "corrected", "eval")
+STAGES = ("dataset", "cloud", "calibration", "calibrated", "distorted", "corrected", "eval")
 #: preset used when a run names none: the paper's Table 1 row group of the program
 DEFAULT_PRESET = {"circle": "circle", "multiline": "multiline", "x": "x-b"}
 
@@ -145,6 +147,11 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
                                spec.laser_offset_ms, 0.0, 0.0, spec.calib_error, spec.noise, dict(spec.params))
     _distortion_specs(spec.distortions)
     params = slam_params_for(spec) if spec.correct else None
+    cal_opts = None
+    if spec.calibrate:
+        from eval.commands.calibrate import build_calibrate_options
+
+        cal_opts = build_calibrate_options(spec.calibrate_estimate)
     out.mkdir(parents=True, exist_ok=True)
 
     # dataset
@@ -157,10 +164,20 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
                   lambda f: run_cloud(dataset, f, offset_ms=offset_ms, no_sync=spec.sync == "none",
                                       per_beam_poses=spec.per_beam_poses, force=True, progress=cb("cloud")))
 
+    # calibration: estimated from the recording, the cloud built again with it
+    base = cloud
+    if cal_opts is not None:
+        calib = stage("calibration", spec.section("calibration"),
+                      lambda f: _calibrate(dataset, cloud, f, cal_opts, light=spec.evaluation == "metrics",
+                                           progress=cb("calibrate")))
+        base = stage("calibrated", spec.section("calibrated"),
+                     lambda f: run_cloud(dataset, f, calibration=calib / "calibration.yaml",
+                                         per_beam_poses=spec.per_beam_poses, force=True, progress=cb("calibrated")))
+
     # distorted
-    current = cloud
+    current = base
     if spec.distortions:
-        current = stage("distorted", spec.section("distorted"), lambda f: _distort(cloud, f, spec.distortions))
+        current = stage("distorted", spec.section("distorted"), lambda f: _distort(base, f, spec.distortions))
     uncorrected = current
 
     # corrected
@@ -209,6 +226,22 @@ def _distortion_specs(distortions: tuple[str, ...]) -> list:
             head = f"--{kind} {rest!r}: "
             raise InputError(f"--distortion {d!r}: {msg[len(head):] if msg.startswith(head) else msg}") from None
     return specs
+
+
+def _calibrate(dataset: Path, cloud: Path, out: Path, options, light: bool, progress) -> None:
+    """``ctbench calibrate`` of the dataset from the cloud stage's time offset; a calibration that
+    does not converge fails the run."""
+    from eval.commands.calibrate import run_calibrate
+    from slam.calibrate import CalibrationError
+
+    offset_s = float(read_json(cloud / "sync.json").get("rsi_delay_s", 0.0))
+    run = run_calibrate(dataset, out, offset_ms=offset_s * 1e3, options=options, map_quality=not light, force=True,
+                        progress=progress)
+    if not run.result.converged:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)  # not marked as done: a rerun tries again
+        raise CalibrationError(f"calibration of {dataset}: {run.result.message}")
 
 
 def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:

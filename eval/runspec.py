@@ -11,7 +11,7 @@ import hashlib
 import json
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
 from slam.errors import InputError
 
@@ -45,6 +45,9 @@ class RunSpec(BaseModel):
     sync: Literal["standstill", "none", "truth"] = Field(
         "standstill", description="standstill: estimate the offset; none: stamps as recorded; truth: the injected offset")
     per_beam_poses: bool = True
+    calibrate: bool = Field(False, description="self-calibration (ctbench calibrate) after the cloud, the cloud "
+                                               "built again with its result before distort / correct")
+    calibrate_estimate: str = Field("mount,time,range", description="what the calibration estimates (--estimate)")
     distortions: tuple[str, ...] = Field((), description="e.g. linear:x:1.0, sine:x:0.2:20")
     preset: str | None = None
     slam: dict[str, float | int | bool] = Field(default_factory=dict, description="SLAM parameter overrides")
@@ -52,6 +55,24 @@ class RunSpec(BaseModel):
     rrd: bool = True
     evaluation: Literal["full", "metrics"] = Field(
         "full", description="full: figures, map quality, every metric; metrics: numbers only (for sweep cells)")
+
+    @field_validator("calibrate_estimate")
+    @classmethod
+    def _estimate(cls, v):
+        from slam.calibrate import parse_estimate
+
+        parse_estimate(v)
+        return v
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        # a run without the calibration dumps (and hashes: stage markers, sweep cell folders) as it
+        # did before the calibration keys existed, so that finished stages and cells stay valid
+        d = handler(self)
+        if not self.calibrate and self.calibrate_estimate == "mount,time,range":
+            d.pop("calibrate", None)
+            d.pop("calibrate_estimate", None)
+        return d
 
     @field_validator("distortions", mode="before")
     @classmethod
@@ -76,11 +97,14 @@ class RunSpec(BaseModel):
         """The part of the spec a stage depends on (with everything upstream of it)."""
         sim_keys = ["program", "params", "seed", "time_scale", "scene", "robot", "noise", "rsi_delay_ms",
                     "laser_offset_ms", *CALIB_KEYS]
+        cal = ["calibrate", "calibrate_estimate"] if self.calibrate else []
         keys = {
             "dataset": sim_keys,
             "cloud": sim_keys + ["sync", "per_beam_poses"],
-            "distorted": sim_keys + ["sync", "per_beam_poses", "distortions"],
-            "corrected": sim_keys + ["sync", "per_beam_poses", "distortions", "preset", "slam"],
+            "calibration": sim_keys + ["sync", "per_beam_poses"] + cal,
+            "calibrated": sim_keys + ["sync", "per_beam_poses"] + cal,
+            "distorted": sim_keys + ["sync", "per_beam_poses"] + cal + ["distortions"],
+            "corrected": sim_keys + ["sync", "per_beam_poses"] + cal + ["distortions", "preset", "slam"],
         }[stage]
         d = self.model_dump(mode="json")
         return {k: d[k] for k in keys}

@@ -24,10 +24,16 @@ def _num(v: str | None) -> float | None:
         return None
 
 
+def _calibrated(row: dict) -> bool:
+    """Whether the cell ran the self-calibration (its "before" metrics are the calibrated cloud's)."""
+    return row.get("calibrate", "") in ("True", "true", "1")
+
+
 def _mode(row: dict) -> str:
     sync = row.get("sync") or "standstill"
     corrected = row.get("correct", "True") in ("True", "true", "1")
     label = {"none": "no sync", "standstill": "standstill sync", "truth": "true offset"}.get(sync, sync)
+    label += " + calibration" if _calibrated(row) else ""
     return f"ct-SLAM after {label}" if corrected else label
 
 
@@ -69,13 +75,28 @@ def summarise(rows: list[dict]) -> list[str]:
             lines.append(f"{prog}, {mode}: map error {e[np.argmin(d)]:.4f} m at {d.min():g} ms, "
                          f"{e[np.argmax(d)]:.4f} m at {d.max():g} ms; doubles at "
                          + (f"{dd:.1f} ms" if dd is not None else f"> {d.max():g} ms (never within the sweep)"))
+    calib = [k for k in CALIB_KEYS if ok and k in ok[0]]
+    after_cal = {}  # (key, value) -> map error of the calibrated cloud ("before" of a calibrating cell)
+    for r in ok:
+        if _calibrated(r):
+            nz = [k for k in calib if _num(r.get(k))]
+            kv = (nz[0], _num(r.get(nz[0]))) if len(nz) == 1 else (None, 0.0) if not nz else None
+            if kv is not None:
+                after_cal[kv] = _num(r.get(f"{MAP_ERROR}_before"))
+    if calib and (None, 0.0) in after_cal:
+        lines.append(f"no mount error: map error {after_cal[(None, 0.0)]:.4f} m after calibration")
     for key in CALIB_KEYS:
-        pts = [(r, _num(r.get(key))) for r in ok if _num(r.get(key))]
+        pts = [(r, _num(r.get(key))) for r in ok if _num(r.get(key)) and not _calibrated(r)]
         for r, v in pts:
             b, a = _num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after"))
+            c = after_cal.pop((key, v), None)
+            tail = "" if c is None else f", {c:.4f} m after calibration"
             if b is not None and a is not None:
                 lines.append(f"{key} = {v:g}: map error {b:.4f} m before, {a:.4f} m after correction "
-                             f"({100 * (1 - a / b):.0f} % absorbed)" if b > 0 else f"{key} = {v:g}: {b} -> {a}")
+                             f"({100 * (1 - a / b):.0f} % absorbed){tail}" if b > 0 else f"{key} = {v:g}: {b} -> {a}")
+        for (k, v), c in sorted((kv, c) for kv, c in after_cal.items() if kv[0] == key):
+            if c is not None:
+                lines.append(f"{key} = {v:g}: map error {c:.4f} m after calibration")
     return lines
 
 
@@ -115,12 +136,16 @@ def plot_sweep(out: Path | str) -> list[Path]:
         for ax, key in zip(axes[0], calib):
             alone = [r for r in rows if all(_num(r.get(k)) in (None, 0.0) for k in calib if k != key)]
             pts = sorted(((_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before")),
-                           _num(r.get(f"{MAP_ERROR}_after"))) for r in alone), key=lambda p: p[0])
+                           _num(r.get(f"{MAP_ERROR}_after"))) for r in alone if not _calibrated(r)), key=lambda p: p[0])
             x = np.array([p[0] for p in pts])
             for idx, label in ((1, "before"), (2, "after ct-SLAM")):
                 y = np.array([np.nan if p[idx] is None else p[idx] for p in pts], float)
                 if np.isfinite(y).any():
                     ax.plot(x, y * 1000, marker="o", label=label)
+            cal = sorted((_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before"))) for r in alone if _calibrated(r))
+            cal = [p for p in cal if p[1] is not None]
+            if cal:
+                ax.plot([p[0] for p in cal], [p[1] * 1000 for p in cal], marker="s", label="after calibration")
             ax.set_xlabel(key)
             ax.set_ylabel("map error [mm]")
             ax.grid(alpha=0.3)

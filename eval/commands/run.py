@@ -59,6 +59,10 @@ def register(app: typer.Typer) -> None:
         sync: str = typer.Option("standstill", "--sync", help="standstill (estimate), none (stamps as recorded) or "
                                                               "truth (the injected offset)."),
         per_beam_poses: bool = typer.Option(True, "--per-beam-poses/--per-profile-poses"),
+        calibrate: bool = typer.Option(False, "--calibrate", help="Self-calibrate (ctbench calibrate) after the cloud "
+                                                                  "and build the cloud again with the result."),
+        calibrate_estimate: str = typer.Option("mount,time,range", "--calibrate-estimate",
+                                               help="What --calibrate estimates (mount, time, range)."),
         correct: bool = typer.Option(True, "--correct/--no-correct", help="Run the continuous-time SLAM."),
         slam: Optional[list[str]] = typer.Option(None, "--slam", help="SLAM parameter KEY=VALUE (repeatable)."),
         param: Optional[list[str]] = typer.Option(None, "--param", help="Program parameter KEY=VALUE (repeatable)."),
@@ -74,6 +78,7 @@ def register(app: typer.Typer) -> None:
             "program": program, "distortions": tuple(distortion or ()), "preset": preset, "seed": seed,
             "time_scale": time_scale, "scene": scene, "robot": robot, "rsi_delay_ms": rsi_delay_ms,
             "laser_offset_ms": laser_offset_ms, "noise": noise, "sync": sync, "per_beam_poses": per_beam_poses,
+            "calibrate": calibrate, "calibrate_estimate": calibrate_estimate,
             "correct": correct, "slam": parse_key_values(slam or [], "--slam"),
             "params": parse_key_values(param or [], "--param"), "rrd": rrd, **dict(zip(CALIB_KEYS, ce)),
         }, "ctbench run")

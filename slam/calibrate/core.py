@@ -170,7 +170,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     block_s = float(np.clip(duration / o.n_blocks, o.min_block_s, o.max_block_s))
     samples = build_samples(P, rows, group_beams=o.group_beams, max_extent_m=o.group_max_extent_m,
                             max_line_rms_m=o.group_max_line_rms_m, edge_m=o.edge_filter_m, min_range_m=o.min_range_m,
-                            t_start_s=t_start, block_s=block_s)
+                            t_start_s=t_start, block_s=block_s, edge_guard=o.edge_guard)
     n_blocks = int(samples.block.max()) + 1 if len(samples) else 0
     if n_blocks < 8:
         raise CalibrationError(f"too little motion: {duration:.1f} s of motion make {n_blocks} time blocks of "
@@ -198,7 +198,8 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     def pairs_at(smp, qmask, hit_r, plane_r, jac=True):
         Pw, J = world_points(smp, motion, T0, st, jacobian=jac)
         return find_pairs(Pw, J, smp, qmask, hit_radius_m=hit_r, plane_radius_m=plane_r,
-                          neighbours=o.plane_neighbours, plane_ratio=o.plane_ratio)
+                          neighbours=o.plane_neighbours, plane_ratio=o.plane_ratio,
+                          normal_max_angle_deg=o.normal_max_angle_deg)
 
     def check(pairs, stage):
         if len(pairs.e_m) < MIN_PAIRS:
@@ -215,8 +216,8 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
         log.info("calibrate %s: %d pairs, scale %.2f mm, step %s", stage, len(pairs.e_m), step.scale_m * 1e3,
                  np.array2string(step.x, precision=6))
 
-    # residuals at the initial guess (the report's "before"), with the coarse stage's search
-    res_before = pairs_at(fine, q_fine, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
+    # residuals at the initial guess (the report's "before"), with the coarse stage's samples and search
+    res_before = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
     lap("residuals")
 
     # ---- coarse stage: fewer samples, wide search, the prior holds what the data do not
@@ -291,7 +292,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
                    + "; the initial guess may be too far off")
         warnings.append(message)
 
-    res_after = pairs_at(fine, q_fine, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
+    res_after = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
     lap("residuals")
     T_est = T0 @ se3.make_T(st.R_D, st.t_D)
     from slam.calibrate.result import mount_components

@@ -118,7 +118,7 @@ class Samples:
 
 def build_samples(profiles: Profiles, rows: np.ndarray, *, group_beams: int, max_extent_m: float,
                   max_line_rms_m: float, edge_m: float, min_range_m: float, t_start_s: float,
-                  block_s: float) -> Samples:
+                  block_s: float, edge_guard: bool = True) -> Samples:
     """Samples of the profiles at ``rows`` (see the module docstring).
 
     A group is kept when all its beams have a return within the scanner's range (and above
@@ -140,6 +140,19 @@ def build_samples(profiles: Profiles, rows: np.ndarray, *, group_beams: int, max
         ok &= ~depth_edges(profiles.ranges_m[rows], edge_m)
     r = np.where(ok, r, 0.0)[:, : n_g * G].reshape(len(rows), n_g, G)
     okg = ok[:, : n_g * G].reshape(len(rows), n_g, G).all(axis=2)
+    if edge_m > 0 and edge_guard:
+        # no range step above edge_m from one beam before the group to one after it: a beam next to
+        # a depth edge can be a mixed pixel whose range moved by less than edge_m (its footprint
+        # partly on the other surface), which depth_edges keeps; such points lie off their surface
+        # along the beam, on the far side for the near surface, and would bias the range offset
+        with np.errstate(invalid="ignore"):
+            step = np.abs(np.diff(profiles.ranges_m[rows].astype(float), axis=1)) > edge_m  # (n, B-1)
+        step |= ~np.isfinite(np.diff(profiles.ranges_m[rows].astype(float), axis=1))
+        # differences (first-1, first) .. (last, last+1) of group g: indices g*G-1 .. g*G+G-1
+        pad = np.concatenate([np.ones((len(rows), 1), bool), step, np.ones((len(rows), 1), bool)], axis=1)
+        c = np.concatenate([np.zeros((len(rows), 1), np.int64), np.cumsum(pad, axis=1)], axis=1)
+        lo_i = np.arange(n_g) * G  # pad index of the difference (first-1, first)
+        okg &= (c[:, lo_i + G + 1] - c[:, lo_i]) == 0
     a = profiles.angles_rad[: n_g * G].reshape(n_g, G)
     ca, sa = np.cos(a), np.sin(a)
     n_i, g_i = np.nonzero(okg)

@@ -63,6 +63,9 @@ class CalibrateOptions(BaseModel):
                                                                  "(else it straddles a corner)")
     edge_filter_m: float = Field(0.05, ge=0, description="leave out mixed pixels at depth edges (see "
                                                          "slam.ctslam.pairs.depth_edges), m; 0 keeps every beam")
+    edge_guard: bool = Field(True, description="also drop a sample with a range step above edge_filter_m from the "
+                                               "beam before it to the beam after it (mixed pixels that moved less "
+                                               "than edge_filter_m)")
     min_range_m: float = Field(0.3, ge=0, description="leave out ranges below this (the arm itself), m")
     max_samples: int = Field(600_000, ge=1000, description="samples of the fine stage (every n-th moving profile)")
     coarse_samples: int = Field(150_000, ge=1000, description="samples of the coarse stage")
@@ -75,12 +78,15 @@ class CalibrateOptions(BaseModel):
                                                  "least one block away; jackknife unit)")
     min_block_s: float = Field(0.5, gt=0, description="shortest time block, s")
     max_block_s: float = Field(4.0, gt=0, description="longest time block, s")
-    plane_neighbours: int = Field(20, ge=6, description="reference samples of a local plane")
+    plane_neighbours: int = Field(40, ge=6, description="samples of a local plane (20 gave errors about 1.3 times "
+                                                        "larger on full programs)")
     plane_radius_m: float = Field(0.12, gt=0, description="largest radius of a local plane (fine stage), m")
     coarse_radius_m: float = Field(0.3, gt=0, description="largest radius of a local plane and pair distance "
                                                           "of the coarse stage, m")
     plane_ratio: float = Field(0.1, gt=0, lt=1, description="a plane: smallest / middle eigenvalue of its "
                                                             "neighbourhood below this")
+    normal_max_angle_deg: float = Field(30.0, gt=0, le=90, description="a query's own surface and its reference "
+                                                                       "plane agree in orientation within this, deg")
     cauchy_c: float = Field(3.0, gt=0, description="Cauchy weight scale in robust standard deviations")
     # --- the iterations
     coarse_iterations: int = Field(8, ge=0, description="most iterations of the coarse stage")

@@ -14,9 +14,13 @@ own neighbourhood in time: the nearest reference is at least one block away, and
 turned in between): nearest reference sample, then the local plane of that sample's
 ``plane_neighbours`` nearest references (PCA; a plane only where the smallest eigenvalue is
 well below the middle one). The plane is taken around the reference sample, not around the
-query: the neighbours nearest a noisy query lie on its side of the surface. Residual: the query's
-distance to the plane; its derivative: the normal times the difference between the query's
-derivative and the mean derivative of the plane's samples (both sides move with the parameters).
+query: the neighbours nearest a noisy query lie on its side of the surface. The query's own
+surface (its neighbours in its own class) must be a plane too, agree with the reference plane
+in orientation, and the reference is searched from the query moved back along its beam onto
+that surface, so that which pair a query gets does not depend on its noise (:func:`find_pairs`).
+Residual: the measured query's distance to the plane; its derivative: the normal times the
+difference between the query's derivative and the mean derivative of the plane's samples (both
+sides move with the parameters).
 
 Solve. Cauchy-weighted Gauss-Newton on the fixed pairs (a few reweighting passes on the 8x8
 normal matrix), with the prior of the initial guess while the determined components are not yet
@@ -103,7 +107,7 @@ class Pairs:
     e_m : (M,) signed distance of each query to its plane, m.
     J : (M, 8) derivative of e by the parameters.
     block : (M,) time block of the query; ref_block : (M,) of the reference sample hit.
-    query : (M,) sample index of the query.
+    query : (M,) sample index of the query; normal : (M, 3) the plane's unit normal.
     n_queries : queries tried.
     """
 
@@ -113,61 +117,110 @@ class Pairs:
     ref_block: np.ndarray
     query: np.ndarray
     n_queries: int
+    normal: np.ndarray | None = None
+
+
+def _planes(tree: cKDTree, pts: np.ndarray, centres: np.ndarray, neighbours: int, radius_m: float,
+            plane_ratio: float):
+    """Local planes (PCA) of the ``neighbours`` nearest points of ``pts`` (indexed by ``tree``)
+    around each of ``centres`` (U, 3): mean m (U, 3), unit normal n (U, 3), planar (U,) flag, and
+    the sparse averaging matrix A (U, len(pts)) over each neighbourhood (A @ f: the mean of f).
+
+    The moments come from sparse sums over the neighbourhoods (no (U, K, 3) gathers), in
+    coordinates relative to the points' mean (the covariances of centimetre patches are
+    differences of squared metres otherwise)."""
+    dist, nb = tree.query(centres, k=neighbours, distance_upper_bound=radius_m, workers=-1)
+    ok = np.isfinite(dist)
+    cnt = ok.sum(axis=1)
+    # neighbours come sorted by distance, found ones first: row u holds cnt[u] entries
+    indptr = np.concatenate([[0], np.cumsum(cnt)])
+    A = sparse.csr_matrix(((1.0 / np.maximum(cnt, 1)).repeat(cnt), nb[ok], indptr), shape=(len(centres), len(pts)))
+    o = pts.mean(axis=0)
+    x = pts - o
+    mom = A @ np.column_stack([x, x[:, 0] * x[:, 0], x[:, 0] * x[:, 1], x[:, 0] * x[:, 2], x[:, 1] * x[:, 1],
+                                  x[:, 1] * x[:, 2], x[:, 2] * x[:, 2]])
+    m = mom[:, :3]
+    C = np.empty((len(centres), 3, 3))
+    for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        C[:, i, j] = C[:, j, i] = mom[:, 3 + k] - m[:, i] * m[:, j]
+    ev, evec = np.linalg.eigh(C)
+    planar = (cnt >= 6) & (ev[:, 0] <= plane_ratio * ev[:, 1])
+    return m + o, evec[:, :, 0], planar, A
 
 
 def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask: np.ndarray, *,
-               hit_radius_m: float, plane_radius_m: float, neighbours: int, plane_ratio: float) -> Pairs:
+               hit_radius_m: float, plane_radius_m: float, neighbours: int, plane_ratio: float,
+               normal_max_angle_deg: float = 30.0) -> Pairs:
     """Residuals of the queries (``query_mask``) against the planes of the references two
-    classes away (see the module docstring)."""
+    classes away (see the module docstring).
+
+    normal_max_angle_deg : a pair also needs the query's own surface (the plane of its
+        neighbours in its own class, i.e. from nearby times) to be planar and to agree with the
+        reference plane within this angle.
+
+    The reference is searched from the query moved back along its beam onto its own surface
+    (with the derivatives ``J`` known; else from the mean of its own neighbours). Range noise
+    moves a point along its beam, mostly along the surface at grazing incidence, and with it
+    the reference sample found and that sample's view; pairs searched from the noisy point
+    itself correlate the query's noise with the derivative by the range offset (measured on a
+    full Multiline with the truth: +0.37 mm of range offset at the true parameters, +0.07 mm
+    searched from the projected point). The residual is still the measured query's.
+    """
     cls = samples.block % 4
-    es, Js, bs, rbs, qs = [], [], [], [], []
+    members = [np.nonzero(cls == c)[0] for c in range(4)]
+    trees = [cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None
+             for m in members]
+    cos_max = float(np.cos(np.radians(normal_max_angle_deg)))
+    es, Js, bs, rbs, qs, ns = [], [], [], [], [], []
     nq = 0
     for c in range(4):
-        ref = np.nonzero(cls == c)[0]
-        qry = np.nonzero(query_mask & (cls == (c + 2) % 4))[0]
+        ref = members[c]
+        cq = (c + 2) % 4
+        qry = np.nonzero(query_mask & (cls == cq))[0]
         nq += len(qry)
-        if len(ref) < neighbours or not len(qry):
+        if trees[c] is None or trees[cq] is None or not len(qry):
             continue
         Pr = P[ref]
-        tree = cKDTree(Pr, balanced_tree=False, compact_nodes=False)
-        d, h = tree.query(P[qry], k=1, distance_upper_bound=hit_radius_m, workers=-1)
+        # the query's own surface (its neighbours in its own class, from nearby times)
+        # (half the neighbours: this plane only checks the query's surface and moves it along its beam)
+        mq, nq_own, planar_q, _ = _planes(trees[cq], P[members[cq]], P[qry], max(6, neighbours // 2), plane_radius_m,
+                                          plane_ratio)
+        where = mq
+        if J is not None:
+            # back along the query's beam onto its own surface (see the docstring)
+            wq = -J[qry, :, 7]
+            wq /= np.maximum(np.linalg.norm(wq, axis=1, keepdims=True), 1e-12)
+            cw = np.einsum("qi,qi->q", nq_own, wq)
+            steep = np.abs(cw) > 0.2
+            lam = np.einsum("qi,qi->q", nq_own, P[qry] - mq) / np.where(steep, cw, 1.0)
+            where = np.where(steep[:, None], P[qry] - lam[:, None] * wq, mq)
+        qry, where, nq_own = qry[planar_q], where[planar_q], nq_own[planar_q]
+        d, h = trees[c].query(where, k=1, distance_upper_bound=hit_radius_m, workers=-1)
         hit = np.isfinite(d)
         qry, h = qry[hit], h[hit]
         if not len(qry):
             continue
         uh, inv = np.unique(h, return_inverse=True)
-        dist, nb = tree.query(Pr[uh], k=neighbours, distance_upper_bound=plane_radius_m, workers=-1)
-        ok = np.isfinite(dist)
-        cnt = ok.sum(axis=1)
-        nb = np.where(ok, nb, 0)
-        wk = ok[..., None].astype(float)
-        den = np.maximum(cnt, 1)[:, None]
-        X = Pr[nb]
-        m = (X * wk).sum(axis=1) / den
-        D = (X - m[:, None]) * wk
-        ev, evec = np.linalg.eigh(np.einsum("uki,ukj->uij", D, D) / den[..., None])
-        planar = (cnt >= 6) & (ev[:, 0] <= plane_ratio * ev[:, 1])
-        n = evec[:, :, 0]
+        m, n, planar, A = _planes(trees[c], Pr, Pr[uh], neighbours, plane_radius_m, plane_ratio)
         good = planar[inv]
+        good &= np.abs(np.einsum("qi,qi->q", nq_own[hit], n[inv])) >= cos_max
         qry, h, iu = qry[good], h[good], inv[good]
         e = np.einsum("qi,qi->q", n[iu], P[qry] - m[iu])
         es.append(e)
         bs.append(samples.block[qry])
         rbs.append(samples.block[ref[h]])
         qs.append(qry)
+        ns.append(n[iu])
         if J is not None:
-            # mean derivative of each plane's samples: a sparse averaging matrix over the references
-            rows = np.repeat(np.arange(len(uh)), neighbours)[ok.ravel()]
-            cols = nb.ravel()[ok.ravel()]
-            vals = (1.0 / den[:, 0]).repeat(neighbours)[ok.ravel()]
-            A = sparse.csr_matrix((vals, (rows, cols)), shape=(len(uh), len(ref)))
+            # mean derivative of each plane's samples
             Jm = (A @ J[ref].reshape(len(ref), 24)).reshape(len(uh), 3, 8)
             Js.append(np.einsum("qi,qij->qj", n[iu], J[qry] - Jm[iu]))
     if not es:
         z = np.zeros(0)
-        return Pairs(z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq)
+        return Pairs(z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq,
+                     np.zeros((0, 3)))
     return Pairs(np.concatenate(es), np.concatenate(Js) if J is not None else np.zeros((0, 8)),
-                 np.concatenate(bs), np.concatenate(rbs), np.concatenate(qs), nq)
+                 np.concatenate(bs), np.concatenate(rbs), np.concatenate(qs), nq, np.concatenate(ns))
 
 
 def robust_scale(e: np.ndarray) -> float:
