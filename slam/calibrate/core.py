@@ -64,29 +64,46 @@ def _fix(st: State, comps: list[int]) -> None:
 
 
 def _determined(info: np.ndarray, active: np.ndarray, prior_sigma: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
-    """Which active components the data determine, fixing the worst one at a time.
+    """Which active components the data determine.
 
-    A component is determined when its marginal posterior standard deviation (data information
-    plus the prior) is below ``ratio`` times its prior one. The least determined component is
-    fixed first and the rest judged again without it: two components that only their sum
-    (say) leaves undetermined are not both dropped when fixing one determines the other.
+    A component is determined when its marginal posterior standard deviation (the data's
+    information plus the prior of every active component) is below ``ratio`` times its prior one.
+    Marginal, not conditional on fixing others: two components of which the motion only
+    determines a combination are both undetermined (fixing one at a wrong initial value would
+    move the other by its error).
 
-    Returns (determined mask (8,), posterior sigma (8,) of the last judgement of each component).
+    Returns (determined mask (8,), marginal posterior sigma (8,), NaN for inactive components).
     """
-    act = active.copy()
     post = np.full(8, np.nan)
-    prior_info = 1.0 / prior_sigma**2
-    while act.any():
-        a = np.nonzero(act)[0]
-        C = np.linalg.inv(info[np.ix_(a, a)] + np.diag(prior_info[a]))
-        s = np.sqrt(np.diag(C))
-        post[a] = s
-        rel = s / prior_sigma[a]
-        worst = int(np.argmax(rel))
-        if rel[worst] < ratio:
-            break
-        act[a[worst]] = False
-    return act, post
+    a = np.nonzero(active)[0]
+    if not len(a):
+        return active.copy(), post
+    C = np.linalg.inv(info[np.ix_(a, a)] + np.diag(1.0 / prior_sigma[a] ** 2))
+    post[a] = np.sqrt(np.diag(C))
+    det = active.copy()
+    det[a] = post[a] / prior_sigma[a] < ratio
+    return det, post
+
+
+def _leak(info: np.ndarray, det: np.ndarray, fixed: np.ndarray, prior_sigma: np.ndarray) -> np.ndarray:
+    """(8,) standard deviation that the determined components inherit from the estimated but
+    undetermined ones, which stay at their initial values with their prior uncertainty: the
+    sensitivity -H_dd^-1 H_du times the prior covariance of the undetermined ones."""
+    out = np.zeros(8)
+    d, u = np.nonzero(det)[0], np.nonzero(fixed)[0]
+    if not len(d) or not len(u):
+        return out
+    S = np.linalg.solve(info[np.ix_(d, d)], info[np.ix_(d, u)])
+    out[d] = np.sqrt(np.einsum("ij,j,ij->i", S, prior_sigma[u] ** 2, S))
+    return out
+
+
+def _nothing_determined(active: np.ndarray) -> None:
+    raise CalibrationError(
+        "too little motion: it determines none of the components asked for ("
+        + ", ".join(COMPONENTS[i] for i in np.nonzero(active)[0])
+        + "); the mount needs the wrist to turn while the sensor sees the same surfaces, the time offset a "
+          "fast motion, the range offset surfaces seen from different distances")
 
 
 def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
@@ -228,7 +245,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
         r = o.coarse_radius_m if scale is None else float(np.clip(8 * scale, o.plane_radius_m, o.coarse_radius_m))
         pairs = pairs_at(coarse, q_coarse, r, r)
         check(pairs, "coarse")
-        step = gauss_newton(pairs, active, prior_info, st.vector() - v0, o.cauchy_c)
+        step = gauss_newton(pairs, active, prior_info, st.vector() - v0, o.cauchy_c, min_scale_m=o.min_scale_m)
         st.apply(step.x)
         scale = step.scale_m
         record("coarse", pairs, step, {"radius_m": r})
@@ -241,7 +258,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     r = o.plane_radius_m if scale is None else float(np.clip(8 * scale, 0.5 * o.plane_radius_m, o.plane_radius_m))
     pairs = pairs_at(fine, q_fine, r, o.plane_radius_m)
     check(pairs, "fine")
-    step = gauss_newton(pairs, active, prior_info, st.vector() - v0, o.cauchy_c)
+    step = gauss_newton(pairs, active, prior_info, st.vector() - v0, o.cauchy_c, min_scale_m=o.min_scale_m)
     det, post = _determined(information(pairs, step), active, prior_sigma, o.determined_ratio)
     undetermined = [int(i) for i in np.nonzero(active & ~det)[0]]
     _fix(st, undetermined)
@@ -249,45 +266,76 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     st.range_m = st.range_m if det[7] or not active[7] else float(range_offset_m)
     lap("observability")
     if not det.any():
-        raise CalibrationError(
-            "too little motion: it determines none of the components asked for ("
-            + ", ".join(COMPONENTS[i] for i in np.nonzero(active)[0])
-            + "); the mount needs the wrist to turn while the sensor sees the same surfaces, the time offset a "
-              "fast motion, the range offset surfaces seen from different distances")
+        _nothing_determined(active)
 
-    # ---- fine stage: all samples of the budget, no prior on the determined components
+    # ---- fine stage: all samples of the budget, no prior on the determined components. A
+    # component whose jackknife deviation at the end is still above determined_ratio times its
+    # prior one is not determined after all (the formal deviation the first judgement rests on is
+    # too small for correlated residuals): it goes back to its initial value, the rest again
     converged = False
     sig_jk = np.zeros(8)
-    for k in range(o.max_iterations):
-        if k > 0:
-            r = float(np.clip(8 * scale, 0.5 * o.plane_radius_m, o.plane_radius_m))
-            pairs = pairs_at(fine, q_fine, r, o.plane_radius_m)
-            check(pairs, "fine")
-        step = gauss_newton(pairs, det, None, st.vector() - v0, o.cauchy_c)
-        sig_jk = jackknife(pairs, step, det)
-        st.apply(step.x)
-        scale = step.scale_m
-        record("fine", pairs, step, {"radius_m": r, "sigma_jackknife": [float(s) for s in sig_jk]})
-        report("calibrate", (o.coarse_iterations + k + 1) / n_total)
-        if np.all((np.abs(step.x) <= np.maximum(tol, 0.1 * sig_jk)) | ~det):
-            converged = True
+    jk_undetermined: list[int] = []
+    budget = o.max_iterations  # fine iterations of all rounds together
+    for rnd in range(len(COMPONENTS) + 1):  # each round drops one component or ends
+        converged = False
+        for k in range(budget):
+            budget -= 1
+            if k > 0 or rnd > 0:
+                r = float(np.clip(8 * scale, 0.5 * o.plane_radius_m, o.plane_radius_m))
+                pairs = pairs_at(fine, q_fine, r, o.plane_radius_m)
+                check(pairs, "fine")
+            step = gauss_newton(pairs, det, None, st.vector() - v0, o.cauchy_c, min_scale_m=o.min_scale_m)
+            sig_jk = jackknife(pairs, step, det)
+            st.apply(step.x)
+            scale = step.scale_m
+            record("fine", pairs, step, {"radius_m": r, "sigma_jackknife": [float(s) for s in sig_jk]})
+            report("calibrate", min(1.0, (o.coarse_iterations + k + 1) / n_total))
+            if np.all((np.abs(step.x) <= np.maximum(tol, 0.1 * sig_jk)) | ~det):
+                converged = True
+                break
+        leak = _leak(information(pairs, step), det, active & ~det, prior_sigma)
+        rel = np.where(det, np.hypot(sig_jk, leak) / prior_sigma, 0.0)
+        bad = np.nonzero(det & (rel >= o.determined_ratio))[0]
+        if not len(bad):
             break
+        # the worst one goes back to its initial value and the rest is solved again; with no
+        # iterations left, every one that fails goes back at once
+        drop = bad if budget <= 0 else [int(np.argmax(rel))]
+        for i in drop:
+            det[i] = False
+            jk_undetermined.append(int(i))
+            post[i] = float(np.hypot(sig_jk[i], leak[i]))
+        _fix(st, [int(i) for i in drop])
+        if 6 in drop:
+            st.time_s = float(time_offset_s)
+        if 7 in drop:
+            st.range_m = float(range_offset_m)
+        if not det.any():
+            _nothing_determined(active)
+        if budget <= 0:
+            break
+    undetermined += jk_undetermined
     lap("fine")
     info = information(pairs, step)
     a = np.nonzero(det)[0]
     sig_formal = np.full(8, np.nan)
     if len(a):
         sig_formal[a] = np.sqrt(np.diag(np.linalg.inv(info[np.ix_(a, a)])))
-    # the undetermined ones: their posterior with the prior at the final pairs
+    # the undetermined ones: their marginal posterior with the prior at the final pairs; the
+    # determined ones: the jackknife, and what they inherit from the undetermined ones
     _, post_final = _determined(info, active, prior_sigma, 2.0)
-    sigma = np.where(det, np.maximum(sig_jk, np.nan_to_num(sig_formal)), post_final)
+    leak = _leak(info, det, active & ~det, prior_sigma)
+    sigma = np.where(det, np.hypot(np.maximum(sig_jk, np.nan_to_num(sig_formal)), leak), post_final)
+    for i in jk_undetermined:  # the jackknife said so: its deviation, not the formal posterior's
+        sigma[i] = max(sigma[i], post[i])
     for i in undetermined:
+        how = "the data and the prior" if i not in jk_undetermined else "the jackknife"
         warnings.append(f"the motion does not determine {COMPONENTS[i]} (standard deviation "
-                        f"{_fmt(COMPONENTS[i], post[i])} from the data and the prior of "
+                        f"{_fmt(COMPONENTS[i], post[i])} from {how}, prior "
                         f"{_fmt(COMPONENTS[i], prior_sigma[i])}): left at its initial value")
     message = ""
     if not converged:
-        message = (f"did not converge in {o.max_iterations} iterations: the last step was "
+        message = (f"did not converge in {len([i for i in iters if i['stage'] == 'fine'])} fine iterations: the last step was "
                    + ", ".join(f"{COMPONENTS[i]} {_fmt(COMPONENTS[i], step.x[i])}" for i in a)
                    + "; the initial guess may be too far off")
         warnings.append(message)

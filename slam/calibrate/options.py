@@ -88,6 +88,8 @@ class CalibrateOptions(BaseModel):
     normal_max_angle_deg: float = Field(30.0, gt=0, le=90, description="a query's own surface and its reference "
                                                                        "plane agree in orientation within this, deg")
     cauchy_c: float = Field(3.0, gt=0, description="Cauchy weight scale in robust standard deviations")
+    min_scale_m: float = Field(1e-5, gt=0, description="the robust scale is at least this, m (noise-free ranges have "
+                                                       "micrometre residuals)")
     # --- the iterations
     coarse_iterations: int = Field(8, ge=0, description="most iterations of the coarse stage")
     max_iterations: int = Field(12, ge=1, description="most iterations of the fine stage")

@@ -245,7 +245,7 @@ class Step:
 
 
 def gauss_newton(pairs: Pairs, active: np.ndarray, prior_info: np.ndarray | None, prior_offset: np.ndarray,
-                 cauchy_c: float, passes: int = 5) -> Step:
+                 cauchy_c: float, passes: int = 5, min_scale_m: float = 0.0) -> Step:
     """Robust step on fixed pairs, ``active`` (8,) bool the components that move.
 
     prior_info : (8,) inverse prior variances, or None for no prior; prior_offset : (8,) the
@@ -253,7 +253,7 @@ def gauss_newton(pairs: Pairs, active: np.ndarray, prior_info: np.ndarray | None
     """
     e, J = pairs.e_m, pairs.J
     s = robust_scale(e)
-    c = cauchy_c * max(s, 1e-6)
+    c = cauchy_c * max(s, min_scale_m, 1e-6)
     a = np.nonzero(active)[0]
     x = np.zeros(8)
     w = np.ones(len(e))

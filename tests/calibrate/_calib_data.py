@@ -9,6 +9,9 @@ from eval.commands.simulate import build_sim_config
 from sim.simulate import simulate
 from slam.calibrate import COMPONENTS, mount_components
 
+#: the mount error of the shared short Circle (m, deg; conftest.py), simulated with a 23 ms RSI delay
+INJECTED = (0.012, -0.018, 0.009, 1.2, -1.6, 2.1)
+
 
 def make_dataset(folder: Path, program: str, *, calib_error=(0, 0, 0, 0, 0, 0), rsi_delay_ms: float = 0.0,
                  seed: int = 0, time_scale: float = 0.1, noise: str = "default", standstill_s: float = 0.3) -> Path:
