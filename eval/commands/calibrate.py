@@ -92,7 +92,9 @@ def _map_quality(rec, T_fs: np.ndarray, time_offset_s: float, range_offset_m: fl
 
         idx = np.arange(0, len(sv), step)
         sv = Survey(sv.profiles.select(idx), sv.trajectory.select(idx), per_beam_poses=True)
-    q = M.map_quality(sv.points_world().xyz_m, max_query_points=20_000, cloud_step=cloud_step)
+    # what the scores cost is the neighbours within 0.3 m of each query point: 5,000 query points
+    # with about 256 neighbours each (ctbench evaluate: 10,000 and 512) tell before from after
+    q = M.map_quality(sv.points_world().xyz_m, max_query_points=5_000, target_neighbors=256, cloud_step=cloud_step)
     return {"mean_map_entropy": float(q.mean_map_entropy), "mean_plane_variance_m2": float(q.mean_plane_variance_m2),
             "points_evaluated": int(q.n_used), "profile_step": int(step)}, int(q.cloud_step)
 
@@ -100,7 +102,7 @@ def _map_quality(rec, T_fs: np.ndarray, time_offset_s: float, range_offset_m: fl
 def run_calibrate(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", joint_topic: str | None = None,
                   pose_topic: str | None = None, tf_frames: str | tuple[str, str] | None = None,
                   robot: str | None = None, calibration: Path | str | None = None, offset_ms: float | None = None,
-                  options=None, map_quality: bool = True, map_max_points: int = 2_000_000, force: bool = False,
+                  options=None, map_quality: bool = True, map_max_points: int = 500_000, force: bool = False,
                   command: str | None = None, progress: Callable[[str, float], None] | None = None) -> CalibrateRun:
     """Calibrate the recording ``inp`` and write the outputs into ``out`` (atomically).
 
@@ -236,7 +238,8 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
                   f"| mean plane variance (mm²) | {q_before['mean_plane_variance_m2'] * 1e6:.3f} | "
                   f"{q_after['mean_plane_variance_m2'] * 1e6:.3f} |", "",
                   f"(Razlaw et al. 2015, radius 0.3 m, {q_after['points_evaluated']} points evaluated, every "
-                  f"{q_after['profile_step']}-th profile; lower is crisper.)", ""]
+                  f"{q_after['profile_step']}-th profile, about 256 neighbours per covariance; lower is crisper; "
+                  "compare with other clouds evaluated the same way only.)", ""]
     sb = 1.4826 * float(np.median(np.abs(res.residuals_before_m))) if len(res.residuals_before_m) else float("nan")
     sa = 1.4826 * float(np.median(np.abs(res.residuals_after_m))) if len(res.residuals_after_m) else float("nan")
     lines += ["## Residuals", "", f"Robust σ of the point-to-plane residuals: {sb * 1e3:.2f} mm with the initial guess, "

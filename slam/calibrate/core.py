@@ -212,11 +212,11 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     iters: list[dict] = []
     warnings: list[str] = []
 
-    def pairs_at(smp, qmask, hit_r, plane_r, jac=True):
+    def pairs_at(smp, qmask, hit_r, plane_r, jac=True, cache=None):
         Pw, J = world_points(smp, motion, T0, st, jacobian=jac)
         return find_pairs(Pw, J, smp, qmask, hit_radius_m=hit_r, plane_radius_m=plane_r,
                           neighbours=o.plane_neighbours, plane_ratio=o.plane_ratio,
-                          normal_max_angle_deg=o.normal_max_angle_deg)
+                          normal_max_angle_deg=o.normal_max_angle_deg, cache=cache)
 
     def check(pairs, stage):
         if len(pairs.e_m) < MIN_PAIRS:
@@ -256,7 +256,10 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
 
     # ---- which components the motion determines (on the fine samples, at the coarse estimate)
     r = o.plane_radius_m if scale is None else float(np.clip(8 * scale, 0.5 * o.plane_radius_m, o.plane_radius_m))
-    pairs = pairs_at(fine, q_fine, r, o.plane_radius_m)
+    # the fine stage moves the parameters by far less than a plane's radius: the neighbourhoods
+    # of its samples are found once and their planes fitted again at every iteration
+    fine_cache: dict = {}
+    pairs = pairs_at(fine, q_fine, r, o.plane_radius_m, cache=fine_cache)
     check(pairs, "fine")
     step = gauss_newton(pairs, active, prior_info, st.vector() - v0, o.cauchy_c, min_scale_m=o.min_scale_m)
     det, post = _determined(information(pairs, step), active, prior_sigma, o.determined_ratio)
@@ -282,7 +285,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
             budget -= 1
             if k > 0 or rnd > 0:
                 r = float(np.clip(8 * scale, 0.5 * o.plane_radius_m, o.plane_radius_m))
-                pairs = pairs_at(fine, q_fine, r, o.plane_radius_m)
+                pairs = pairs_at(fine, q_fine, r, o.plane_radius_m, cache=fine_cache)
                 check(pairs, "fine")
             step = gauss_newton(pairs, det, None, st.vector() - v0, o.cauchy_c, min_scale_m=o.min_scale_m)
             sig_jk = jackknife(pairs, step, det)

@@ -120,27 +120,31 @@ class Pairs:
     normal: np.ndarray | None = None
 
 
-def _planes(tree: cKDTree, pts: np.ndarray, centres: np.ndarray, neighbours: int, radius_m: float,
-            plane_ratio: float):
-    """Local planes (PCA) of the ``neighbours`` nearest points of ``pts`` (indexed by ``tree``)
-    around each of ``centres`` (U, 3): mean m (U, 3), unit normal n (U, 3), planar (U,) flag, and
-    the sparse averaging matrix A (U, len(pts)) over each neighbourhood (A @ f: the mean of f).
+def _neighbours(tree: cKDTree, centres: np.ndarray, neighbours: int, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``neighbours`` nearest points of ``tree`` within ``radius_m`` of each centre: indices
+    (U, K) and found mask (U, K) (found ones first: the query returns them sorted by distance)."""
+    dist, nb = tree.query(centres, k=neighbours, distance_upper_bound=radius_m, workers=-1)
+    ok = np.isfinite(dist)
+    return np.where(ok, nb, 0), ok
+
+
+def _planes(pts: np.ndarray, nb: np.ndarray, ok: np.ndarray, plane_ratio: float):
+    """Local planes (PCA) of the neighbourhoods ``nb`` (U, K; mask ``ok``) of ``pts``: mean m
+    (U, 3), unit normal n (U, 3), planar (U,) flag, and the sparse averaging matrix A
+    (U, len(pts)) over each neighbourhood (A @ f: the mean of f over it).
 
     The moments come from sparse sums over the neighbourhoods (no (U, K, 3) gathers), in
     coordinates relative to the points' mean (the covariances of centimetre patches are
     differences of squared metres otherwise)."""
-    dist, nb = tree.query(centres, k=neighbours, distance_upper_bound=radius_m, workers=-1)
-    ok = np.isfinite(dist)
     cnt = ok.sum(axis=1)
-    # neighbours come sorted by distance, found ones first: row u holds cnt[u] entries
     indptr = np.concatenate([[0], np.cumsum(cnt)])
-    A = sparse.csr_matrix(((1.0 / np.maximum(cnt, 1)).repeat(cnt), nb[ok], indptr), shape=(len(centres), len(pts)))
+    A = sparse.csr_matrix(((1.0 / np.maximum(cnt, 1)).repeat(cnt), nb[ok], indptr), shape=(len(nb), len(pts)))
     o = pts.mean(axis=0)
     x = pts - o
     mom = A @ np.column_stack([x, x[:, 0] * x[:, 0], x[:, 0] * x[:, 1], x[:, 0] * x[:, 2], x[:, 1] * x[:, 1],
                                   x[:, 1] * x[:, 2], x[:, 2] * x[:, 2]])
     m = mom[:, :3]
-    C = np.empty((len(centres), 3, 3))
+    C = np.empty((len(nb), 3, 3))
     for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
         C[:, i, j] = C[:, j, i] = mom[:, 3 + k] - m[:, i] * m[:, j]
     ev, evec = np.linalg.eigh(C)
@@ -150,13 +154,17 @@ def _planes(tree: cKDTree, pts: np.ndarray, centres: np.ndarray, neighbours: int
 
 def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask: np.ndarray, *,
                hit_radius_m: float, plane_radius_m: float, neighbours: int, plane_ratio: float,
-               normal_max_angle_deg: float = 30.0) -> Pairs:
+               normal_max_angle_deg: float = 30.0, cache: dict | None = None) -> Pairs:
     """Residuals of the queries (``query_mask``) against the planes of the references two
     classes away (see the module docstring).
 
     normal_max_angle_deg : a pair also needs the query's own surface (the plane of its
         neighbours in its own class, i.e. from nearby times) to be planar and to agree with the
         reference plane within this angle.
+    cache : a dict kept between calls on the same samples: the neighbourhoods of every sample in
+        its own class are found on the first call and reused (their planes are fitted again at
+        every call). Only for calls whose parameters differ by far less than the plane radius
+        (the fine stage); None finds them every time.
 
     The reference is searched from the query moved back along its beam onto its own surface
     (with the derivatives ``J`` known; else from the mean of its own neighbours). Range noise
@@ -170,6 +178,17 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
     members = [np.nonzero(cls == c)[0] for c in range(4)]
     trees = [cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None
              for m in members]
+    k_own = max(6, neighbours // 2)  # the own surface only checks the query and moves it along its beam
+
+    def hood(c: int, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbourhoods (in class c, local indices) of the class-c samples at local ``rows``."""
+        if cache is None:
+            return _neighbours(trees[c], P[members[c]][rows], k, plane_radius_m)
+        if c not in cache:
+            cache[c] = _neighbours(trees[c], P[members[c]], neighbours, plane_radius_m)
+        nb, ok = cache[c]
+        return nb[rows, :k], ok[rows, :k]
+
     cos_max = float(np.cos(np.radians(normal_max_angle_deg)))
     es, Js, bs, rbs, qs, ns = [], [], [], [], [], []
     nq = 0
@@ -182,8 +201,7 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
             continue
         Pr = P[ref]
         # the query's own surface (its neighbours in its own class, from nearby times)
-        # (half the neighbours: this plane only checks the query's surface and moves it along its beam)
-        mq, nq_own, planar_q, _ = _planes(trees[cq], P[members[cq]], P[qry], max(6, neighbours // 2), plane_radius_m,
+        mq, nq_own, planar_q, _ = _planes(P[members[cq]], *hood(cq, np.searchsorted(members[cq], qry), k_own),
                                           plane_ratio)
         where = mq
         if J is not None:
@@ -201,7 +219,7 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
         if not len(qry):
             continue
         uh, inv = np.unique(h, return_inverse=True)
-        m, n, planar, A = _planes(trees[c], Pr, Pr[uh], neighbours, plane_radius_m, plane_ratio)
+        m, n, planar, A = _planes(Pr, *hood(c, uh, neighbours), plane_ratio)
         good = planar[inv]
         good &= np.abs(np.einsum("qi,qi->q", nq_own[hit], n[inv])) >= cos_max
         qry, h, iu = qry[good], h[good], inv[good]
