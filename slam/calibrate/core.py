@@ -13,9 +13,8 @@ import numpy as np
 from slam import se3
 from slam.calibrate.motion import FlangeMotion, build_samples
 from slam.calibrate.options import COMPONENTS, CalibrateOptions
-from slam.calibrate.result import CalibrationError, CalibrationResult
-from slam.calibrate.solve import (State, find_pairs, gauss_newton, information, jackknife, robust_scale,
-                                  world_points)
+from slam.calibrate.result import CalibrationError, CalibrationResult, mount_components
+from slam.calibrate.solve import State, find_pairs, gauss_newton, information, jackknife, world_points
 from slam.errors import InputError
 from slam.types import Recording
 
@@ -98,6 +97,19 @@ def _leak(info: np.ndarray, det: np.ndarray, fixed: np.ndarray, prior_sigma: np.
     return out
 
 
+def _sigma(info: np.ndarray, sig_jk: np.ndarray, det: np.ndarray, active: np.ndarray,
+           prior_sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(8,) standard deviation of the determined components (0 elsewhere): the larger of the
+    jackknife's and the formal one, combined with what the undetermined components leak into them;
+    and (8,) the formal one alone (NaN where not determined)."""
+    a = np.nonzero(det)[0]
+    formal = np.full(8, np.nan)
+    if len(a):
+        formal[a] = np.sqrt(np.abs(np.diag(np.linalg.pinv(info[np.ix_(a, a)]))))
+    leak = _leak(info, det, active & ~det, prior_sigma)
+    return np.where(det, np.hypot(np.maximum(sig_jk, np.nan_to_num(formal)), leak), 0.0), formal
+
+
 def _nothing_determined(active: np.ndarray) -> None:
     raise CalibrationError(
         "too little motion: it determines none of the components asked for ("
@@ -176,10 +188,10 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     rows = cov_rows[moving]
     dt_scan = float(np.median(np.diff(P.stamps_s))) if len(P) > 1 else 0.02
     moving_s = len(rows) * dt_scan
-    turned_deg = math.degrees(float(np.sum(np.linalg.norm(w, axis=1)[moving])) * dt_scan)
     if moving_s < o.min_moving_s:
         raise CalibrationError(
-            f"too little motion: the sensor moves (faster than {o.min_motion_deg_s:g} deg/s, or 1 cm/s) during only "
+            f"too little motion: the sensor moves (turns faster than {o.min_motion_deg_s:g} deg/s or moves faster than "
+            f"{2 * math.radians(o.min_motion_deg_s) * 100:.1f} cm/s) during only "
             f"{moving_s:.1f} s ({len(rows)} of {len(P)} profiles); the calibration needs at least {o.min_moving_s:g} s "
             f"of motion, with the wrist turning")
     t_start = float(P.stamps_s[rows[0]])
@@ -296,8 +308,8 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
             if np.all((np.abs(step.x) <= np.maximum(tol, 0.1 * sig_jk)) | ~det):
                 converged = True
                 break
-        leak = _leak(information(pairs, step), det, active & ~det, prior_sigma)
-        rel = np.where(det, np.hypot(sig_jk, leak) / prior_sigma, 0.0)
+        sig_det, _ = _sigma(information(pairs, step), sig_jk, det, active, prior_sigma)
+        rel = sig_det / prior_sigma
         bad = np.nonzero(det & (rel >= o.determined_ratio))[0]
         if not len(bad):
             break
@@ -307,7 +319,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
         for i in drop:
             det[i] = False
             jk_undetermined.append(int(i))
-            post[i] = float(np.hypot(sig_jk[i], leak[i]))
+            post[i] = float(sig_det[i])
         _fix(st, [int(i) for i in drop])
         if 6 in drop:
             st.time_s = float(time_offset_s)
@@ -320,15 +332,10 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     undetermined += jk_undetermined
     lap("fine")
     info = information(pairs, step)
-    a = np.nonzero(det)[0]
-    sig_formal = np.full(8, np.nan)
-    if len(a):
-        sig_formal[a] = np.sqrt(np.diag(np.linalg.inv(info[np.ix_(a, a)])))
-    # the undetermined ones: their marginal posterior with the prior at the final pairs; the
-    # determined ones: the jackknife, and what they inherit from the undetermined ones
+    sig_det, sig_formal = _sigma(info, sig_jk, det, active, prior_sigma)
+    # the undetermined ones: their marginal posterior with the prior at the final pairs
     _, post_final = _determined(info, active, prior_sigma, 2.0)
-    leak = _leak(info, det, active & ~det, prior_sigma)
-    sigma = np.where(det, np.hypot(np.maximum(sig_jk, np.nan_to_num(sig_formal)), leak), post_final)
+    sigma = np.where(det, sig_det, post_final)
     for i in jk_undetermined:  # the jackknife said so: its deviation, not the formal posterior's
         sigma[i] = max(sigma[i], post[i])
     for i in undetermined:
@@ -339,15 +346,13 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     message = ""
     if not converged:
         message = (f"did not converge in {len([i for i in iters if i['stage'] == 'fine'])} fine iterations: the last step was "
-                   + ", ".join(f"{COMPONENTS[i]} {_fmt(COMPONENTS[i], step.x[i])}" for i in a)
+                   + ", ".join(f"{COMPONENTS[i]} {_fmt(COMPONENTS[i], step.x[i])}" for i in np.nonzero(det)[0])
                    + "; the initial guess may be too far off")
         warnings.append(message)
 
     res_after = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
     lap("residuals")
     T_est = T0 @ se3.make_T(st.R_D, st.t_D)
-    from slam.calibrate.result import mount_components
-
     corr = np.concatenate([mount_components(T0, T_est), [st.time_s - time_offset_s, st.range_m - range_offset_m]])
     est = tuple(c for c in COMPONENTS if c in o.estimate)
     return CalibrationResult(

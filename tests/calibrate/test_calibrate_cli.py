@@ -4,7 +4,6 @@
 import json
 
 import numpy as np
-import pytest
 
 from eval.cli import main
 from slam.io.calib import read_calibration_file

@@ -124,3 +124,24 @@ def test_too_little_motion_is_a_one_line_error(circle):
     short = replace(rec, profiles=rec.profiles.select(np.arange(50)))
     with pytest.raises(CalibrationError, match=r"too little motion: .* needs at least 3 s of motion"):
         calibrate(short)
+
+
+def test_a_pose_stream_calibrates_like_the_joints(circle):
+    d, _, t = circle
+    poses = read_recording(d, joint_topic=None, pose_topic="/rsi/tool_pose")
+    assert poses.poses is not None and poses.joints is None
+    res = calibrate(poses, CalibrateOptions(**FAST))
+    assert res.converged
+    err = errors(res, t)
+    for c in COMPONENTS:
+        assert res.determined[c] and abs(err[c]) <= BOUND[c] and abs(err[c]) <= 3.5 * res.sigma[c], (c, err[c])
+
+
+def test_the_same_input_gives_the_same_numbers(circle):
+    _, rec, t = circle
+    runs = [calibrate(rec, CalibrateOptions(estimate="time", **FAST), T_flange_sensor=t["T_true"],
+                      range_offset_m=t["range_m"]) for _ in range(2)]
+    a, b = runs
+    assert a.time_offset_s == b.time_offset_s and a.sigma == b.sigma and np.array_equal(a.residuals_after_m,
+                                                                                      b.residuals_after_m)
+    assert abs(a.time_offset_s - t["time_s"]) <= BOUND["time"]

@@ -100,7 +100,7 @@ def test_a_sweep_file_with_unknown_keys_or_wrong_types(tmp_path, text, message):
 
 @pytest.mark.parametrize("text, message", [
     ("robot: kr16\nT_flange_sensor: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]\nmount: left\n",
-     "unknown key(s) mount (allowed: robot, T_flange_sensor)"),
+     "unknown key(s) mount (allowed: robot, T_flange_sensor, time_offset_s, range_offset_m, sigma, determined)"),
     ("robot: kr16\nT_flange_sensor: [[1,0,0,0],[0,1,0,0],[0,0,1,0]]\n",
      "'T_flange_sensor' must be a 4x4 matrix as 4 lists of 4 numbers"),
     ("robot: kr16\nT_flange_sensor: [[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,'x']]\n",
