@@ -121,29 +121,31 @@ def fmt_row(r: dict) -> str:
 
 
 def summary(rows: list[dict]) -> list[str]:
-    out = []
+    """The README's table: per program, the largest error of each component over the rows (its
+    bound beside), how many errors lie within 3 sigma, wall time and peak memory."""
+    head = ("| program | rows | x (mm) | y (mm) | z (mm) | roll (°) | pitch (°) | yaw (°) | time (ms) | range (mm) "
+            "| within 3σ | RMS error/σ | wall (s) | peak (GB) |")
+    out = [head, "|" + "---|" * 14]
+    bounds = "| bound | | " + " | ".join(f"{SHOW[c][1]:g}" for c in COMPONENTS) + " | | | 120 | 3 |"
     for prog in sorted({r["program"] for r in rows}):
         rs = [r for r in rows if r["program"] == prog]
-        parts = []
-        n_all = n_in3 = 0
+        cells, zs = [], []
         for i, c in enumerate(COMPONENTS):
             f, bound = SHOW[c]
-            errs = [(r["estimate"][i] - r["truth"][i]) * f for r in rs if r["determined"][i]]
-            zs = [abs((r["estimate"][i] - r["truth"][i]) / r["sigma"][i]) for r in rs if r["determined"][i]]
+            errs = [abs(r["estimate"][i] - r["truth"][i]) * f for r in rs if r["determined"][i]]
+            zs += [(r["estimate"][i] - r["truth"][i]) / r["sigma"][i] for r in rs if r["determined"][i]]
             nd = sum(1 for r in rs if not r["determined"][i])
-            n_all += len(zs)
-            n_in3 += sum(z <= 3 for z in zs)
-            if errs:
-                parts.append(f"{c} max |err| {max(abs(e) for e in errs):.3f} (bound {bound:g})"
-                             + (f", {nd} not determined" if nd else ""))
-            else:
-                parts.append(f"{c} not determined in any row")
+            if not errs:
+                cells.append(f"not determined ({nd} rows)")
+                continue
+            cell = f"{max(errs):.3f}" + ("" if max(errs) <= bound else " MISSED")
+            cells.append(cell + (f" ({nd} rows n.d.)" if nd else ""))
+        zs = np.abs(zs)
         walls = [r["wall_s"] for r in rs]
-        mem = [r["peak_gb"] for r in rs]
-        out.append(f"- {prog} ({len(rs)} rows): " + "; ".join(parts)
-                   + f"; errors within 3 sigma: {n_in3} of {n_all}; wall {min(walls):.0f}-{max(walls):.0f} s, "
-                     f"peak {max(mem):.2f} GB")
-    return out
+        out.append(f"| {prog} | {len(rs)} | " + " | ".join(cells)
+                   + f" | {int(np.sum(zs <= 3))} of {len(zs)} | {np.sqrt(np.mean(zs ** 2)):.2f}"
+                   + f" | {min(walls):.0f}-{max(walls):.0f} | {max(r['peak_gb'] for r in rs):.2f} |")
+    return out + [bounds]
 
 
 def main() -> int:
@@ -197,6 +199,10 @@ def main() -> int:
     print()
     print("Error = estimate - truth in the unit of the column (sigma: the reported standard deviation; n.d.: not "
           "determined by the motion, left at the initial value).")
+    print()
+    print("Largest |error| over the rows (determined components), errors within 3 sigma, wall time and peak "
+          "memory of each calibration (map quality included):")
+    print()
     for line in summary(rows):
         print(line)
     return 0

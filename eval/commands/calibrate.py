@@ -214,7 +214,8 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
     lines += ["Targetless: the mount (in the sensor frame, T_flange_sensor = T_initial · make_T(Rx Ry Rz, (x, y, z))), "
               "the time offset (arm stamp minus laser stamp) and the range offset (measured minus true range) that make "
               "the surfaces seen at different times agree.", ""]
-    status = "converged" if res.converged else f"**did not converge**: {res.message}"
+    status = "converged" if res.converged else (f"**did not converge**: {res.message}. Neither the estimate nor "
+                                                 "its σ below can be used")
     lines += [f"Status: {status}.", ""]
     lines += ["| component | unit | initial | estimate | correction | σ (jackknife) | σ formal | determined |",
               "|---|---|---|---|---|---|---|---|"]
@@ -302,7 +303,8 @@ def register(app: typer.Typer) -> None:
         from slam.calibrate import COMPONENTS
 
         echo(f"calibrate: {res.counts['profiles_moving']} moving profiles, {res.counts['pairs']} pairs; "
-             + ("converged" if res.converged else "DID NOT CONVERGE"))
+             + ("converged" if res.converged else "DID NOT CONVERGE: the outputs are written for inspection; "
+                                                  "neither the estimate nor its sigma can be used"))
         init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
         for i, c in enumerate(COMPONENTS):
             if c not in res.estimated:

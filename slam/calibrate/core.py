@@ -327,8 +327,7 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
             st.range_m = float(range_offset_m)
         if not det.any():
             _nothing_determined(active)
-        if budget <= 0:
-            break
+        # with no iterations left the next round only judges the rest again (without the dropped ones)
     undetermined += jk_undetermined
     lap("fine")
     info = information(pairs, step)

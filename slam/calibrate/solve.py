@@ -25,9 +25,10 @@ sides move with the parameters).
 Solve. Cauchy-weighted Gauss-Newton on the fixed pairs (a few reweighting passes on the 8x8
 normal matrix), with the prior of the initial guess while the determined components are not yet
 known; then new pairs at the new parameters. The standard deviation is a delete-one-block
-jackknife over the time blocks of the queries at the final pairs (residuals of one block share
-their planes and their systematic errors; the formal covariance of independent residuals is far
-too small).
+jackknife over the time blocks at the final pairs, a block taking with it the pairs of its
+queries and of its references (residuals of one block share their planes and their systematic
+errors; the formal covariance of independent residuals is 1.3 to 3.5 times too small,
+docs/calibrate.md).
 """
 
 from __future__ import annotations

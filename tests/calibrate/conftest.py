@@ -18,7 +18,9 @@ def circle(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def calibrated(circle, tmp_path_factory):
-    """``ctbench calibrate`` of the shared Circle from the nominal mount and zero offsets: its folder."""
+    """``ctbench calibrate`` of the shared Circle from the nominal mount and zero offsets (half the
+    samples of the default budget, for time): its folder."""
     out = tmp_path_factory.mktemp("calout") / "cal"
-    assert main(["calibrate", str(circle[0]), "--out", str(out)]) == 0
+    assert main(["calibrate", str(circle[0]), "--out", str(out), "--param", "max_samples=80000",
+                 "--param", "coarse_samples=40000"]) == 0
     return out

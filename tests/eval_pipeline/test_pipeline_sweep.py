@@ -107,13 +107,15 @@ def test_bad_sweep_files_are_rejected_with_the_valid_keys(tmp_path, text, messag
 
 
 def test_the_built_in_sweeps_parse():
-    for name, n in (("sync", 63), ("calibration", 19)):
+    for name, n in (("sync", 63), ("calibration", 38)):
         s = load_sweep(name)
         assert len(s.cells) == n
         q = load_sweep(name, quick=True)
         assert 0 < len(q.cells) < n
-    # the README's figures: 3 programs x 5 delays x (no sync, standstill, ct-SLAM without sync); 7 mount errors
+    # the README's figures: 3 programs x 5 delays x (no sync, standstill, ct-SLAM without sync); 7 mount errors,
+    # each without and with the self-calibration
     short = load_sweep("sync-short")
     assert len(short.cells) == 45
     assert {(c.sync, c.correct) for c in short.cells} == {("none", False), ("standstill", False), ("none", True)}
-    assert len(load_sweep("calibration-short").cells) == 7
+    cal = load_sweep("calibration-short").cells
+    assert len(cal) == 14 and sum(c.calibrate for c in cal) == 7
