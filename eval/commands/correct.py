@@ -18,6 +18,14 @@ from pydantic import ValidationError
 from eval.commands._common import echo, parse_key_values
 from slam.errors import InputError
 
+@dataclass(frozen=True)
+class CorrectRun:
+    """What ``run_correct`` wrote: the output folder and the SLAM result."""
+
+    out_dir: Path
+    result: Any  # slam.ctslam.SlamResult
+
+
 OPTION_NAMES = {"metascans.k": "--k", "metascans.l": "--l", "pairs.td_s": "--td", "pairs.d_max_m": "--d-max",
                 "solver.iterations": "--iterations", "points.voxel_m": "--voxel"}
 
