@@ -51,7 +51,7 @@ class MetascanOptions(_Options):
     )
     smooth_sigma_rad: float | None = Field(None, gt=0, description="... of their rotation, rad/sqrt(s)")
     check: bool = Field(
-        False,
+        True,
         description="keep the stage's correction only if the surfaces agree better after it at the fine d_max: "
         "a metascan of several seconds is rigid only if the trajectory error changes slowly over it",
     )
@@ -86,20 +86,20 @@ class NormalOptions(_Options):
     )
     window_s: float = Field(1.0, gt=0, description="neighbours only among points measured within about this time, s")
     renew_iteration: int = Field(
-        0, ge=0,
+        4, ge=0,
         description="estimate the normals (and neighbourhood means) again from the corrected trajectory before this "
         "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
-    renew_every: int = Field(0, ge=0, description="... and again every this many iterations after it (0: only once)")
+    renew_every: int = Field(4, ge=0, description="... and again every this many iterations after it (0: only once)")
 
 
 class PairOptions(_Options):
     """Point pairs of the semi-rigid step (``pairs.trim`` also trims the metascan edges)."""
 
-    td_s: float = Field(4.0, gt=0, description="point pairs only between points at least td seconds apart")
+    td_s: float = Field(1.0, gt=0, description="point pairs only between points at least td seconds apart")
     d_max_m: float = Field(0.25, gt=0, description="largest point-pair distance of the fine stages, m")
     d_max_factors: tuple[float, ...] = Field(
-        (1.0,),
+        (2.0, 2.0, 1.5, 1.5, 1.0),
         description="coarse-to-fine d_max of the semi-rigid iterations: iteration i uses d_max_m times factor i "
         "(the last factor for all later iterations)",
     )
@@ -125,12 +125,12 @@ class PairOptions(_Options):
         "have no past, and without them the map is tied only weakly to the first profile, which fixes the frame",
     )
     by_orientation: bool = Field(
-        False,
+        True,
         description="search the nearest target among horizontal surfaces (normal within 45 deg of z) and among the "
         "others apart and keep the nearer one whose normal agrees (point-to-plane only)",
     )
     tangent_max_angle_deg: float = Field(
-        0.0, ge=0, le=90,
+        10.0, ge=0, le=90,
         description="with by_orientation: also accept a pair whose normals disagree if the query's scan line lies "
         "within this angle of the target's plane (0: off; pairs.query_past_by_orientation), deg",
     )
@@ -138,12 +138,12 @@ class PairOptions(_Options):
         0.0, ge=0, description="... only where the input trajectory turns slower than this, deg/s (0: everywhere)"
     )
     tangent_max_turn_rel: float = Field(
-        0.0, ge=0,
+        0.5, ge=0,
         description="... or slower than this fraction of the survey's median turn rate (0: off; off too if the "
         "survey hardly turns, correct.MIN_TURNING_DEG_S)",
     )
     tangent_all_targets: bool = Field(
-        False, description="the scan-line test for every target, not only horizontal ones"
+        True, description="the scan-line test for every target, not only horizontal ones"
     )
     target_min_turn_deg_s: float = Field(
         0.0, ge=0,
@@ -152,7 +152,7 @@ class PairOptions(_Options):
         "translation alone and its normal carries the trajectory's errors; the points there still pair as queries",
     )
     target_min_turn_rel: float = Field(
-        0.0, ge=0,
+        0.5, ge=0,
         description="... or faster than this fraction of the survey's median turn rate (0: off; off too if the "
         "survey hardly turns, correct.MIN_TURNING_DEG_S)",
     )
@@ -167,27 +167,27 @@ class PriorOptions(_Options):
     re-estimated from every solve (:mod:`slam.ctslam.vce`); the values here are the start.
     """
 
-    vel_sigma_m: float = Field(0.001, gt=0, description="first order, translation, m/sqrt(s)")
-    vel_sigma_rad: float = Field(0.0001, gt=0, description="first order, rotation, rad/sqrt(s)")
-    acc_sigma_m: float = Field(0.0, ge=0, description="second order, translation, m/s^1.5 (0: off)")
-    acc_sigma_rad: float = Field(0.0, ge=0, description="second order, rotation, rad/s^1.5 (0: off)")
+    vel_sigma_m: float = Field(0.01, gt=0, description="first order, translation, m/sqrt(s)")
+    vel_sigma_rad: float = Field(0.001, gt=0, description="first order, rotation, rad/sqrt(s)")
+    acc_sigma_m: float = Field(0.003, ge=0, description="second order, translation, m/s^1.5 (0: off)")
+    acc_sigma_rad: float = Field(0.001, ge=0, description="second order, rotation, rad/s^1.5 (0: off)")
     jump_m: float = Field(
         0.005, ge=0,
         description="a link between consecutive profiles whose input translation differs from its neighbours' by "
         "more than this (m) is a jump: the prior does not hold it (0: never)",
     )
     jump_rad: float = Field(0.002, ge=0, description="... or whose rotation differs by more than this, rad")
-    estimate: bool = Field(False, description="re-estimate the sigmas from every solve (variance components)")
+    estimate: bool = Field(True, description="re-estimate the sigmas from every solve (variance components)")
     groups: tuple[Literal["pair", "vel_m", "vel_rad", "acc_m", "acc_rad"], ...] = Field(
         ("pair", "vel_m", "vel_rad", "acc_m", "acc_rad"), description="the sigmas the estimation may change"
     )
     estimate_from: int = Field(0, ge=0, description="first semi-rigid iteration whose solve re-estimates them")
     probes: int = Field(4, ge=1, description="random probe vectors of the trace estimates")
     probe_tol: float = Field(1e-6, gt=0, description="relative residual of the probes' solves")
-    vel_min_m: float = Field(1e-5, gt=0, description="smallest first-order sigma the estimation may choose, m/sqrt(s)")
-    vel_min_rad: float = Field(1e-6, gt=0, description="... rad/sqrt(s)")
-    acc_min_m: float = Field(1e-6, gt=0, description="smallest second-order sigma, m/s^1.5")
-    acc_min_rad: float = Field(1e-6, gt=0, description="... rad/s^1.5")
+    vel_min_m: float = Field(1e-4, gt=0, description="smallest first-order sigma the estimation may choose, m/sqrt(s)")
+    vel_min_rad: float = Field(1e-5, gt=0, description="... rad/sqrt(s)")
+    acc_min_m: float = Field(1e-5, gt=0, description="smallest second-order sigma, m/s^1.5")
+    acc_min_rad: float = Field(1e-5, gt=0, description="... rad/s^1.5")
 
     @model_validator(mode="after")
     def _check(self) -> "PriorOptions":
@@ -200,11 +200,11 @@ class PriorOptions(_Options):
 class SolverOptions(_Options):
     """The semi-rigid iterations and their linear solves."""
 
-    iterations: int = Field(30, ge=0, description="semi-rigid iterations at most")
+    iterations: int = Field(15, ge=0, description="semi-rigid iterations at most")
     convergence_m: float = Field(1e-3, ge=0, description="stop when the mean position change of an iteration is below this, m")
     convergence_rad: float = Field(1e-4, ge=0, description="... and the mean rotation change below this, rad")
     damping_m: float = Field(
-        0.05, ge=0,
+        0.0, ge=0,
         description="Levenberg-Marquardt damping: a profile's step is damped as if it had a prior of this standard "
         "deviation, m (0: none; no effect on the converged solution)",
     )
@@ -216,7 +216,7 @@ class SolverOptions(_Options):
         50, ge=0, description="CG preconditioner: a coarse knot every this many profiles (0: banded part only)"
     )
     knot_s: float = Field(
-        0.0, ge=0,
+        0.1, ge=0,
         description="the unknowns are the steps of knots this far apart, every profile's step interpolated linearly "
         "in time between them (0: one unknown pose per profile), s",
     )
