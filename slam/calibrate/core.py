@@ -13,7 +13,7 @@ import numpy as np
 from slam import se3
 from slam.calibrate.motion import FlangeMotion, build_samples
 from slam.calibrate.options import COMPONENTS, CalibrateOptions
-from slam.calibrate.result import CalibrationError, CalibrationResult, mount_components
+from slam.calibrate.result import CalibrationError, CalibrationResult
 from slam.calibrate.solve import State, find_pairs, gauss_newton, information, jackknife, world_points
 from slam.errors import InputError
 from slam.types import Recording
@@ -327,7 +327,8 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
             st.range_m = float(range_offset_m)
         if not det.any():
             _nothing_determined(active)
-        # with no iterations left the next round only judges the rest again (without the dropped ones)
+        if budget <= 0:
+            break
     undetermined += jk_undetermined
     lap("fine")
     info = information(pairs, step)
@@ -352,7 +353,9 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     res_after = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
     lap("residuals")
     T_est = T0 @ se3.make_T(st.R_D, st.t_D)
-    corr = np.concatenate([mount_components(T0, T_est), [st.time_s - time_offset_s, st.range_m - range_offset_m]])
+    # the mount components from the state itself (T_est = T0 D): a component left at its initial
+    # value stays exactly 0 instead of the round-off of inv(T0) T_est
+    corr = np.concatenate([st.t_D, se3.euler_xyz_from_R(st.R_D), [st.time_s - time_offset_s, st.range_m - range_offset_m]])
     est = tuple(c for c in COMPONENTS if c in o.estimate)
     return CalibrationResult(
         robot=robot_name, T_flange_sensor_initial=T0, T_flange_sensor=T_est,

@@ -95,7 +95,7 @@ def test_x_reports_what_it_cannot_determine(tmp_path):
     rec = read_recording(d)
     off = np.array([0.01, 0.01, -0.01, 0, 0, 0])  # the initial guess off in the translations only
     T0 = t["T_true"] @ se3.inv_T(perturb_mount(np.eye(4), off))
-    res = calibrate(rec, CalibrateOptions(estimate="x,y,z", **FAST), T_flange_sensor=T0, time_offset_s=t["time_s"],
+    res = calibrate(rec, CalibrateOptions(estimate="x,y,z"), T_flange_sensor=T0, time_offset_s=t["time_s"],
                     range_offset_m=t["range_m"])
     assert not res.determined["x"] and res.determined["y"] and res.determined["z"]
     assert res.correction[0] == 0.0  # left at the initial value

@@ -103,5 +103,6 @@ def _off(oij, oH, i, j):
 
 def test_accel_sigmas_switch_on_together():
     with pytest.raises(ValueError, match="acc_sigma_m and acc_sigma_rad"):
-        SlamParams(prior={"acc_sigma_m": 0.001})
+        SlamParams(prior={"acc_sigma_m": 0.001, "acc_sigma_rad": 0.0})
     SlamParams(prior={"acc_sigma_m": 0.001, "acc_sigma_rad": 0.0001})
+    SlamParams(prior={"acc_sigma_m": 0.0, "acc_sigma_rad": 0.0})

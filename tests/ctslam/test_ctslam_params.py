@@ -78,7 +78,7 @@ def test_params_validation():
         SlamParams(metascans={"k": 400, "l": 200})
     for bad in ({"pairs": {"d_max_m": 0.0}}, {"pairs": {"d_max_m": -1.0}}, {"pairs": {"td_s": 0.0}},
                 {"metascans": {"k": 0}}, {"points": {"voxel_m": 0.0}}, {"kk": 1}, {"pairs": {"kk": 1}},
-                {"prior": {"acc_sigma_m": 0.001}}):
+                {"prior": {"acc_sigma_m": 0.0}}):
         with pytest.raises(ValidationError):
             SlamParams(**bad)
     p = SlamParams()
