@@ -1,9 +1,10 @@
 """ct-SLAM on a short simulated Multiline (noise-free, --time-scale 0.1, per-beam poses).
 
-The program runs ten times faster than the paper's, so the time parameters scale with it: td 0.4 s
-(paper 4 s), metascans of 40 profiles (0.8 s; paper 400 = 8 s), and the random-walk intensities
-of the smoothness term by 1/sqrt(0.1) (the same correction then costs the same, see
-``slam/ctslam/semirigid.py``).
+The last tests run the default configuration unchanged, as a user would. The others check one
+mechanism each on the paper's formulation (``CLASSIC``), with the time parameters scaled to the
+program, which runs ten times faster than the paper's: td 0.4 s (paper 4 s), metascans of 40
+profiles (0.8 s; paper 400 = 8 s), and the random-walk intensities of the smoothness term by
+1/sqrt(0.1) (the same correction then costs the same, see ``slam/ctslam/semirigid.py``).
 """
 
 from __future__ import annotations
@@ -28,7 +29,14 @@ from slam.io.tum import read_tum
 from slam.types import Survey, Trajectory
 
 SCALE = 0.1
-PARAMS = SlamParams().with_overrides({
+# the mechanism tests below: the paper's formulation (one pose per profile, a fixed first-order
+# prior, damped steps, the plain pair search), each test switching on what it checks
+CLASSIC = {
+    "metascans.check": False, "normals.renew_iteration": 0, "normals.renew_every": 0, "pairs.d_max_factors": (1.0,),
+    "pairs.by_orientation": False, "pairs.tangent_max_angle_deg": 0.0, "pairs.tangent_max_turn_rel": 0.0,
+    "pairs.tangent_all_targets": False, "pairs.target_min_turn_rel": 0.0, "prior.acc_sigma_m": 0.0,
+    "prior.acc_sigma_rad": 0.0, "prior.estimate": False, "solver.damping_m": 0.05, "solver.knot_s": 0.0}
+PARAMS = SlamParams().with_overrides({**CLASSIC,
     "pairs.td_s": 4.0 * SCALE, "metascans.k": 40, "metascans.l": 40, "prior.vel_sigma_m": 0.001 / SCALE**0.5,
     "prior.vel_sigma_rad": 0.0001 / SCALE**0.5, "normals.neighbours": 12, "metascans.queries": 300,
     "metascans.d_max_factors": (1.0,), "solver.iterations": 10, "pairs.anchor_s": 8.0 * SCALE,
@@ -224,3 +232,32 @@ def test_correct_command_end_to_end(sim, tmp_path, capsys):
     assert len(got) == len(survey) and got.per_beam_poses
     pos, _ = _errors(got.trajectory, truth)
     assert pos.max() < 0.01
+
+
+# The default configuration, unchanged, on error shapes of the full-size acceptance rows
+# (benchmarks/bench_ctslam.py): the bounds are the full-size ones (linear 3 mm / 0.1 deg; sine 0.06 m
+# of 0.2 m, here 30 % of the amplitude; random walk 15 mm / 0.1 deg). The sine's period is 12 s, as
+# a wavenumber of 20 on the full Multiline; the random walk moves all six axes at once.
+@pytest.mark.parametrize("dists, pos_max_m, rot_max_deg", [
+    (["linear:x:0.3"], 0.003, 0.1),
+    (["linear:yaw:3"], 0.003, 0.1),
+    (["sine:x:0.05:2"], 0.015, 0.1),
+    ([f"random-walk:{a}:{0.1 if a in 'xyz' else 1.0}:{i}" for i, a in enumerate(("x", "y", "z", "roll", "pitch", "yaw"))],
+     0.015, 0.1),
+], ids=["linear-x", "linear-yaw", "sine-x", "random-walk"])
+def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg):
+    from eval.distort import parse_distortion
+
+    survey, truth = sim
+    bad = distort(survey, [parse_distortion(d) for d in dists])
+    pos0, rot0 = _errors(bad.trajectory, truth)
+    res = correct(bad, SlamParams())
+    pos, rot = _errors(res.survey.trajectory, truth)
+    assert pos.max() < pos_max_m, (pos.max(), pos0.max())
+    assert rot.max() < rot_max_deg, (rot.max(), rot0.max())
+    # the input's error, where it exceeds the bound, is reduced at least threefold
+    assert pos0.max() < pos_max_m or pos.max() < pos0.max() / 3
+    assert rot0.max() < rot_max_deg or rot.max() < rot0.max() / 3
+    # what the data chose is recorded: the prior's sigmas per axis, every iteration
+    sig = res.report.iterations[-1].sigmas
+    assert len(sig["vel_m"]) == 3 and len(sig["acc_rad"]) == 3 and sig["pair"] > 0
