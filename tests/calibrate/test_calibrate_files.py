@@ -23,7 +23,7 @@ def test_round_trip_with_every_optional_field(tmp_path, name):
     assert f.robot == "kr16" and np.array_equal(f.T_flange_sensor, T)
     assert f.time_offset_s == 0.0371234567891234 and f.range_offset_m == -0.0081339
     assert f.sigma == SIGMA and f.determined == DET
-    robot, T2 = read_calibration(p)  # the old reader still reads the new file
+    robot, T2 = read_calibration(p)  # the robot-and-mount reader reads the full file too
     assert robot == "kr16" and np.array_equal(T2, T)
 
 

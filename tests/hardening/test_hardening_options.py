@@ -81,7 +81,7 @@ SWEEP_FILES = [
     ("[base]\nslam = 3\n", "slam: Input should be a valid dictionary"),
     ("[base]\nrsi_delay_ms = 5000\n", "rsi_delay_ms: Input should be less than or equal to 2000"),
     ("[base]\ndistortions = 'linear:x'\n", "distortion 'linear:x': use linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED]"),
-    ("[base]\ndistortions = 5\n", "distortions: Input should be a valid tuple"),  # was a TypeError (fuzzing)
+    ("[base]\ndistortions = 5\n", "distortions: Input should be a valid tuple"),  # a validation message, not a TypeError
     ("cells = 3\n", "[base] and [grid] must be tables and [[cells]] an array of tables"),
     ("[[cells]]\nprogram = 'x'\n[[cells]]\nprogramme = 'x'\n",
      "unknown key(s) programme; valid keys: calib_dpitch_deg, calib_droll_deg"),
@@ -179,7 +179,7 @@ def test_unexpected_failures_are_one_line_too(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("cmd", ["simulate", "cloud", "distort", "correct", "evaluate", "run", "table", "sweep"])
 def test_an_output_that_is_a_file_is_named(tmp_path, cmd):
-    # `sweep` and `table` used to fail with an internal NotADirectoryError / FileExistsError
+    # every command names the output, `sweep` and `table` too (no internal NotADirectoryError / FileExistsError)
     from slam.io.bag import write_ros1_bag
 
     out = tmp_path / "out"

@@ -89,7 +89,7 @@ def test_the_truth_flags_every_beam_a_mixed_pixel_moved_beyond_the_noise_and_cou
     write_dataset(data, tmp_path / "ds")
     cols = read_ply(tmp_path / "ds" / "truth" / "points.ply")
     assert cols["mixed"].dtype == np.uint8 and np.array_equal(cols["mixed"].astype(bool), flagged)
-    xyz, prof, beam = read_truth_points(tmp_path / "ds" / "truth" / "points.ply")  # the old reader still reads it
+    xyz, prof, beam = read_truth_points(tmp_path / "ds" / "truth" / "points.ply")  # the xyz/profile/beam reader reads it too
     assert np.array_equal(xyz, data.truth_points_m) and np.array_equal(prof, n) and np.array_equal(beam, b)
     # without noise nothing is mixed or dropped
     clean = run_simulation(build_sim_config("x", time_scale=0.05, noise="none"))
