@@ -21,7 +21,8 @@ Schedule (Koch et al. 2017, section 3; Elseberg et al. 2013; Borrmann et al. 200
 The frame. Profile 0 fixes it, but a single profile cannot hold a map: the queries of the first
 ``anchor_s`` seconds (which have no past to pair with) also pair with the rest of the trajectory,
 so that the map is tied to the first stretch, and the first stretch to profile 0 through the
-smoothness term.
+smoothness term. The last stretch, whose points no later query takes as targets, pairs likewise
+with what came before it (``pairs.anchor_end``).
 
 Unconstrained parts. Profiles whose surroundings (a window of td) hold fewer than
 ``min_pairs_per_s`` pairs per second are reported (and a warning logged): there the smoothness
@@ -252,6 +253,18 @@ def _sensor_normals(X: np.ndarray, T: np.ndarray, ps: PointSet, params: SlamPara
     return n_sensor, planar, cen_offset
 
 
+
+def _anchor_pairs(X: np.ndarray, q: np.ndarray, tgt: np.ndarray, d_max: float, workers: int):
+    """The nearest of the targets ``tgt`` within ``d_max`` of each query ``q`` (indices into the
+    (P, 3) world points ``X``): (queries, targets, distances) of those that found one."""
+    if len(q) == 0 or len(tgt) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0)
+    tree = cKDTree(X[tgt], leafsize=16, balanced_tree=False, compact_nodes=False)
+    de, je = tree.query(X[q], k=1, distance_upper_bound=d_max, workers=workers)
+    found = np.isfinite(de)
+    return q[found], tgt[je[found]], de[found]
+
 def _means(X: np.ndarray, T: np.ndarray, idx: np.ndarray, prof: np.ndarray, offset_sensor: np.ndarray) -> np.ndarray:
     """(len(idx), 3) world positions of the neighbourhood means of points idx (profiles prof)."""
     return X[idx] + np.einsum("pij,pj->pi", T[prof, :3, :3], offset_sensor[idx])
@@ -426,23 +439,24 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.pairs.td_s, d_max, params.workers)
             j = np.where(j >= 0, tgt_idx[np.maximum(j, 0)], -1)
         ok = j >= 0
+        q_idx_all = q_idx
         if params.pairs.anchor_s > 0:
-            # the first stretch has no past: its queries also pair with the future (everything from
-            # anchor_s + td on), so that the map is tied to the first profiles, which fix the frame
-            early = np.nonzero(ps.t_s[q_idx] < params.pairs.anchor_s)[0]
-            late = tgt_idx[ps.t_s[tgt_idx] >= params.pairs.anchor_s + params.pairs.td_s]
-            if len(early) and len(late):
-                tree = cKDTree(X[late], leafsize=16, balanced_tree=False, compact_nodes=False)
-                de, je = tree.query(X[q_idx[early]], k=1, distance_upper_bound=d_max, workers=params.workers)
-                fe = np.isfinite(de)
-                q_idx_all = np.concatenate([q_idx, q_idx[early[fe]]])
-                d = np.concatenate([d, de[fe]])
-                j = np.concatenate([j, late[je[fe]]])
-                ok = np.concatenate([ok, np.ones(int(fe.sum()), dtype=bool)])
-            else:
-                q_idx_all = q_idx
-        else:
-            q_idx_all = q_idx
+            # the two ends are held by half the pairs of the middle (the first stretch has no past,
+            # the last none of the later queries that would take its points as targets): their
+            # queries also pair with the other side, everything at least td beyond anchor_s, so
+            # that the map is tied to the first profiles, which fix the frame, and the last
+            # profiles to the map
+            a_s, td = params.pairs.anchor_s, params.pairs.td_s
+            t_q, t_t, t_end = ps.t_s[q_idx], ps.t_s[tgt_idx], float(ps.t_s.max())
+            sides = [(t_q < a_s, t_t >= a_s + td)]
+            if params.pairs.anchor_end:
+                sides.append((t_q > t_end - a_s, t_t <= t_end - a_s - td))
+            for sel_q, sel_t in sides:
+                extra_q, extra_t, de = _anchor_pairs(X, q_idx[sel_q], tgt_idx[sel_t], d_max, params.workers)
+                q_idx_all = np.concatenate([q_idx_all, extra_q])
+                d = np.concatenate([d, de])
+                j = np.concatenate([j, extra_t])
+                ok = np.concatenate([ok, np.ones(len(extra_q), dtype=bool)])
         if n_sensor is not None and ok.any():
             # the normals of a pair must agree (a point matched to another surface nearby is wrong)
             # (the orientation search already ranked the queries' own candidates: only the anchor's

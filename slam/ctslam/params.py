@@ -124,6 +124,12 @@ class PairOptions(_Options):
         description="queries of the first anchor_s seconds also pair with the future (from anchor_s + td on): they "
         "have no past, and without them the map is tied only weakly to the first profile, which fixes the frame",
     )
+    anchor_end: bool = Field(
+        True,
+        description="... and queries of the last anchor_s seconds also pair with the past before them (from "
+        "anchor_s + td back): no later queries take their points as targets, which leaves the last profiles "
+        "held by half the pairs of the middle",
+    )
     by_orientation: bool = Field(
         True,
         description="search the nearest target among horizontal surfaces (normal within 45 deg of z) and among the "

@@ -35,7 +35,8 @@ CLASSIC = {
     "metascans.check": False, "normals.renew_iteration": 0, "normals.renew_every": 0, "pairs.d_max_factors": (1.0,),
     "pairs.by_orientation": False, "pairs.tangent_max_angle_deg": 0.0, "pairs.tangent_max_turn_rel": 0.0,
     "pairs.tangent_all_targets": False, "pairs.target_min_turn_rel": 0.0, "prior.acc_sigma_m": 0.0,
-    "prior.acc_sigma_rad": 0.0, "prior.estimate": False, "solver.damping_m": 0.05, "solver.knot_s": 0.0}
+    "prior.acc_sigma_rad": 0.0, "prior.estimate": False, "solver.damping_m": 0.05, "solver.knot_s": 0.0,
+    "pairs.anchor_end": False}
 PARAMS = SlamParams().with_overrides({**CLASSIC,
     "pairs.td_s": 4.0 * SCALE, "metascans.k": 40, "metascans.l": 40, "prior.vel_sigma_m": 0.001 / SCALE**0.5,
     "prior.vel_sigma_rad": 0.0001 / SCALE**0.5, "normals.neighbours": 12, "metascans.queries": 300,
