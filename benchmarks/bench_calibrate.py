@@ -90,7 +90,7 @@ def truth_of(folder: Path) -> np.ndarray:
 
 def one(folder: str, out: str, params: list[str]) -> None:
     """In a child process: calibrate and print wall time, peak memory and the result as JSON."""
-    from eval.commands.calibrate import build_calibrate_options, run_calibrate
+    from eval.stages.calibrate import build_calibrate_options, run_calibrate
 
     t0 = time.perf_counter()
     run = run_calibrate(folder, out, options=build_calibrate_options(None, params), force=True)

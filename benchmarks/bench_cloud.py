@@ -41,7 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from eval.commands.simulate import build_sim_config  # noqa: E402
+from eval.stages.simulate import build_sim_config  # noqa: E402
 from sim.simulate import simulate  # noqa: E402
 from slam import se3  # noqa: E402
 from slam.assemble import AssembleOptions, assemble  # noqa: E402
@@ -160,7 +160,7 @@ def speed(dataset: Path, work: Path) -> None:
     import resource
     import subprocess
 
-    from eval.commands.cloud import run_cloud
+    from eval.stages.cloud import run_cloud
 
     out = work / "speed-cloud"
     ctbench = Path(sys.executable).with_name("ctbench")

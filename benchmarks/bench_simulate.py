@@ -67,7 +67,7 @@ def main() -> None:
     print(f"1. ctbench simulate end to end (subprocess, start-up and bag included): wall {wall:.1f} s "
           f"-> {n_prof / wall:.0f} profiles/s, {n_rays / wall / 1e6:.2f} M rays/s; peak memory {peak_gb:.2f} GB")
 
-    from eval.commands.simulate import build_sim_config
+    from eval.stages.simulate import build_sim_config
     from sim import lms141
     from sim.simulate import simulate, write_dataset
 

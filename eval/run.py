@@ -105,9 +105,9 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
     progress : callback (stage, fraction).
     variant : name of the correction and evaluation folders' suffix (see the module doc).
     """
-    from eval.commands.cloud import run_cloud
-    from eval.commands.simulate import build_sim_config
     from eval.evaluation import EvaluateOptions, evaluate_dirs
+    from eval.stages.cloud import run_cloud
+    from eval.stages.simulate import build_sim_config
     from sim.simulate import simulate
 
     out = Path(out)
@@ -146,7 +146,7 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
     params = slam_params_for(spec) if spec.correct else None
     cal_opts = None
     if spec.calibrate:
-        from eval.commands.calibrate import build_calibrate_options
+        from eval.stages.calibrate import build_calibrate_options
 
         cal_opts = build_calibrate_options(spec.calibrate_estimate)
     out.mkdir(parents=True, exist_ok=True)
@@ -221,7 +221,7 @@ def _distortion_specs(distortions: tuple[str, ...]) -> list:
 def _calibrate(dataset: Path, cloud: Path, out: Path, options, light: bool, progress) -> None:
     """``ctbench calibrate`` of the dataset from the cloud stage's time offset; a calibration that
     does not converge fails the run."""
-    from eval.commands.calibrate import run_calibrate
+    from eval.stages.calibrate import run_calibrate
     from slam.calibrate import CalibrationError
 
     offset_s = float(read_json(cloud / "sync.json").get("rsi_delay_s", 0.0))
@@ -235,7 +235,7 @@ def _calibrate(dataset: Path, cloud: Path, out: Path, options, light: bool, prog
 
 
 def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:
-    from eval.commands.distort import run_distort
+    from eval.stages.distort import run_distort
 
     kinds = [d.partition(":") for d in distortions]
     run_distort(inp, out, linear=[r for k, _, r in kinds if k == "linear"],
@@ -244,7 +244,7 @@ def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:
 
 
 def _correct(inp: Path, out: Path, params, progress) -> None:
-    from eval.commands.correct import run_correct
+    from eval.stages.correct import run_correct
 
     run_correct(inp, out, params, force=True,
                 progress=(lambda done, total, stage: progress(stage, done / max(total, 1))) if progress else None)

@@ -7,7 +7,8 @@ from typing import Optional
 
 import typer
 
-from eval.commands._common import echo, parse_floats, parse_key_values, stage_progress
+from eval.commands._common import echo, stage_progress
+from eval.stages.options import parse_floats, parse_key_values
 
 KEY_METRICS = (
     ("trajectory.position_error_max_m", "trajectory max position error", "m"),

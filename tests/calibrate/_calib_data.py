@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.commands.simulate import build_sim_config
+from eval.stages.simulate import build_sim_config
 from sim.simulate import simulate
 from slam.calibrate import COMPONENTS, mount_components
 

@@ -182,7 +182,7 @@ option_text = st.text(max_size=30) | st.sampled_from(["0,0,0,0,0,0", "1,2,3", "n
 @FUZZ
 @given(option_text, st.integers(1, 6), st.lists(option_text, max_size=4))
 def test_fuzz_float_and_key_value_options(text, n, items):
-    from eval.commands._common import parse_floats, parse_key_values
+    from eval.stages.options import parse_floats, parse_key_values
 
     vals = _only_ours(parse_floats, text, n, "--opt")
     if vals is not None:
@@ -198,7 +198,7 @@ def test_fuzz_float_and_key_value_options(text, n, items):
        st.floats(allow_nan=True, allow_infinity=True), option_text, st.sampled_from(["default", "none", "loud"]),
        st.lists(option_text, max_size=3))
 def test_fuzz_simulation_options(program, seed, time_scale, delay, offset, calib, noise, params):
-    from eval.commands.simulate import build_sim_config
+    from eval.stages.simulate import build_sim_config
 
     _only_ours(build_sim_config, program, seed, time_scale, "lab", "kr16", delay, offset, 0.0, 0.0, calib, noise,
                params)
@@ -208,11 +208,11 @@ def test_fuzz_simulation_options(program, seed, time_scale, delay, offset, calib
 @given(st.none() | st.floats(allow_nan=True, allow_infinity=True), st.booleans(), st.booleans(), st.booleans(),
        st.none() | option_text, st.none() | st.sampled_from(["kr16", "ur10"]) | st.text(max_size=6))
 def test_fuzz_cloud_options(offset_ms, no_sync, per_beam, keep_all, tf_frames, robot):
-    from eval.commands.cloud import _parse_tf_frames, build_options
+    from eval.stages.cloud import build_options, parse_tf_frames
 
     _only_ours(build_options, robot=robot, offset_ms=offset_ms, no_sync=no_sync, per_beam_poses=per_beam,
                keep_all=keep_all)
-    frames = _only_ours(_parse_tf_frames, tf_frames)
+    frames = _only_ours(parse_tf_frames, tf_frames)
     if frames is not None:
         assert len(frames) == 2 and all(frames)
 
@@ -247,6 +247,6 @@ def test_a_distortion_of_unknown_kind_is_an_input_error():
        st.lists(option_text | st.sampled_from(["pairs.metric=point", "pairs.metric=plane", "metascans.k=3.5",
                                                              "pairs.td_s=-1"]), max_size=3))
 def test_fuzz_slam_options(preset, k, l, td, d_max, iterations, voxel, params):
-    from eval.commands.correct import build_params
+    from eval.stages.correct import build_params
 
     _only_ours(build_params, preset, k, l, td, d_max, iterations, voxel, params)

@@ -163,12 +163,12 @@ def test_a_run_with_a_bad_later_option_starts_no_stage(tmp_path):
 
 def test_unexpected_failures_are_one_line_too(tmp_path, monkeypatch):
     # a bug (not a bad input) still ends with one line and exit 3; --debug lets it through
-    import eval.commands.cloud as cloud_cmd
+    import eval.stages.cloud as cloud_stage
 
     def boom(*a, **k):
         raise ZeroDivisionError("float division by zero")
 
-    monkeypatch.setattr(cloud_cmd, "build_options", boom)
+    monkeypatch.setattr(cloud_stage, "build_options", boom)
     r = cli("cloud", tmp_path, "--out", tmp_path / "o")
     assert r.rc == 3 and r.err_lines == [
         "ctbench: internal error: ZeroDivisionError: float division by zero (run with --debug for the traceback)"]

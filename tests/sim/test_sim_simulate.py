@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval.commands.simulate import build_sim_config
+from eval.stages.simulate import build_sim_config
 from sim import lms141
 from sim.simulate import run_simulation, simulate, write_dataset
 

@@ -14,7 +14,7 @@ def delayed(rec, delay_s: float):
 
 def simulate_short(base, programs, seed: int, noise: str) -> dict:
     """{program: dataset folder} of a tenth-length simulation of each program under ``base``."""
-    from eval.commands.simulate import build_sim_config
+    from eval.stages.simulate import build_sim_config
     from sim.simulate import simulate
 
     out = {}
