@@ -17,15 +17,18 @@ import typer
 
 from robots.errors import CtbenchError
 
-try:  # typer >= 0.20 ships its own copy of click: its exceptions are not click's
-    from typer._click import exceptions as _tx
-except ImportError:  # an older typer uses click itself
-    _tx = click.exceptions
-_CLICK_ERRORS = tuple({click.ClickException, _tx.ClickException})
-_USAGE_ERRORS = tuple({click.UsageError, _tx.UsageError})
-_NO_ARGS = getattr(_tx, "NoArgsIsHelpError", ())
-_EXITS = tuple({click.exceptions.Exit, typer.Exit, getattr(_tx, "Exit", typer.Exit)})
-_ABORTS = tuple({click.exceptions.Abort, typer.Abort, getattr(_tx, "Abort", typer.Abort)})
+
+def _click_classes(name: str) -> tuple[type, ...]:
+    """click's exception class ``name`` and, with a typer that runs its own copy of click (typer
+    >= 0.20: its exceptions are not click's), that copy's, found among the bases of the public
+    ``typer.BadParameter``."""
+    return tuple({getattr(click.exceptions, name), *(c for c in typer.BadParameter.__mro__ if c.__name__ == name)})
+
+
+_CLICK_ERRORS = _click_classes("ClickException")
+_USAGE_ERRORS = _click_classes("UsageError")
+_EXITS = tuple({click.exceptions.Exit, typer.Exit})
+_ABORTS = tuple({click.exceptions.Abort, typer.Abort})
 
 COMMANDS = ("simulate", "cloud", "calibrate", "distort", "correct", "evaluate", "run", "table", "sweep")
 
@@ -52,14 +55,14 @@ def _main(
     )
 
 
-for _name in COMMANDS:
-    try:
-        _mod = importlib.import_module(f"eval.commands.{_name}")
-    except ModuleNotFoundError as _e:  # a command whose module is not there yet
-        if _e.name != f"eval.commands.{_name}":
-            raise
-        continue
-    _mod.register(app)
+for _name in COMMANDS:  # a command whose module does not import is an error here, not a missing subcommand
+    importlib.import_module(f"eval.commands.{_name}").register(app)
+
+
+def _is_no_args_help(e: BaseException) -> bool:
+    """Whether ``e`` is click's NoArgsIsHelpError (click >= 8.2, or typer's copy of it), told by its
+    class name as typer itself does: neither exports the class."""
+    return any(c.__name__ == "NoArgsIsHelpError" for c in type(e).__mro__)
 
 
 def _is_scene_error(e: BaseException) -> bool:
@@ -119,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         rv = app(args=argv, prog_name="ctbench", standalone_mode=False)
     except _EXITS as e:
         return int(getattr(e, "exit_code", 0) or 0)
-    except _NO_ARGS as e:  # bare `ctbench` / `ctbench CMD` without arguments: the help text
-        e.show()
-        return 2
     except _USAGE_ERRORS as e:
+        if _is_no_args_help(e):  # bare `ctbench` / `ctbench CMD` without arguments: the help text
+            e.show()
+            return 2
         if debug:
             raise
         typer.echo(_usage_line(e), err=True)

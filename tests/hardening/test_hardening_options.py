@@ -196,3 +196,14 @@ def test_an_output_that_is_a_file_is_named(tmp_path, cmd):
         line = one_line_error(cli(cmd, *args, "--out", out, *force), str(out))
         assert "exists" in line
     assert out.read_text() == "not a folder"
+
+
+def test_a_command_module_that_does_not_import_is_a_loud_error():
+    # a broken command must stop `ctbench` with the import error, not leave its subcommand out
+    import subprocess
+    import sys
+
+    code = "import sys; sys.modules['eval.commands.table'] = None; import eval.cli"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "eval.commands.table" in r.stderr and "ModuleNotFoundError" in r.stderr
