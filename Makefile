@@ -18,6 +18,7 @@ demo: $(STAMP)
 	$(BIN)/ctbench run --program multiline --distortion linear:x:1.0 --out demo-output --force
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest tests
 
 bench: $(STAMP)

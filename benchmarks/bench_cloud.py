@@ -109,8 +109,8 @@ def interpolator_figures(survey) -> None:
     print(f"  interpolators on {len(st)} poses, {len(tb)} beams (best of 3):")
     for m in (len(st), 50):
         t = np.linspace(st[0], st[-1], m + 2)[1:-1]
-        a, A = best_of(lambda: se3.interpolate_poses(st, T, t))
-        c, C = best_of(lambda: slerp_poses(t))
+        a, A = best_of(lambda t=t: se3.interpolate_poses(st, T, t))
+        c, C = best_of(lambda t=t: slerp_poses(t))
         print(f"    interpolate_poses at {m:6d} times: own {a * 1e3:8.2f} ms  Slerp {c * 1e3:8.2f} ms  "
               f"ratio {c / a:5.2f}  max difference {np.abs(A - C).max():.1e}")
     ip = se3.PoseInterpolator(st, T)

@@ -152,8 +152,8 @@ def main():
         peak_beyond_result("  memory: read_recording ROS1 (joints)",
                            lambda: read_recording(d / "rec.bag", **kw), rec_bytes)
         for storage in ("mcap", "sqlite3"):
-            timed(f"write_ros2_bag {storage}", lambda: write_ros2_bag(d / f"r2{storage}", P, J, PS, storage=storage))
-            timed(f"read_recording ROS2 {storage} (joints)", lambda: read_recording(d / f"r2{storage}", **kw))
+            timed(f"write_ros2_bag {storage}", lambda storage=storage: write_ros2_bag(d / f"r2{storage}", P, J, PS, storage=storage))
+            timed(f"read_recording ROS2 {storage} (joints)", lambda storage=storage: read_recording(d / f"r2{storage}", **kw))
         T = se3.make_T(se3.R_from_rotvec(np.zeros((N, 3))), np.zeros((N, 3)))
         s = Survey(P, Trajectory(P.stamps_s, T))
         timed("write_survey (TUM + PLY + JSON)", lambda: write_survey(d / "survey", s))

@@ -28,10 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scenes import laboratory  # noqa: E402
-from sim.lms141 import (  # noqa: E402
-    BEAM_DT_S, N_BEAMS, SCAN_PERIOD_S, Lms141Model, NoiseConfig, RayCaster, beam_angles_rad,
-)
+from scenes import laboratory
+from sim.lms141 import BEAM_DT_S, N_BEAMS, SCAN_PERIOD_S, Lms141Model, NoiseConfig, RayCaster, beam_angles_rad
 
 CIRCLE_PROFILES = 15_194
 

@@ -23,7 +23,8 @@ trajectory, so a distorted survey re-projects its cloud with the distorted poses
 
 from __future__ import annotations
 
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -49,7 +50,7 @@ class DistortionSpec(BaseModel):
     seed: int = Field(0, ge=0, description="seed of the random walk (random-walk only); each axis draws its own")
 
     @model_validator(mode="after")
-    def _check(self) -> "DistortionSpec":
+    def _check(self) -> DistortionSpec:
         if not np.isfinite(self.amplitude):
             raise ValueError("amplitude must be finite")
         if self.kind == "sine" and self.wavenumber <= 0:

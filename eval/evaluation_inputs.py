@@ -4,9 +4,10 @@ which re-exports these names."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -124,7 +125,7 @@ class SurveyCloud:
         return len(self.trajectory)
 
     @classmethod
-    def of(cls, s: "Survey | SurveyCloud") -> "SurveyCloud":
+    def of(cls, s: Survey | SurveyCloud) -> SurveyCloud:
         if isinstance(s, SurveyCloud):
             return s
         return cls(s.trajectory, s.profiles.profile_id, s.points_world(), bool(s.per_beam_poses), s)

@@ -17,9 +17,9 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from eval.runspec import RunSpec, spec_hash
 from slam.errors import InputError

@@ -32,11 +32,12 @@ import socket
 import time
 import tomllib
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from eval.runspec import RunSpec, parse_spec, spec_hash, valid_keys
 from slam.errors import InputError
@@ -375,7 +376,8 @@ def _failed(cid: str, sj: dict, cells: Path, error: str) -> dict:
 
 
 def _run_dask(jobs: dict, out: Path, address: str, name: str, max_attempts: int, record) -> None:
-    from dask.distributed import Client, as_completed as dask_completed
+    from dask.distributed import Client
+    from dask.distributed import as_completed as dask_completed
 
     with Client(address, timeout="30s") as client:
         futs = {client.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True,

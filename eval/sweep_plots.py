@@ -94,7 +94,7 @@ def summarise(rows: list[dict]) -> list[str]:
             if b is not None and a is not None:
                 lines.append(f"{key} = {v:g}: map error {b:.4f} m before, {a:.4f} m after correction "
                              f"({100 * (1 - a / b):.0f} % absorbed){tail}" if b > 0 else f"{key} = {v:g}: {b} -> {a}")
-        for (k, v), c in sorted((kv, c) for kv, c in after_cal.items() if kv[0] == key):
+        for (_k, v), c in sorted((kv, c) for kv, c in after_cal.items() if kv[0] == key):
             if c is not None:
                 lines.append(f"{key} = {v:g}: map error {c:.4f} m after calibration")
     return lines

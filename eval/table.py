@@ -12,9 +12,9 @@ import csv
 import io
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from eval.runspec import RunSpec
 from slam.errors import InputError

@@ -25,9 +25,10 @@ import os
 import shutil
 import subprocess
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -246,7 +247,7 @@ def write_recording(
         t = joints.stamps_s - joint_time_offset_s
         sel = arm_samples(t, arm_rate_hz)
         T_links = np.asarray(arm.fk_links(joints.q_rad[sel]))  # (M, L, 4, 4) in the base = world frame
-        names = list(getattr(arm, "link_names"))
+        names = list(arm.link_names)
         if T_links.ndim != 4 or T_links.shape[1] != len(names):
             raise InputError(f"write_recording: fk_links gave {T_links.shape} for {len(names)} link names")
         origins = T_links[:, :, :3, 3]

@@ -76,7 +76,7 @@ class _Chain:
     p_offset: np.ndarray  # (J,) bool, p_place != 0
 
     @classmethod
-    def from_model(cls, model: pin.Model, frame_ids: list[int]) -> "_Chain":
+    def from_model(cls, model: pin.Model, frame_ids: list[int]) -> _Chain:
         nj = model.njoints - 1
         parents = np.array([model.parents[i] - 1 for i in range(1, nj + 1)], dtype=int)
         R_place = np.empty((nj, 3, 3))
@@ -503,7 +503,7 @@ def _load_erd(name: str) -> Arm:
     if tool is None:
         # No known tool frame: take the body frame deepest in the tree (last link of the arm).
         bodies = [f for f in full.frames if f.type == pin.FrameType.BODY]
-        depth = lambda f: len(full.supports[f.parentJoint])  # noqa: E731
+        depth = lambda f: len(full.supports[f.parentJoint])
         tool = max(bodies, key=depth).name
     src = Path(robot.urdf)
     text = _kinematic_copy(src, tool)
@@ -532,7 +532,7 @@ def _load_erd(name: str) -> Arm:
     return _build(name, model, path, FLANGE_LINK, lower, upper, speeds, home, src)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_arm(name: str = "kr16") -> Arm:
     """Load an arm by name.
 

@@ -98,7 +98,7 @@ class _Rect:
         s = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=float) * self.half
         return s @ self.R.T + self.c
 
-    def overlaps(self, other: "_Rect", clearance: float) -> bool:
+    def overlaps(self, other: _Rect, clearance: float) -> bool:
         # separating axis theorem for two oriented rectangles, inflated by the clearance
         d = other.c - self.c
         for axis in (self.R[:, 0], self.R[:, 1], other.R[:, 0], other.R[:, 1]):

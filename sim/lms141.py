@@ -165,13 +165,13 @@ class NoiseConfig(BaseModel):
     intensity_noise_rel: float = Field(0.03, ge=0.0)
 
     @model_validator(mode="after")
-    def _check(self) -> "NoiseConfig":
+    def _check(self) -> NoiseConfig:
         if self.bias_m is not None and abs(self.bias_m) > max(self.bias_max_m, SYSTEMATIC_ERROR_MAX_M):
             raise ValueError(f"bias_m {self.bias_m} m exceeds the LMS141's systematic error limit")
         return self
 
     @classmethod
-    def none(cls) -> "NoiseConfig":
+    def none(cls) -> NoiseConfig:
         """Perfect ranges: no noise, no bias, no dropouts, no mixed pixels, exact intensities."""
         return cls(range_noise=False, bias=False, dropouts=False, mixed_pixels=False, intensity_noise=False)
 
@@ -527,7 +527,7 @@ class Lms141Model:
         object.__setattr__(self, "bias_m", None if b is None else float(b))
 
     @classmethod
-    def from_rng(cls, noise: NoiseConfig, rng: np.random.Generator) -> "Lms141Model":
+    def from_rng(cls, noise: NoiseConfig, rng: np.random.Generator) -> Lms141Model:
         """A model whose dataset bias is drawn from ``rng`` (see :meth:`sample_bias_m`)."""
         m = cls(noise)
         return m if m.bias_m is not None else m.with_bias(m.sample_bias_m(rng))
@@ -541,7 +541,7 @@ class Lms141Model:
             return float(self.noise.bias_m)
         return float(rng.uniform(-self.noise.bias_max_m, self.noise.bias_max_m))
 
-    def with_bias(self, bias_m: float) -> "Lms141Model":
+    def with_bias(self, bias_m: float) -> Lms141Model:
         return Lms141Model(self.noise, float(bias_m))
 
     def measure(self, caster: RayCaster, origins_m: np.ndarray, dirs: np.ndarray,

@@ -21,13 +21,13 @@ every duration (ramps and standstills included), which makes short, faster versi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from slam import se3
 from robots.errors import CtbenchError
+from slam import se3
 
 PROFILE_RATE_HZ = 50.0
 
@@ -88,7 +88,7 @@ class XProgram(_Program):
     turn_speed_deg_s: float = Field(30.0, gt=0, description="roll speed of the 90 deg turns, deg/s")
 
 
-Program = Annotated[Union[CircleProgram, MultilineProgram, XProgram], Field(discriminator="name")]
+Program = Annotated[CircleProgram | MultilineProgram | XProgram, Field(discriminator="name")]
 PROGRAMS = {"circle": CircleProgram, "multiline": MultilineProgram, "x": XProgram}
 
 

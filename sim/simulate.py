@@ -11,17 +11,17 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from robots import load_arm
 from robots import ik as robot_ik
+from robots import load_arm
 from robots.mount import default_T_flange_sensor, perturb_mount
 from scenes import load_scene
 from sim import lms141

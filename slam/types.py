@@ -73,7 +73,7 @@ class Trajectory:
             )
         return se3.interpolate_poses(self.stamps_s, self.T_world_sensor, t)
 
-    def select(self, idx: np.ndarray) -> "Trajectory":
+    def select(self, idx: np.ndarray) -> Trajectory:
         return Trajectory(self.stamps_s[idx], self.T_world_sensor[idx])
 
 
@@ -142,7 +142,7 @@ class Profiles:
         c, s = np.cos(self.angles_rad), np.sin(self.angles_rad)
         return np.stack([r * c[None, :], r * s[None, :], np.zeros_like(r)], axis=-1)
 
-    def select(self, idx: np.ndarray) -> "Profiles":
+    def select(self, idx: np.ndarray) -> Profiles:
         """The profiles at ``idx`` (indices or boolean mask), keeping their profile ids."""
         return replace(
             self,
@@ -275,7 +275,7 @@ class Survey:
     def __len__(self) -> int:
         return len(self.profiles)
 
-    def with_trajectory(self, trajectory: Trajectory) -> "Survey":
+    def with_trajectory(self, trajectory: Trajectory) -> Survey:
         return replace(self, trajectory=trajectory)
 
     def points_world(self, chunk: int = 2000) -> PointCloud:

@@ -20,13 +20,13 @@ converge writes its outputs and ends with exit code 1.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import numpy as np
 import typer
 
 from eval.commands._common import echo, stage_progress
 from eval.stages.calibrate import SHOW, build_calibrate_options, run_calibrate, show_value
+
 
 def register(app: typer.Typer) -> None:
     @app.command("calibrate")
@@ -37,16 +37,16 @@ def register(app: typer.Typer) -> None:
                                      help="What to estimate: any of mount, time, range (or single components: "
                                           "x, y, z, roll, pitch, yaw)."),
         scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: Optional[str] = typer.Option(None, "--joint-topic",
+        joint_topic: str | None = typer.Option(None, "--joint-topic",
                                                   help="sensor_msgs/JointState topic [default: /rsi/joint_states]."),
-        pose_topic: Optional[str] = typer.Option(None, "--pose-topic",
+        pose_topic: str | None = typer.Option(None, "--pose-topic",
                                                  help="Flange pose topic (PoseStamped, TransformStamped or /tf)."),
-        tf_frames: Optional[str] = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
-        robot: Optional[str] = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
-        calibration: Optional[Path] = typer.Option(None, "--calibration",
+        tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
+        robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
+        calibration: Path | None = typer.Option(None, "--calibration",
                                                    help="Initial guess: a calibration file (robot, T_flange_sensor, "
                                                         "optional time_offset_s, range_offset_m)."),
-        offset_ms: Optional[float] = typer.Option(None, "--offset-ms",
+        offset_ms: float | None = typer.Option(None, "--offset-ms",
                                                   help="Initial time offset (arm behind laser), ms [default: the "
                                                        "calibration file's, else 0]."),
         param: list[str] = typer.Option([], "--param", help="Calibration parameter KEY=VALUE (repeatable)."),

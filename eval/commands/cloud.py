@@ -13,9 +13,9 @@ offset (subtracted from every range).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
+
 from eval.commands._common import echo, stage_progress
 from eval.stages.cloud import run_cloud
 
@@ -26,16 +26,16 @@ def register(app: typer.Typer) -> None:
         inp: Path = typer.Argument(..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
         scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: Optional[str] = typer.Option(None, "--joint-topic",
+        joint_topic: str | None = typer.Option(None, "--joint-topic",
                                                   help="sensor_msgs/JointState topic [default: /rsi/joint_states]."),
-        pose_topic: Optional[str] = typer.Option(None, "--pose-topic",
+        pose_topic: str | None = typer.Option(None, "--pose-topic",
                                                  help="Flange pose topic (PoseStamped, TransformStamped or /tf)."),
-        tf_frames: Optional[str] = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
-        robot: Optional[str] = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
-        calibration: Optional[Path] = typer.Option(
+        tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
+        robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
+        calibration: Path | None = typer.Option(
             None, "--calibration", help="YAML/JSON file with robot and T_flange_sensor, optionally time_offset_s "
                                         "and range_offset_m (applied; from ctbench calibrate)."),
-        offset_ms: Optional[float] = typer.Option(None, "--offset-ms",
+        offset_ms: float | None = typer.Option(None, "--offset-ms",
                                                   help="Force the arm stream's delay behind the laser, ms."),
         no_sync: bool = typer.Option(False, "--no-sync", help="Take the stamps as they are (no time sync)."),
         per_beam_poses: bool = typer.Option(True, "--per-beam-poses/--per-profile-poses",

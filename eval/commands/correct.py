@@ -9,28 +9,29 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
+
 from eval.commands._common import echo
 from eval.stages.correct import build_params, run_correct
+
 
 def register(app: typer.Typer) -> None:
     @app.command("correct")
     def correct_cmd(
         inp: Path = typer.Argument(..., metavar="IN", help="Survey folder (trajectory.tum + cloud.ply)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
-        preset: Optional[str] = typer.Option(
+        preset: str | None = typer.Option(
             None, "--preset", help="A tuned preset instead of the default configuration: circle, multiline, "
             "multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine, NAME:paper (Table 1: k, l, "
             "iterations as published) or a .toml file of overrides."),
-        k: Optional[int] = typer.Option(None, "--k", help="A metascan every k profiles."),
-        l: Optional[int] = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),
-        td: Optional[float] = typer.Option(None, "--td", help="Pairs only between points at least td seconds apart."),
-        d_max: Optional[float] = typer.Option(None, "--d-max", help="Largest point-pair distance, m."),
-        iterations: Optional[int] = typer.Option(None, "--iterations", help="Semi-rigid iterations at most."),
-        voxel: Optional[float] = typer.Option(None, "--voxel", help="Point reduction voxel, m."),
-        param: Optional[list[str]] = typer.Option(
+        k: int | None = typer.Option(None, "--k", help="A metascan every k profiles."),
+        l: int | None = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),
+        td: float | None = typer.Option(None, "--td", help="Pairs only between points at least td seconds apart."),
+        d_max: float | None = typer.Option(None, "--d-max", help="Largest point-pair distance, m."),
+        iterations: int | None = typer.Option(None, "--iterations", help="Semi-rigid iterations at most."),
+        voxel: float | None = typer.Option(None, "--voxel", help="Point reduction voxel, m."),
+        param: list[str] | None = typer.Option(
             None, "--param", help="Any parameter as a dotted KEY=VALUE (repeatable), e.g. pairs.metric=point."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:

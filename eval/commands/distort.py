@@ -7,7 +7,6 @@ the distorted poses, ``survey.json``) and ``distortion.json`` (the specs, SI uni
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -32,10 +31,10 @@ def register(app: typer.Typer) -> None:
     def distort_cmd(
         inp: Path = typer.Argument(..., metavar="IN", help="Survey folder (trajectory.tum + cloud.ply)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
-        linear: Optional[list[str]] = typer.Option(None, "--linear", help="AXIS:AMP, linear in time (repeatable)."),
-        sine: Optional[list[str]] = typer.Option(
+        linear: list[str] | None = typer.Option(None, "--linear", help="AXIS:AMP, linear in time (repeatable)."),
+        sine: list[str] | None = typer.Option(
             None, "--sine", help="AXIS:AMP:WAVENUMBER, WAVENUMBER = periods over the trajectory (repeatable)."),
-        random_walk: Optional[list[str]] = typer.Option(
+        random_walk: list[str] | None = typer.Option(
             None, "--random-walk", help="AXIS:AMP[:SEED], a velocity random walk whose largest excursion is AMP "
             "(repeatable)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),

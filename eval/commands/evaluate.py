@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,13 +19,13 @@ def register(app: typer.Typer) -> None:
     def evaluate_cmd(
         estimate: Path = typer.Option(..., "--estimate", help="Survey folder to evaluate (trajectory.tum + cloud.ply + survey.json)."),
         out: Path = typer.Option(..., "--out", help="Output folder: metrics.json, report.md, figures."),
-        reference: Optional[Path] = typer.Option(None, "--reference", help="Reference survey folder (e.g. the corrected undistorted data)."),
-        truth: Optional[Path] = typer.Option(None, "--truth", help="Simulated dataset folder (truth/trajectory.tum, truth/points.ply, dataset.json)."),
-        input_dir: Optional[Path] = typer.Option(None, "--input", help="The input (distorted) survey, for side-by-side figures and input.* metrics."),
-        rrd: Optional[Path] = typer.Option(None, "--rrd", help="Also write a rerun recording to this .rrd file."),
+        reference: Path | None = typer.Option(None, "--reference", help="Reference survey folder (e.g. the corrected undistorted data)."),
+        truth: Path | None = typer.Option(None, "--truth", help="Simulated dataset folder (truth/trajectory.tum, truth/points.ply, dataset.json)."),
+        input_dir: Path | None = typer.Option(None, "--input", help="The input (distorted) survey, for side-by-side figures and input.* metrics."),
+        rrd: Path | None = typer.Option(None, "--rrd", help="Also write a rerun recording to this .rrd file."),
         spawn: bool = typer.Option(False, "--spawn", help="Open the recording in the rerun viewer when one is installed."),
         c2c_model: str = typer.Option("none", "--c2c-model", help="C2C local model: 'none' (nearest point) or 'plane' (least squares, k=6)."),
-        max_distance: Optional[float] = typer.Option(None, "--max-distance", help="C2C max distance, m (points beyond are counted apart)."),
+        max_distance: float | None = typer.Option(None, "--max-distance", help="C2C max distance, m (points beyond are counted apart)."),
         align: bool = typer.Option(False, "--align", help="Umeyama SE(3) alignment before APE (default off: the first pose fixes the frame)."),
         no_figures: bool = typer.Option(False, "--no-figures", help="Write metrics.json only (no report.md / PNGs)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder / recording."),

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -52,11 +51,11 @@ def register(app: typer.Typer) -> None:
     def run_cmd(
         program: str = typer.Option(..., "--program", help="circle, multiline or x."),
         out: Path = typer.Option(..., "--out", help="Run folder (dataset/, cloud/, distorted/, corrected/, eval/)."),
-        distortion: Optional[list[str]] = typer.Option(
+        distortion: list[str] | None = typer.Option(
             None, "--distortion", help="linear:AXIS:AMP, sine:AXIS:AMP:WAVENUMBER or random-walk:AXIS:AMP[:SEED] "
                                        "(repeatable); axes x y z (m), roll pitch yaw (deg); wavenumber = periods "
                                        "over the whole trajectory."),
-        preset: Optional[str] = typer.Option(None, "--preset", help="SLAM preset (a Table 1 row group; NAME:paper for "
+        preset: str | None = typer.Option(None, "--preset", help="SLAM preset (a Table 1 row group; NAME:paper for "
                                                                     "the paper's own values)."),
         seed: int = typer.Option(0, "--seed", min=0),
         time_scale: float = typer.Option(1.0, "--time-scale", help="Multiplies every duration of the program."),
@@ -74,8 +73,8 @@ def register(app: typer.Typer) -> None:
         calibrate_estimate: str = typer.Option("mount,time,range", "--calibrate-estimate",
                                                help="What --calibrate estimates (mount, time, range)."),
         correct: bool = typer.Option(True, "--correct/--no-correct", help="Run the continuous-time SLAM."),
-        slam: Optional[list[str]] = typer.Option(None, "--slam", help="SLAM parameter KEY=VALUE (repeatable)."),
-        param: Optional[list[str]] = typer.Option(None, "--param", help="Program parameter KEY=VALUE (repeatable)."),
+        slam: list[str] | None = typer.Option(None, "--slam", help="SLAM parameter KEY=VALUE (repeatable)."),
+        param: list[str] | None = typer.Option(None, "--param", help="Program parameter KEY=VALUE (repeatable)."),
         rrd: bool = typer.Option(True, "--rrd/--no-rrd", help="Write eval/recording.rrd."),
         force: bool = typer.Option(False, "--force", help="Replace stage outputs of another configuration."),
     ) -> None:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
+
 from eval.commands._common import echo, stage_progress
 from eval.stages.simulate import build_sim_config
 
@@ -26,7 +26,7 @@ def register(app: typer.Typer) -> None:
         calib_error: str = typer.Option("0,0,0,0,0,0", "--calib-error",
                                         help="Mount error 'dx,dy,dz,droll,dpitch,dyaw' (m, deg) in the sensor frame."),
         noise: str = typer.Option("default", "--noise", help="'default' (LMS141 model) or 'none' (perfect ranges)."),
-        param: Optional[list[str]] = typer.Option(None, "--param", help="Program parameter KEY=VALUE (repeatable), e.g. radius_m=1.2."),
+        param: list[str] | None = typer.Option(None, "--param", help="Program parameter KEY=VALUE (repeatable), e.g. radius_m=1.2."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:
         """Simulate the KR16 + LMS141 rig and write recording.bag, truth/ and dataset.json."""

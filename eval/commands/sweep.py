@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -16,8 +15,8 @@ def register(app: typer.Typer) -> None:
     def sweep_cmd(
         file: str = typer.Argument(..., help="Sweep file (TOML) or a built-in name: sync, calibration."),
         out: Path = typer.Option(..., "--out", help="Sweep folder: cells/<id>/, results.csv, plots."),
-        workers: Optional[int] = typer.Option(None, "--workers", min=1, help="Local processes (default: all cores)."),
-        dask: Optional[str] = typer.Option(None, "--dask", help="Address of a Dask scheduler, e.g. tcp://host:8786."),
+        workers: int | None = typer.Option(None, "--workers", min=1, help="Local processes (default: all cores)."),
+        dask: str | None = typer.Option(None, "--dask", help="Address of a Dask scheduler, e.g. tcp://host:8786."),
         quick: bool = typer.Option(False, "--quick", help="Use the -quick variant of the sweep."),
         plots: bool = typer.Option(True, "--plots/--no-plots"),
         max_attempts: int = typer.Option(3, "--max-attempts", min=1,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -15,7 +14,7 @@ def register(app: typer.Typer) -> None:
     def table_cmd(
         out: Path = typer.Option(..., "--out", help="Folder for rows/<row>/ runs, table.md and table.csv."),
         quick: bool = typer.Option(False, "--quick", help="Short programs, 2 SLAM iterations (smoke test)."),
-        rows: Optional[str] = typer.Option(None, "--rows", help="Comma-separated row ids (default: all)."),
+        rows: str | None = typer.Option(None, "--rows", help="Comma-separated row ids (default: all)."),
         seed: int = typer.Option(0, "--seed", min=0),
         force: bool = typer.Option(False, "--force", help="Replace row outputs of another configuration."),
         presets: bool = typer.Option(True, "--presets/--no-presets",

@@ -20,11 +20,16 @@ from eval.metrics.flatten import metrics_to_dict
 from eval.metrics.quality import MapQuality, map_quality
 from eval.metrics.stats import Histogram, Stats, spatial_order, subsample_indices
 from eval.metrics.trajectory import (
-    ApeResult, RpeResult, TrajectoryErrors, ape, match_poses, rpe, trajectory_errors, umeyama_alignment,
+    ApeResult,
+    RpeResult,
+    TrajectoryErrors,
+    ape,
+    match_poses,
+    rpe,
+    trajectory_errors,
+    umeyama_alignment,
 )
-from eval.metrics.truth import (
-    SurfaceDistances, TruthLookup, TruthPointErrors, surface_distances, truth_point_errors,
-)
+from eval.metrics.truth import SurfaceDistances, TruthLookup, TruthPointErrors, surface_distances, truth_point_errors
 
 __all__ = [
     "Stats",

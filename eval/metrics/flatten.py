@@ -13,7 +13,6 @@ from eval.metrics.stats import Stats
 from eval.metrics.trajectory import ApeResult, RpeResult, TrajectoryErrors
 from eval.metrics.truth import SurfaceDistances, TruthPointErrors
 
-
 _DEG = 180.0 / math.pi
 
 

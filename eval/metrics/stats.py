@@ -27,7 +27,7 @@ class Stats:
     std: float
 
     @staticmethod
-    def of(values: np.ndarray) -> "Stats":
+    def of(values: np.ndarray) -> Stats:
         v = np.asarray(values, dtype=float).ravel()
         v = v[np.isfinite(v)]
         if v.size == 0:
@@ -46,7 +46,7 @@ class Stats:
             std=float(v.std()),
         )
 
-    def scaled(self, factor: float) -> "Stats":
+    def scaled(self, factor: float) -> Stats:
         """The same statistics in another unit (e.g. rad -> deg)."""
         return Stats(
             self.n, *(getattr(self, k) * factor for k in ("min", "max", "mean", "median", "rmse", "p95", "p99", "std"))
@@ -61,7 +61,7 @@ class Histogram:
     counts: np.ndarray
 
     @staticmethod
-    def of(values: np.ndarray, bins: int = 64, upper: float | None = None) -> "Histogram":
+    def of(values: np.ndarray, bins: int = 64, upper: float | None = None) -> Histogram:
         v = np.asarray(values, dtype=float)
         v = v[np.isfinite(v)]
         hi = float(upper) if upper is not None else (float(v.max()) if v.size else 1.0)

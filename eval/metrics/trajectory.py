@@ -7,9 +7,10 @@ sensor frame). Angles are radians inside.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Literal, Mapping
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation

@@ -7,9 +7,10 @@ streams, counts) and ``config.json`` (the resolved options).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -116,8 +117,8 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
     report("write", 0.0)
     with atomic_output_dir(out, force) as tmp:
         if fmt == "uos":
-            from slam.io.uos import write_uos
             from slam.io.tum import write_tum
+            from slam.io.uos import write_uos
 
             write_uos(tmp, survey)
             write_tum(tmp / "trajectory.tum", survey.trajectory)

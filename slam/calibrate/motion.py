@@ -112,7 +112,7 @@ class Samples:
     def __len__(self) -> int:
         return len(self.t_s)
 
-    def subset(self, idx: np.ndarray) -> "Samples":
+    def subset(self, idx: np.ndarray) -> Samples:
         return Samples(self.y_m[idx], self.u[idx], self.t_s[idx], self.profile[idx], self.block[idx], self.block_s)
 
 

@@ -52,7 +52,7 @@ class State:
     time_s: float
     range_m: float
 
-    def copy(self) -> "State":
+    def copy(self) -> State:
         return State(self.R_D.copy(), self.t_D.copy(), float(self.time_s), float(self.range_m))
 
     def vector(self) -> np.ndarray:

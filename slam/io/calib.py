@@ -61,7 +61,7 @@ def _load(p: Path) -> object:
             return yaml.safe_load(text)
         except RecursionError:
             errors.append(f"{kind}: nested too deeply")
-        except Exception as e:  # noqa: BLE001 - json/yaml raise many exception types on bad input
+        except Exception as e:  # json/yaml raise many exception types on bad input
             msg = str(e).replace("\n", " ")
             errors.append(f"{kind}: {msg[:120]}")
     raise InputError(f"{p}: not valid {' or '.join(parsers).upper()} ({'; '.join(errors)})")

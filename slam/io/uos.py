@@ -151,7 +151,7 @@ def read_uos(in_dir: Path | str) -> list[tuple[np.ndarray, np.ndarray]]:
     if not scans:
         raise InputError(f"{d}: no scanNNN.3d files")
     out = []
-    for num, f in scans:
+    for _num, f in scans:
         pose_file = f.with_suffix(".pose")
         if not pose_file.exists():
             raise InputError(f"{f}: no matching {pose_file.name}")

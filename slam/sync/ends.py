@@ -106,7 +106,7 @@ class _End:
     sgn: float
 
     @classmethod
-    def of(cls, arm_t: np.ndarray, arm: StreamActivity, side: str) -> "_End":
+    def of(cls, arm_t: np.ndarray, arm: StreamActivity, side: str) -> _End:
         if side == "start":
             onset = arm.moving_s[0]
             i_ref = int(np.clip(np.searchsorted(arm_t, onset, side="right") - 1, 0, len(arm_t) - 1))

@@ -200,7 +200,7 @@ def _activity(sig: _Signal, min_standstill_s: float, n_blip: int, label: str, ne
         raise SyncError(
             f"only one standstill found in the {label} ({stamps[i0]:.3f} .. {stamps[i1]:.3f} s); the sync needs "
             f"one before and one after the motion; {SUGGEST}")
-    (a0, b0, i00, i01), (a1, b1, i10, i11) = cand[0], cand[-1]
+    (_a0, b0, i00, i01), (a1, _b1, i10, i11) = cand[0], cand[-1]
     # first motion: between pair b0 (still, sample b0+lag) and pair b0+1 (moving)
     k0, k1 = b0, b0 + 1
     t_on = _crossing(stamps[k0 + lag], s[k0], stamps[k1 + lag], s[k1]) if k1 < len(s) else stamps[k0 + lag]

@@ -160,7 +160,7 @@ class _Beams:
     block: np.ndarray
 
     @classmethod
-    def of(cls, profiles: Profiles, nidx: np.ndarray, stride: int, first: int, t0: float, block_s: float) -> "_Beams":
+    def of(cls, profiles: Profiles, nidx: np.ndarray, stride: int, first: int, t0: float, block_s: float) -> _Beams:
         """Every ``stride``-th beam from ``first`` of the profiles ``nidx``."""
         P = profiles
         b = np.arange(first, P.n_beams, stride)

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 
-import _eval_synth as S
 from eval import evaluation as E
 from eval.cli import main
 from slam.errors import InputError
@@ -15,6 +14,8 @@ from slam.io.outdir import write_json
 from slam.io.ply import write_truth_points
 from slam.io.survey_io import write_survey
 from slam.io.tum import write_tum
+
+import _eval_synth as S
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-import _eval_synth as S
 from eval import metrics as M
 from eval import report as R
 from slam.errors import InputError
+
+import _eval_synth as S
 
 
 def test_rasterize_nearest_point_wins_and_culling():

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-import _eval_synth as S
 from eval import metrics as M
 from eval import viz as V
 from slam import se3
 from slam.types import JointStream
+
+import _eval_synth as S
 
 
 class _TwoLinkArm:

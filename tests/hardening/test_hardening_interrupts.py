@@ -93,7 +93,6 @@ def test_an_exception_while_writing_a_cloud_leaves_nothing(tmp_path, monkeypatch
 
 def test_an_exception_in_a_run_stage_keeps_the_finished_stages_and_a_rerun_resumes(tmp_path, monkeypatch):
     import slam.io.survey_io as survey_io
-
     from eval.run import run_pipeline
     from eval.runspec import parse_spec
 

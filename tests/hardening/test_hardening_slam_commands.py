@@ -3,8 +3,15 @@ naming the file / option, exit 2, no output folder; unbroken, the same folders w
 
 import pytest
 
-from _hardening_common import (SURVEY_BREAKS, assert_nothing_written, break_survey, cli, one_line_error, slug,
-                               write_good_survey)
+from _hardening_common import (
+    SURVEY_BREAKS,
+    assert_nothing_written,
+    break_survey,
+    cli,
+    one_line_error,
+    slug,
+    write_good_survey,
+)
 
 COMMANDS = {
     "distort": lambda inp, out: cli("distort", inp, "--out", out, "--linear", "x:0.1"),

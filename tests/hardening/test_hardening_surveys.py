@@ -8,8 +8,16 @@ import pytest
 from slam.io.ply import write_truth_points
 from slam.io.tum import write_tum
 
-from _hardening_common import (SURVEY_BREAKS, assert_nothing_written, break_survey, cli, one_line_error, slug,
-                               synthetic_survey, write_good_survey)
+from _hardening_common import (
+    SURVEY_BREAKS,
+    assert_nothing_written,
+    break_survey,
+    cli,
+    one_line_error,
+    slug,
+    synthetic_survey,
+    write_good_survey,
+)
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,7 @@ def _same_geometry(m: trimesh.Trimesh, ref: trimesh.Trimesh) -> None:
     np.testing.assert_allclose(m.bounds, ref.bounds, atol=1e-6)
     np.testing.assert_allclose(m.area, ref.area, rtol=1e-6)
     # every triangle of the file is a triangle of the reference (vertex order may change)
-    key = lambda mm: np.sort(np.round(mm.triangles.reshape(len(mm.faces), -1), 5), axis=0)  # noqa: E731
+    key = lambda mm: np.sort(np.round(mm.triangles.reshape(len(mm.faces), -1), 5), axis=0)
     np.testing.assert_allclose(key(m), key(ref), atol=1e-5)
 
 

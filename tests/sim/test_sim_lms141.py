@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 import trimesh
-from _sim_lms141_oracle import distance_to_mesh, first_hit_bruteforce, point_triangle_distance
 
 from scenes import Scene, laboratory
 from sim import lms141 as L
 from sim.lms141 import Lms141Model, NoiseConfig, RayCaster, ScannerError
 
+from _sim_lms141_oracle import distance_to_mesh, first_hit_bruteforce, point_triangle_distance
 
 # --- helpers ----------------------------------------------------------------------------------
 

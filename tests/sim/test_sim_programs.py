@@ -3,8 +3,14 @@
 import numpy as np
 import pytest
 
-from sim.programs import (PROFILE_RATE_HZ, ProgramError, expected_moving_profiles, plan,
-                          program_from_name, smooth_progress)
+from sim.programs import (
+    PROFILE_RATE_HZ,
+    ProgramError,
+    expected_moving_profiles,
+    plan,
+    program_from_name,
+    smooth_progress,
+)
 from slam import se3
 
 PAPER_COUNTS = {"circle": 15194, "multiline": 12321, "x": 8400}

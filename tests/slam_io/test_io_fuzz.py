@@ -116,7 +116,7 @@ def test_fuzz_ros2_files(m, q):
 @pytest.mark.parametrize("kind", ["tum", "ply", "yaml", "bag", ".mcap", ".db3"])
 def test_seeds_are_valid(kind):
     # the fuzzers start from files that read fine
-    rr = lambda p: read_recording(p, robot="kr16", T_flange_sensor=np.eye(4))  # noqa: E731
+    rr = lambda p: read_recording(p, robot="kr16", T_flange_sensor=np.eye(4))
     fn = {"tum": read_tum, "ply": read_cloud, "yaml": read_calibration, "bag": rr, ".mcap": rr, ".db3": rr}[kind]
     p = _TMP / f"ok.{kind.lstrip('.')}"
     p.write_bytes(SEEDS[kind])

@@ -9,8 +9,11 @@ from scipy.spatial.transform import Rotation
 from slam import se3
 from slam.types import Survey
 
+_W = np.array([2.0, -0.5, 0.3])  # the twist of _screw: angular, rad/s, and linear, m/s
+_V = np.array([0.4, 0.1, -0.2])
 
-def _screw(t, w=np.array([2.0, -0.5, 0.3]), v=np.array([0.4, 0.1, -0.2])):
+
+def _screw(t, w=_W, v=_V):
     """Exact poses of a constant-twist motion through 540 degrees (crosses the q / -q border)."""
     R = Rotation.from_rotvec(np.outer(t, w)).as_matrix()
     p = np.outer(t, v) + 0.3 * np.sin(np.outer(t, [1.0, 2.0, 3.0]))

@@ -5,13 +5,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from sync_synth import ANGLES, BEAM_DT, EPOCH, B, Motion, make_joints, make_profiles, smooth_u, toy_fk
 
 from robots import load_arm
 from slam import se3
 from slam.assemble import AssembleOptions, assemble
 from slam.errors import InputError, SyncError
 from slam.types import JointStream, PoseStream, Profiles, Recording
-from sync_synth import ANGLES, B, BEAM_DT, EPOCH, Motion, make_joints, make_profiles, smooth_u, toy_fk
 
 MOTION = Motion()
 T_FS = se3.make_T(se3.rot_x(0.3) @ se3.rot_z(-0.2), [0.09, 0.01, -0.02])  # a mount that is not identity

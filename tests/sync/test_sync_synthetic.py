@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
+from sync_synth import EPOCH, Motion, make_joints, make_profiles, toy_fk
 
 from slam.errors import SyncError
 from slam.sync import SyncOptions, detect_arm_activity, detect_laser_activity, laser_change, synchronise
-from sync_synth import EPOCH, Motion, make_joints, make_profiles, toy_fk
 
 MOTION = Motion()
 

@@ -13,15 +13,7 @@ file, the topic and the message index.
 """
 
 from slam.io.bag.accumulate import match_joint_names
-from slam.io.bag.messages import (
-    JOINT_TYPE,
-    LASER_TYPE,
-    POSE_TYPE,
-    POSE_TYPES,
-    SCAN_TIME_S,
-    TF_TYPE,
-    TRANSFORM_TYPE,
-)
+from slam.io.bag.messages import JOINT_TYPE, LASER_TYPE, POSE_TYPE, POSE_TYPES, SCAN_TIME_S, TF_TYPE, TRANSFORM_TYPE
 from slam.io.bag.read import KR16_JOINTS, read_recording
 from slam.io.bag.repair import MAX_DROP_FRACTION
 from slam.io.bag.stamps import sec_nsec_to_stamps, stamps_to_ns, stamps_to_sec_nsec

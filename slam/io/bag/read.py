@@ -225,14 +225,14 @@ def _open(src: Source) -> Iterator[Any]:
         reader.open()
     except CtbenchError:
         raise
-    except Exception as e:  # noqa: BLE001 - rosbags raises many types on damaged files
+    except Exception as e:  # rosbags raises many types on damaged files
         raise InputError(f"{src.bag}: cannot open the bag: {_explain_reader_error(e)}") from None
     try:
         yield reader
     finally:
         try:
             reader.close()
-        except Exception:  # noqa: BLE001
+        except Exception:
             pass
 
 
@@ -244,11 +244,11 @@ class _Index:
     conns: list
 
     @classmethod
-    def of(cls, reader, bagname: str) -> "_Index":
+    def of(cls, reader, bagname: str) -> _Index:
         try:
             topics = {name: (info.msgtype, int(info.msgcount)) for name, info in reader.topics.items()}
             conns = list(reader.connections)
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise InputError(f"{bagname}: cannot read the bag's index: {_explain_reader_error(e)}") from None
         return cls(topics, conns)
 
@@ -358,7 +358,7 @@ def _iterate(reader, conns: list, bagname: str, total: int, progress: Progress |
             item = next(it)
         except StopIteration:
             break
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             raise InputError(f"{bagname}: message {done} of the selected topics: cannot read it: "
                              f"{_explain_reader_error(e)}") from None
         conn, _t, raw = item
@@ -377,7 +377,7 @@ def _add(reader, conn, raw: bytes, sel: Topics, scan: ScanAcc, arm: JointAcc | P
         acc.add(reader.deserialize(raw, conn.msgtype), where, conn.msgtype)
     except CtbenchError:
         raise
-    except Exception as e:  # noqa: BLE001 - damaged message bytes or definitions
+    except Exception as e:  # damaged message bytes or definitions
         raise InputError(f"{where}: cannot decode {conn.msgtype}: {_short(e)}") from None
 
 
