@@ -2,8 +2,9 @@
 distortion specs, SLAM parameters. On random and mutated input they either return or raise the
 project's own error (CtbenchError: InputError, ProgramError, ...), never anything else.
 
-(The bag, TUM, PLY and calibration readers are fuzzed in tests/slam_io/test_io_fuzz.py.) 60 examples
-each by default; HFUZZ_N=2000 for a deeper local run."""
+(The bag, TUM, PLY and calibration readers are fuzzed in tests/slam_io/test_io_fuzz.py.) The number of
+examples comes from the hypothesis profile (tests/conftest.py): 60 each by default; ``make fuzz`` runs the
+``fuzz`` profile."""
 
 import json
 import math
@@ -17,8 +18,13 @@ from hypothesis import strategies as st
 
 from robots.errors import CtbenchError
 
-FUZZ = settings(max_examples=int(__import__("os").environ.get("HFUZZ_N", 60)), deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+def FUZZ(test):
+    """A property test of a parser: the loaded profile's number of examples, marked ``fuzz``."""
+    return pytest.mark.fuzz(settings(deadline=None, derandomize=True,
+                                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])(test))
+
+
 _TMP = Path(tempfile.mkdtemp(prefix="ctbench-hfuzz-"))
 
 scalars = (st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True)

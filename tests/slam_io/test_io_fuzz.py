@@ -17,8 +17,15 @@ from slam.types import Trajectory
 
 from _slam_io_data import joints, poses, profiles, random_T
 
-FUZZ = settings(max_examples=60, deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_SETTINGS = dict(deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+
+def FUZZ(test):
+    """A property test of a reader: the loaded profile's number of examples (tests/conftest.py), marked
+    ``fuzz`` (``make fuzz`` runs these)."""
+    return pytest.mark.fuzz(settings(**_SETTINGS)(test))
+
+
 _TMP = Path(tempfile.mkdtemp(prefix="ctbench-fuzz-"))
 
 
@@ -105,8 +112,8 @@ def test_fuzz_bag(data):
     _run(lambda p: read_recording(p, robot="kr16", T_flange_sensor=np.eye(4)), "f.bag", data)
 
 
-@settings(max_examples=30, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@pytest.mark.fuzz
+@settings(max_examples=max(1, settings.default.max_examples // 2), **_SETTINGS)  # two files per example
 @given(mutated(".mcap"), mutated(".db3"))
 def test_fuzz_ros2_files(m, q):
     for name, data in (("f.mcap", m), ("f.db3", q)):
