@@ -163,12 +163,12 @@ def test_a_run_with_a_bad_later_option_starts_no_stage(tmp_path):
 
 def test_unexpected_failures_are_one_line_too(tmp_path, monkeypatch):
     # a bug (not a bad input) still ends with one line and exit 3; --debug lets it through
-    import eval.commands.cloud as cloud_cmd
+    import eval.stages.cloud as cloud_stage
 
     def boom(*a, **k):
         raise ZeroDivisionError("float division by zero")
 
-    monkeypatch.setattr(cloud_cmd, "build_options", boom)
+    monkeypatch.setattr(cloud_stage, "build_options", boom)
     r = cli("cloud", tmp_path, "--out", tmp_path / "o")
     assert r.rc == 3 and r.err_lines == [
         "ctbench: internal error: ZeroDivisionError: float division by zero (run with --debug for the traceback)"]
@@ -196,3 +196,14 @@ def test_an_output_that_is_a_file_is_named(tmp_path, cmd):
         line = one_line_error(cli(cmd, *args, "--out", out, *force), str(out))
         assert "exists" in line
     assert out.read_text() == "not a folder"
+
+
+def test_a_command_module_that_does_not_import_is_a_loud_error():
+    # a broken command must stop `ctbench` with the import error, not leave its subcommand out
+    import subprocess
+    import sys
+
+    code = "import sys; sys.modules['eval.commands.table'] = None; import eval.cli"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "eval.commands.table" in r.stderr and "ModuleNotFoundError" in r.stderr
