@@ -271,10 +271,10 @@ def _speed_lines(names: list[str], results: dict[tuple[str, str], dict]) -> list
 
 def _scaling(work: Path) -> None:
     """The default on the first 2k / 4k / 8k / all profiles of Multiline, linear x drift."""
+    from eval.distort import distort, parse_distortion
     from slam.ctslam import correct
     from slam.io.survey_io import read_survey
     from slam.types import Survey
-    from eval.distort import distort, parse_distortion
 
     _, cl = prepare(work, "multiline")
     full = read_survey(cl)

@@ -36,8 +36,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -46,13 +47,30 @@ from slam import se3
 from slam.arrays import true_runs
 from slam.ctslam import geometry as geo
 from slam.ctslam.lum import _ranges, register_metascans
-from slam.ctslam.normals import estimate_normals
 from slam.ctslam.metascans import build_metascans, metascan_windows, spread_corrections
-from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, per_profile_subset, reduce_points,
-                               profile_tangents, query_past_by_orientation, world_points)
+from slam.ctslam.normals import estimate_normals
+from slam.ctslam.pairs import (
+    PointSet,
+    TimeForest,
+    block_voxel_subset,
+    per_profile_subset,
+    profile_tangents,
+    query_past_by_orientation,
+    reduce_points,
+    world_points,
+)
 from slam.ctslam.params import SlamParams
-from slam.ctslam.semirigid import (KnotMap, SystemParts, assemble, data_terms, input_jumps, range_offset_terms,
-                                   smoothness_terms, solve_system, accel_terms)
+from slam.ctslam.semirigid import (
+    KnotMap,
+    SystemParts,
+    accel_terms,
+    assemble,
+    data_terms,
+    input_jumps,
+    range_offset_terms,
+    smoothness_terms,
+    solve_system,
+)
 from slam.errors import SlamError
 from slam.types import Survey, Trajectory
 

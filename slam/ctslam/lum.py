@@ -237,7 +237,7 @@ def sequential_pass(scans: list[Metascan], E: np.ndarray, td: float, d_max: floa
             tree = cKDTree(txyz_all, leafsize=16, balanced_tree=False, compact_nodes=False)
             qidx = _query_indices(len(scans[a].xyz), n_query)
             status = "converged"
-            for it in range(iterations):
+            for _ in range(iterations):
                 q = scans[a].xyz[qidx]
                 qi, ti, dd = _pairs(tree, q, d_max, workers)
                 if tnrm_all is not None and normal_cos > 0 and len(qi):

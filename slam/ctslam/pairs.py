@@ -45,7 +45,7 @@ class PointSet:
     def __len__(self) -> int:
         return len(self.profile)
 
-    def subset(self, idx: np.ndarray) -> "PointSet":
+    def subset(self, idx: np.ndarray) -> PointSet:
         return PointSet(self.xyz_sensor_m[idx], self.profile[idx], self.alpha[idx], self.t_s[idx], self.beam[idx])
 
 

@@ -196,7 +196,7 @@ class PriorOptions(_Options):
     acc_min_rad: float = Field(1e-5, gt=0, description="... rad/s^1.5")
 
     @model_validator(mode="after")
-    def _check(self) -> "PriorOptions":
+    def _check(self) -> PriorOptions:
         if (self.acc_sigma_m > 0) != (self.acc_sigma_rad > 0):
             raise ValueError("acc_sigma_m and acc_sigma_rad switch the second-order prior on together: give both > 0 "
                              "(or both 0: off)")
@@ -256,7 +256,7 @@ class SlamParams(_Options):
     seed: int = Field(0, description="seed of the random choices (trace probes); runs are deterministic")
 
     @model_validator(mode="after")
-    def _check(self) -> "SlamParams":
+    def _check(self) -> SlamParams:
         m = self.metascans
         if m.l < m.k:
             raise ValueError(f"metascans.l={m.l} < metascans.k={m.k}: metascans of l profiles every k profiles leave "
@@ -275,7 +275,7 @@ class SlamParams(_Options):
         if self.metascans.l > n_profiles:
             raise SlamError(f"metascans.l={self.metascans.l} is larger than the trajectory ({n_profiles} profiles)")
 
-    def with_overrides(self, overrides: dict) -> "SlamParams":
+    def with_overrides(self, overrides: dict) -> SlamParams:
         """A copy with dotted-key overrides ``{"pairs.td_s": 1.0, "metascans.k": 100}`` (or nested
         dicts); raises ``pydantic.ValidationError`` naming the key."""
         data = self.model_dump()

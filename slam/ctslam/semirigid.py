@@ -548,7 +548,7 @@ class KnotMap:
     per_knot: float
 
     @classmethod
-    def build(cls, stamps_s: np.ndarray, knot_s: float) -> "KnotMap":
+    def build(cls, stamps_s: np.ndarray, knot_s: float) -> KnotMap:
         t = np.asarray(stamps_s, dtype=float) - float(stamps_s[0])
         N = len(t)
         K = max(2, int(np.ceil(t[-1] / knot_s - 1e-9)) + 1)

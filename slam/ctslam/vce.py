@@ -56,7 +56,7 @@ class PriorJacobians:
     cut: np.ndarray
 
     @classmethod
-    def at(cls, T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, cut: np.ndarray | None) -> "PriorJacobians":
+    def at(cls, T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, cut: np.ndarray | None) -> PriorJacobians:
         r, Jn, Jp, dt = _links(T, T0, stamps_s)
         a, b = 1.0 / dt[:-1], 1.0 / dt[1:]
         s2 = r[1:] * b[:, None] - r[:-1] * a[:, None]

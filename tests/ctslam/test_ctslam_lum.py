@@ -5,18 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.ctslam import geometry as geo
-from slam.ctslam.lum import EdgeSet, edge_statistics, lum_iteration, register_metascans, solve_graph, _move
-from slam.ctslam.params import SlamParams
-from slam.ctslam.metascans import Metascan, metascan_windows, spread_corrections
 from slam import se3
+from slam.ctslam import geometry as geo
+from slam.ctslam.lum import EdgeSet, _move, edge_statistics, lum_iteration, register_metascans, solve_graph
+from slam.ctslam.metascans import Metascan, metascan_windows, spread_corrections
+from slam.ctslam.params import SlamParams
 
 
 def _box_points(rng, n=4000):
     """Points on the inside of a 6 x 5 x 3 m box with two inner boxes (planes in all directions)."""
     pts, nrm = [], []
     for axis in range(3):
-        for side, val in ((0, 0.0), (1, [6.0, 5.0, 3.0][axis])):
+        for _side, val in ((0, 0.0), (1, [6.0, 5.0, 3.0][axis])):
             p = rng.uniform([0, 0, 0], [6, 5, 3], (n // 6, 3))
             p[:, axis] = val
             nn = np.zeros((len(p), 3))
@@ -40,7 +40,7 @@ def _moved_pair(seed: int, t_b: float):
 @pytest.mark.parametrize("metric", ["point", "plane"])
 def test_two_metascans_known_motion(metric):
     scans, P = _moved_pair(0, 100.0)  # metascan b = the same surfaces seen after a small rigid motion
-    for it in range(8):
+    for _ in range(8):
         edges, _ = lum_iteration(scans, td=4.0, d_max=0.25, n_query=len(P), min_pairs=10, workers=1, metric=metric)
         assert len(edges.ab) == 1
         d = solve_graph(2, edges)

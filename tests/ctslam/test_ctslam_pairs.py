@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from slam import se3
-from slam.ctslam.pairs import (PointSet, TimeForest, block_voxel_subset, nearest_with_time, per_profile_subset,
-                               profile_tangents, query_past_by_orientation, reduce_points, world_points)
+from slam.ctslam.pairs import (
+    PointSet,
+    TimeForest,
+    block_voxel_subset,
+    nearest_with_time,
+    per_profile_subset,
+    profile_tangents,
+    query_past_by_orientation,
+    reduce_points,
+    world_points,
+)
 from slam.types import Profiles, Survey, Trajectory
-from scipy.spatial import cKDTree
 
 
 def _brute_past(x, t, q, qt, td, d_max):

@@ -7,8 +7,7 @@ import pytest
 from pydantic import ValidationError
 
 from eval.cli import main
-from eval.commands.correct import build_params
-from slam import se3
+from eval.stages.correct import build_params
 from slam.ctslam import SlamParams, correct, load_preset, preset_names
 from slam.errors import InputError, SlamError
 from slam.io.survey_io import write_survey

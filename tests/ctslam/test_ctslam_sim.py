@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from eval.cli import main
-from eval.commands.simulate import build_sim_config
 from eval.distort import DistortionSpec, distort
+from eval.stages.simulate import build_sim_config
 from sim.simulate import simulate
 from slam import se3
 from slam.assemble import AssembleOptions, assemble

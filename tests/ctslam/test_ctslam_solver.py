@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from slam import se3
 from slam.ctslam import geometry as geo
-from slam.ctslam.semirigid import (BandPreconditioner, SystemParts, TwoLevelPreconditioner, accel_terms, assemble,
-                                   data_terms, smoothness_terms, solve_system)
+from slam.ctslam.semirigid import (
+    BandPreconditioner,
+    SystemParts,
+    TwoLevelPreconditioner,
+    accel_terms,
+    assemble,
+    data_terms,
+    smoothness_terms,
+    solve_system,
+)
 
 
 def _banded_dense(diag, sub, sub2=None):
@@ -58,7 +65,6 @@ def _system(N=120, P=3000, seed=0, accel=None, traj=None):
 def test_assembled_matrix_matches_the_blocks():
     A, b, parts = _system(N=8, P=40)
     Ad = A.toarray()
-    N = 8
     dense = _banded_dense(parts.diag, parts.sub)
     for (i, j), H in zip(parts.off_ij, parts.off_H):
         dense[6 * i:6 * i + 6, 6 * j:6 * j + 6] -= H
