@@ -44,10 +44,24 @@ PYTHON = str(ROOT / ".venv" / "bin" / "python")
 
 COMPONENTS = ("x", "y", "z", "roll", "pitch", "yaw", "time", "range")
 #: display unit factor from m / rad / s and the bound of the issue in that unit
-SHOW = {"x": (1e3, 1.0), "y": (1e3, 1.0), "z": (1e3, 1.0), "roll": (180 / math.pi, 0.05),
-        "pitch": (180 / math.pi, 0.05), "yaw": (180 / math.pi, 0.05), "time": (1e3, 0.5), "range": (1e3, 1.0)}
-SINGLE = {"dx": (0.02, 0, 0, 0, 0, 0), "dy": (0, 0.02, 0, 0, 0, 0), "dz": (0, 0, 0.02, 0, 0, 0),
-          "droll": (0, 0, 0, 2, 0, 0), "dpitch": (0, 0, 0, 0, 2, 0), "dyaw": (0, 0, 0, 0, 0, 2)}
+SHOW = {
+    "x": (1e3, 1.0),
+    "y": (1e3, 1.0),
+    "z": (1e3, 1.0),
+    "roll": (180 / math.pi, 0.05),
+    "pitch": (180 / math.pi, 0.05),
+    "yaw": (180 / math.pi, 0.05),
+    "time": (1e3, 0.5),
+    "range": (1e3, 1.0),
+}
+SINGLE = {
+    "dx": (0.02, 0, 0, 0, 0, 0),
+    "dy": (0, 0.02, 0, 0, 0, 0),
+    "dz": (0, 0, 0.02, 0, 0, 0),
+    "droll": (0, 0, 0, 2, 0, 0),
+    "dpitch": (0, 0, 0, 0, 2, 0),
+    "dyaw": (0, 0, 0, 0, 0, 2),
+}
 ROWS = (*SINGLE, "comb1", "comb2", "comb3")
 PROGRAM_ID = {"circle": 1, "multiline": 2, "x": 3}
 
@@ -59,24 +73,49 @@ def row_config(program: str, seed: int, row: str) -> dict:
     if row in SINGLE:
         err = SINGLE[row]
     else:
-        err = tuple(float(v) for v in np.round(np.concatenate([rng.uniform(-0.03, 0.03, 3),
-                                                               rng.uniform(-3.0, 3.0, 3)]), 5))
+        err = tuple(
+            float(v) for v in np.round(np.concatenate([rng.uniform(-0.03, 0.03, 3), rng.uniform(-3.0, 3.0, 3)]), 5)
+        )
     return {"program": program, "seed": seed, "row": row, "calib_error": list(err), "rsi_delay_ms": delay}
 
 
 def simulate(cfg: dict, folder: Path, time_scale: float) -> None:
-    want = {"calib_error": cfg["calib_error"], "seed": cfg["seed"], "time_scale": time_scale,
-            "delay_s": cfg["rsi_delay_ms"] / 1e3}
+    want = {
+        "calib_error": cfg["calib_error"],
+        "seed": cfg["seed"],
+        "time_scale": time_scale,
+        "delay_s": cfg["rsi_delay_ms"] / 1e3,
+    }
     ds = folder / "dataset.json"
     if ds.exists():
         d = json.loads(ds.read_text())
-        have = {"calib_error": d["config"]["calib_error"], "seed": d["seed"], "time_scale": d["config"]["time_scale"],
-                "delay_s": d["config"]["clocks"]["rsi_delay_s"]}
+        have = {
+            "calib_error": d["config"]["calib_error"],
+            "seed": d["seed"],
+            "time_scale": d["config"]["time_scale"],
+            "delay_s": d["config"]["clocks"]["rsi_delay_s"],
+        }
         if have == want and d["config"]["program"]["standstill_s"] == 0.3:
             return
-    cmd = [CTBENCH, "simulate", "--program", cfg["program"], "--seed", str(cfg["seed"]), "--out", str(folder),
-           "--calib-error", ",".join(f"{v:g}" for v in cfg["calib_error"]), "--rsi-delay-ms", f"{cfg['rsi_delay_ms']:g}",
-           "--param", "standstill_s=0.3", "--time-scale", f"{time_scale:g}", "--force"]
+    cmd = [
+        CTBENCH,
+        "simulate",
+        "--program",
+        cfg["program"],
+        "--seed",
+        str(cfg["seed"]),
+        "--out",
+        str(folder),
+        "--calib-error",
+        ",".join(f"{v:g}" for v in cfg["calib_error"]),
+        "--rsi-delay-ms",
+        f"{cfg['rsi_delay_ms']:g}",
+        "--param",
+        "standstill_s=0.3",
+        "--time-scale",
+        f"{time_scale:g}",
+        "--force",
+    ]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
 
 
@@ -97,11 +136,22 @@ def one(folder: str, out: str, params: list[str]) -> None:
     wall = time.perf_counter() - t0
     res = run.result
     est = np.concatenate([res.mount_error, [res.time_offset_s, res.range_offset_m]])
-    print(json.dumps({"wall_s": wall, "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
-                      "estimate": est.tolist(), "sigma": [res.sigma.get(c) for c in COMPONENTS],
-                      "determined": [res.determined.get(c, False) for c in COMPONENTS],
-                      "converged": res.converged, "timings_s": res.timings_s, "warnings": list(res.warnings),
-                      "map_before": run.quality_before, "map_after": run.quality_after}))
+    print(
+        json.dumps(
+            {
+                "wall_s": wall,
+                "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+                "estimate": est.tolist(),
+                "sigma": [res.sigma.get(c) for c in COMPONENTS],
+                "determined": [res.determined.get(c, False) for c in COMPONENTS],
+                "converged": res.converged,
+                "timings_s": res.timings_s,
+                "warnings": list(res.warnings),
+                "map_before": run.quality_before,
+                "map_after": run.quality_after,
+            }
+        )
+    )
 
 
 def fmt_row(r: dict) -> str:
@@ -116,15 +166,20 @@ def fmt_row(r: dict) -> str:
         flag = "" if abs(e) <= bound else " MISSED"
         cells.append(f"{e:+.3f} ({z:.1f}σ){flag}")
     inj = ",".join(f"{v:g}" for v in r["calib_error"])
-    return (f"| {r['program']} | {r['seed']} | {r['row']} | {inj} | {r['rsi_delay_ms']:.1f} | " + " | ".join(cells)
-            + f" | {r['wall_s']:.0f} | {r['peak_gb']:.2f} |")
+    return (
+        f"| {r['program']} | {r['seed']} | {r['row']} | {inj} | {r['rsi_delay_ms']:.1f} | "
+        + " | ".join(cells)
+        + f" | {r['wall_s']:.0f} | {r['peak_gb']:.2f} |"
+    )
 
 
 def summary(rows: list[dict]) -> list[str]:
     """The README's table: per program, the largest error of each component over the rows (its
     bound beside), how many errors lie within 3 sigma, wall time and peak memory."""
-    head = ("| program | rows | x (mm) | y (mm) | z (mm) | roll (°) | pitch (°) | yaw (°) | time (ms) | range (mm) "
-            "| within 3σ | RMS error/σ | wall (s) | peak (GB) |")
+    head = (
+        "| program | rows | x (mm) | y (mm) | z (mm) | roll (°) | pitch (°) | yaw (°) | time (ms) | range (mm) "
+        "| within 3σ | RMS error/σ | wall (s) | peak (GB) |"
+    )
     out = [head, "|" + "---|" * 14]
     bounds = "| bound | | " + " | ".join(f"{SHOW[c][1]:g}" for c in COMPONENTS) + " | | | 120 | 3 |"
     for prog in sorted({r["program"] for r in rows}):
@@ -142,9 +197,12 @@ def summary(rows: list[dict]) -> list[str]:
             cells.append(cell + (f" ({nd} rows n.d.)" if nd else ""))
         zs = np.abs(zs)
         walls = [r["wall_s"] for r in rs]
-        out.append(f"| {prog} | {len(rs)} | " + " | ".join(cells)
-                   + f" | {int(np.sum(zs <= 3))} of {len(zs)} | {np.sqrt(np.mean(zs ** 2)):.2f}"
-                   + f" | {min(walls):.0f}-{max(walls):.0f} | {max(r['peak_gb'] for r in rs):.2f} |")
+        out.append(
+            f"| {prog} | {len(rs)} | "
+            + " | ".join(cells)
+            + f" | {int(np.sum(zs <= 3))} of {len(zs)} | {np.sqrt(np.mean(zs**2)):.2f}"
+            + f" | {min(walls):.0f}-{max(walls):.0f} | {max(r['peak_gb'] for r in rs):.2f} |"
+        )
     return out + [bounds]
 
 
@@ -168,8 +226,10 @@ def main() -> int:
     out = Path(a.out) if a.out else work / "calibrate_rows.json"
     done = json.loads(out.read_text()) if out.exists() else []
     rows: list[dict] = []
-    print("| program | seed | row | injected (m, deg) | delay (ms) | x (mm) | y (mm) | z (mm) | roll (°) | pitch (°) "
-          "| yaw (°) | time (ms) | range (mm) | wall (s) | peak (GB) |")
+    print(
+        "| program | seed | row | injected (m, deg) | delay (ms) | x (mm) | y (mm) | z (mm) | roll (°) | pitch (°) "
+        "| yaw (°) | time (ms) | range (mm) | wall (s) | peak (GB) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for prog in a.programs.split(","):
         for seed in (int(s) for s in a.seeds.split(",")):
@@ -184,10 +244,18 @@ def main() -> int:
                 folder = work / f"{prog}-s{seed}-{row}"
                 simulate(cfg, folder, a.time_scale)
                 cal = work / f"{prog}-s{seed}-{row}-cal"
-                p = subprocess.run([PYTHON, __file__, "--one", str(folder), str(cal), *sum((["--param", x] for x in a.param), [])],
-                                   check=True, capture_output=True, text=True)
-                r = {**cfg, "key": key, **json.loads(p.stdout.strip().splitlines()[-1]),
-                     "truth": truth_of(folder).tolist()}
+                p = subprocess.run(
+                    [PYTHON, __file__, "--one", str(folder), str(cal), *sum((["--param", x] for x in a.param), [])],
+                    check=True,
+                    capture_output=True,
+                    text=True,
+                )
+                r = {
+                    **cfg,
+                    "key": key,
+                    **json.loads(p.stdout.strip().splitlines()[-1]),
+                    "truth": truth_of(folder).tolist(),
+                }
                 rows.append(r)
                 done = [d for d in done if d.get("key") != key] + [r]
                 tmp = out.with_suffix(".tmp")
@@ -197,11 +265,15 @@ def main() -> int:
                 if not a.keep:
                     shutil.rmtree(folder, ignore_errors=True)
     print()
-    print("Error = estimate - truth in the unit of the column (sigma: the reported standard deviation; n.d.: not "
-          "determined by the motion, left at the initial value).")
+    print(
+        "Error = estimate - truth in the unit of the column (sigma: the reported standard deviation; n.d.: not "
+        "determined by the motion, left at the initial value)."
+    )
     print()
-    print("Largest |error| over the rows (determined components), errors within 3 sigma, wall time and peak "
-          "memory of each calibration (map quality included):")
+    print(
+        "Largest |error| over the rows (determined components), errors within 3 sigma, wall time and peak "
+        "memory of each calibration (map quality included):"
+    )
     print()
     for line in summary(rows):
         print(line)

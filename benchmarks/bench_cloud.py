@@ -98,8 +98,10 @@ def interpolator_figures(survey) -> None:
     P = survey.profiles
     n, b = np.nonzero(np.isfinite(P.ranges_m))
     tb = np.minimum(P.stamps_s[n] + b * P.beam_dt_s, st[-1])
-    loc = np.stack([np.cos(P.angles_rad[b]), np.sin(P.angles_rad[b]), np.zeros(len(b))], 1) * \
-        P.ranges_m[n, b].astype(float)[:, None]
+    loc = (
+        np.stack([np.cos(P.angles_rad[b]), np.sin(P.angles_rad[b]), np.zeros(len(b))], 1)
+        * P.ranges_m[n, b].astype(float)[:, None]
+    )
     rot = Rotation.from_matrix(T[:, :3, :3])
 
     def slerp_poses(t):
@@ -111,8 +113,10 @@ def interpolator_figures(survey) -> None:
         t = np.linspace(st[0], st[-1], m + 2)[1:-1]
         a, A = best_of(lambda t=t: se3.interpolate_poses(st, T, t))
         c, C = best_of(lambda t=t: slerp_poses(t))
-        print(f"    interpolate_poses at {m:6d} times: own {a * 1e3:8.2f} ms  Slerp {c * 1e3:8.2f} ms  "
-              f"ratio {c / a:5.2f}  max difference {np.abs(A - C).max():.1e}")
+        print(
+            f"    interpolate_poses at {m:6d} times: own {a * 1e3:8.2f} ms  Slerp {c * 1e3:8.2f} ms  "
+            f"ratio {c / a:5.2f}  max difference {np.abs(A - C).max():.1e}"
+        )
     ip = se3.PoseInterpolator(st, T)
 
     def own_rays():
@@ -121,9 +125,13 @@ def interpolator_figures(survey) -> None:
         return o + d
 
     a, A = best_of(own_rays)
-    c, C = best_of(lambda: Slerp(st, rot)(tb).apply(loc) + np.stack([np.interp(tb, st, T[:, i, 3]) for i in range(3)], 1))
-    print(f"    PoseInterpolator.rays, every beam: own {a:6.2f} s  Slerp {c:6.2f} s  ratio {c / a:5.2f}  "
-          f"max point difference {np.abs(A - C).max() * 1e3:.1e} mm")
+    c, C = best_of(
+        lambda: Slerp(st, rot)(tb).apply(loc) + np.stack([np.interp(tb, st, T[:, i, 3]) for i in range(3)], 1)
+    )
+    print(
+        f"    PoseInterpolator.rays, every beam: own {a:6.2f} s  Slerp {c:6.2f} s  ratio {c / a:5.2f}  "
+        f"max point difference {np.abs(A - C).max() * 1e3:.1e} mm"
+    )
     sp = se3.SplinePoseInterpolator(st, T)
 
     def own_spline():
@@ -136,9 +144,11 @@ def interpolator_figures(survey) -> None:
 
     a, A = best_of(own_spline)
     c, C = best_of(scipy_spline)
-    print(f"    SplinePoseInterpolator, every beam: own {a:6.2f} s  RotationSpline {c:6.2f} s  ratio {c / a:5.2f}  "
-          f"point difference max {np.linalg.norm(A - C, axis=1).max() * 1e3:.3f} mm, mean "
-          f"{np.linalg.norm(A - C, axis=1).mean() * 1e3:.4f} mm")
+    print(
+        f"    SplinePoseInterpolator, every beam: own {a:6.2f} s  RotationSpline {c:6.2f} s  ratio {c / a:5.2f}  "
+        f"point difference max {np.linalg.norm(A - C, axis=1).max() * 1e3:.3f} mm, mean "
+        f"{np.linalg.norm(A - C, axis=1).mean() * 1e3:.4f} mm"
+    )
 
 
 def kd_tree_rate(xyz: np.ndarray, n: int = 1_000_000) -> float:
@@ -147,7 +157,7 @@ def kd_tree_rate(xyz: np.ndarray, n: int = 1_000_000) -> float:
 
     rng = np.random.default_rng(0)
     idx = rng.permutation(len(xyz))
-    ref, q = xyz[idx[:n]], xyz[idx[n:2 * n]] + rng.normal(scale=0.005, size=(min(n, len(xyz) - n), 3))
+    ref, q = xyz[idx[:n]], xyz[idx[n : 2 * n]] + rng.normal(scale=0.005, size=(min(n, len(xyz) - n), 3))
     tree = cKDTree(ref)
     t, _ = best_of(lambda: tree.query(q, k=1, workers=-1), 3)
     return len(q) / t
@@ -175,8 +185,13 @@ def speed(dataset: Path, work: Path) -> None:
     qps = kd_tree_rate(xyz)
     marks: list[tuple[str, float, float, float]] = []
     t0, c0 = time.perf_counter(), time.process_time()
-    run = run_cloud(dataset, out, per_beam_poses=True, force=True,
-                    progress=lambda stage, f: marks.append((stage, f, time.perf_counter(), time.process_time())))
+    run = run_cloud(
+        dataset,
+        out,
+        per_beam_poses=True,
+        force=True,
+        progress=lambda stage, f: marks.append((stage, f, time.perf_counter(), time.process_time())),
+    )
     t_lib, c_lib = time.perf_counter() - t0, time.process_time() - c0
     read_end = max(m for m in marks if m[0] == "read")
     w0 = min((m for m in marks if m[0] == "write"), key=lambda m: m[2])
@@ -189,21 +204,29 @@ def speed(dataset: Path, work: Path) -> None:
     c_pts = time.process_time() - c1
     qps = 0.5 * (qps + kd_tree_rate(xyz))  # before and after: the load may change meanwhile
     load = os.getloadavg()
-    rows = [("read", read_end[2] - t0, read_end[3] - c0)] + [(k, v, cpu.get(k, float("nan"))) for k, v in tm.items()] + \
-        [("write (cloud points, PLY, TUM, JSON)", w1[2] - w0[2], w1[3] - w0[3]),
-         ("  of it: the cloud's points", t_pts, c_pts)]
-    print(f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall, CPU {user + system:.2f} s "
-          f"(user {user:.2f} + sys {system:.2f}; a fresh process, imports included; in this one {t_lib:.2f} s wall, "
-          f"{c_lib:.2f} s CPU), load average {load[0]:.1f} / {load[1]:.1f}")
-    print(f"kd-tree baseline: {qps / 1e6:.2f} M queries/s (cKDTree, all cores, 1 M points of the cloud); "
-          f"the command costs {t_cmd * qps / 1e6:.1f} M kd-tree queries "
-          f"({t_cmd * qps / 0.75e6:.1f} s at the idle machine's 0.75 M queries/s)")
+    rows = (
+        [("read", read_end[2] - t0, read_end[3] - c0)]
+        + [(k, v, cpu.get(k, float("nan"))) for k, v in tm.items()]
+        + [
+            ("write (cloud points, PLY, TUM, JSON)", w1[2] - w0[2], w1[3] - w0[3]),
+            ("  of it: the cloud's points", t_pts, c_pts),
+        ]
+    )
+    print(
+        f"ctbench cloud {dataset} --per-beam-poses: {t_cmd:.2f} s wall, CPU {user + system:.2f} s "
+        f"(user {user:.2f} + sys {system:.2f}; a fresh process, imports included; in this one {t_lib:.2f} s wall, "
+        f"{c_lib:.2f} s CPU), load average {load[0]:.1f} / {load[1]:.1f}"
+    )
+    print(
+        f"kd-tree baseline: {qps / 1e6:.2f} M queries/s (cKDTree, all cores, 1 M points of the cloud); "
+        f"the command costs {t_cmd * qps / 1e6:.1f} M kd-tree queries "
+        f"({t_cmd * qps / 0.75e6:.1f} s at the idle machine's 0.75 M queries/s)"
+    )
     print(f"  {'stage':40s} {'wall':>7s}    share  {'kd-tree':>8s}   {'CPU':>6s}")
     for name, sec, cs in rows:
         print(f"  {name:40s} {sec:7.2f} s  {sec / t_lib * 100:5.1f} %  {sec * qps / 1e6:6.2f} M  {cs:6.2f} s")
     s = run.result.sync
-    print(f"  sync: {s.rsi_delay_s * 1e3:.6f} ms +- {s.uncertainty_s * 1e3:.6f} ms ({s.method}), "
-          f"{run.n_points} points")
+    print(f"  sync: {s.rsi_delay_s * 1e3:.6f} ms +- {s.uncertainty_s * 1e3:.6f} ms ({s.method}), {run.n_points} points")
 
 
 def stats_mm(d: np.ndarray) -> str:
@@ -229,12 +252,23 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=None, help="dataset cache folder (default: a temporary one)")
     ap.add_argument("--sync-only", action="store_true", help="only the sync figures (skip the cloud statistics)")
-    ap.add_argument("--speed", type=Path, default=None, metavar="DATASET",
-                    help="only the time of `ctbench cloud DATASET --per-beam-poses` and its stages")
-    ap.add_argument("--interpolators", action="store_true",
-                    help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)")
-    ap.add_argument("--no-whole-motion", action="store_true",
-                    help="sync without the whole-motion refinement (the standstills, end and stop fits only)")
+    ap.add_argument(
+        "--speed",
+        type=Path,
+        default=None,
+        metavar="DATASET",
+        help="only the time of `ctbench cloud DATASET --per-beam-poses` and its stages",
+    )
+    ap.add_argument(
+        "--interpolators",
+        action="store_true",
+        help="only slam.se3's interpolators against scipy's Slerp / RotationSpline (first program)",
+    )
+    ap.add_argument(
+        "--no-whole-motion",
+        action="store_true",
+        help="sync without the whole-motion refinement (the standstills, end and stop fits only)",
+    )
     a = ap.parse_args()
     work = a.work or Path(tempfile.mkdtemp(prefix="bench_cloud_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -248,15 +282,20 @@ def main() -> None:
         print(f"{a.programs[0]} (noise {a.noise[0]}), --no-sync --per-beam-poses")
         interpolator_figures(assemble(read_recording(ds), AssembleOptions(no_sync=True, per_beam_poses=True)).survey)
         return
-    opts = AssembleOptions(per_beam_poses=True, sync=SyncOptions(whole=WholeMotionOptions(enabled=not a.no_whole_motion)))
+    opts = AssembleOptions(
+        per_beam_poses=True, sync=SyncOptions(whole=WholeMotionOptions(enabled=not a.no_whole_motion))
+    )
     for prog in a.programs:
         for noise in a.noise:
             ds, t_sim = get_dataset(work, prog, a.time_scale, noise, a.seed)
             t0 = time.perf_counter()
             rec = read_recording(ds)
             t_read = time.perf_counter() - t0
-            print(f"\n== {prog} (noise {noise}): {len(rec.profiles)} profiles, {len(rec.joints)} RSI samples"
-                  + (f", simulated in {t_sim:.0f} s" if t_sim else "") + f", read in {t_read:.1f} s")
+            print(
+                f"\n== {prog} (noise {noise}): {len(rec.profiles)} profiles, {len(rec.joints)} RSI samples"
+                + (f", simulated in {t_sim:.0f} s" if t_sim else "")
+                + f", read in {t_read:.1f} s"
+            )
             for dl in a.delays_ms:
                 js = rec.joints
                 r = replace(rec, joints=JointStream(js.stamps_s + dl / 1e3, js.q_rad, js.names))
@@ -267,11 +306,13 @@ def main() -> None:
                 err = (s.rsi_delay_s - dl / 1e3) * 1e3
                 e = s.estimates
                 sync_rows.append((prog, noise, dl, err, s.uncertainty_s * 1e3))
-                print(f"  delay {dl:6.1f} ms: estimate {s.rsi_delay_s * 1e3:8.3f} ms  error {err:+7.3f} ms  "
-                      f"(+- {s.uncertainty_s * 1e3:.3f}; start {(e.get('fit_start_s', np.nan) * 1e3 - dl):+.3f}, "
-                      f"end {(e.get('fit_end_s', np.nan) * 1e3 - dl):+.3f}, whole {(e.get('whole_s', np.nan) * 1e3 - dl):+.3f} "
-                      f"+- {e.get('whole_sigma_s', np.nan) * 1e3:.3f})  assemble {t_asm:.1f} s "
-                      f"[{', '.join(f'{k} {v:.2f}' for k, v in res.meta['timings_s'].items())}]")
+                print(
+                    f"  delay {dl:6.1f} ms: estimate {s.rsi_delay_s * 1e3:8.3f} ms  error {err:+7.3f} ms  "
+                    f"(+- {s.uncertainty_s * 1e3:.3f}; start {(e.get('fit_start_s', np.nan) * 1e3 - dl):+.3f}, "
+                    f"end {(e.get('fit_end_s', np.nan) * 1e3 - dl):+.3f}, whole {(e.get('whole_s', np.nan) * 1e3 - dl):+.3f} "
+                    f"+- {e.get('whole_sigma_s', np.nan) * 1e3:.3f})  assemble {t_asm:.1f} s "
+                    f"[{', '.join(f'{k} {v:.2f}' for k, v in res.meta['timings_s'].items())}]"
+                )
             if noise != "none" or a.sync_only:
                 continue
             truth = read_truth_points(ds / "truth" / "points.ply")
@@ -280,14 +321,21 @@ def main() -> None:
             sv = res.survey
             idx = sv.profiles.profile_id
             dp = np.linalg.norm(traj.positions_m[idx] - sv.trajectory.positions_m, axis=1)
-            ang = np.degrees(se3.rotation_angle(np.einsum("nji,njk->nik", traj.T_world_sensor[idx, :3, :3],
-                                                          sv.trajectory.T_world_sensor[:, :3, :3])))
+            ang = np.degrees(
+                se3.rotation_angle(
+                    np.einsum("nji,njk->nik", traj.T_world_sensor[idx, :3, :3], sv.trajectory.T_world_sensor[:, :3, :3])
+                )
+            )
             t0 = time.perf_counter()
             cl = sv.points_world()
             t_pts = time.perf_counter() - t0
-            print(f"  trajectory vs truth (no sync): position max {dp.max() * 1e3:.4f} mm, rotation max {ang.max():.5f} deg")
-            print(f"  cloud per-beam (quaternion spline) vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
-                  f"points_world {t_pts:.1f} s)")
+            print(
+                f"  trajectory vs truth (no sync): position max {dp.max() * 1e3:.4f} mm, rotation max {ang.max():.5f} deg"
+            )
+            print(
+                f"  cloud per-beam (quaternion spline) vs truth: {stats_mm(match(cl, truth))}  ({len(cl)} points, "
+                f"points_world {t_pts:.1f} s)"
+            )
             t0 = time.perf_counter()
             cc = cubic_cloud(sv)
             t_cub = time.perf_counter() - t0
@@ -308,9 +356,11 @@ def main() -> None:
             if rows:
                 errs = [abs(r[3]) for r in rows]
                 z = max(abs(r[3]) / max(r[4], 1e-9) for r in rows)
-                print(f"  {prog:10s} {noise:8s} max {max(errs):7.3f}  mean {np.mean(errs):7.3f}  "
-                      f"(uncertainty {min(r[4] for r in rows):.3f} .. {max(r[4] for r in rows):.3f}, "
-                      f"max |error| / uncertainty {z:.2f})  " + "  ".join(f"{r[2]:g}: {r[3]:+.3f}" for r in rows))
+                print(
+                    f"  {prog:10s} {noise:8s} max {max(errs):7.3f}  mean {np.mean(errs):7.3f}  "
+                    f"(uncertainty {min(r[4] for r in rows):.3f} .. {max(r[4] for r in rows):.3f}, "
+                    f"max |error| / uncertainty {z:.2f})  " + "  ".join(f"{r[2]:g}: {r[3]:+.3f}" for r in rows)
+                )
 
 
 if __name__ == "__main__":

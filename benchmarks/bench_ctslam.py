@@ -57,8 +57,9 @@ class Row:
 
 
 def _rw6(seed: int, metres: float = 0.5, degrees: float = 2.0) -> tuple[str, ...]:
-    return tuple(f"random-walk:{a}:{metres if a in 'xyz' else degrees}:{seed}"
-                 for a in ("x", "y", "z", "roll", "pitch", "yaw"))
+    return tuple(
+        f"random-walk:{a}:{metres if a in 'xyz' else degrees}:{seed}" for a in ("x", "y", "z", "roll", "pitch", "yaw")
+    )
 
 
 NONE_B = {"pos_max_m": 0.002}
@@ -70,19 +71,25 @@ def _rows() -> dict[str, Row]:
     rows: dict[str, Row] = {}
     for prog, lin_preset in (("multiline", "multiline"), ("circle", "circle")):
         rows[f"{prog}/none"] = Row(prog, (), lin_preset, NONE_B)
-        for d, name in (("linear:x:1.0", "linear-x-1m"), ("linear:z:1.0", "linear-z-1m"),
-                        ("linear:yaw:5", "linear-yaw-5deg")):
+        for d, name in (
+            ("linear:x:1.0", "linear-x-1m"),
+            ("linear:z:1.0", "linear-z-1m"),
+            ("linear:yaw:5", "linear-yaw-5deg"),
+        ):
             rows[f"{prog}/{name}"] = Row(prog, (d,), lin_preset, LIN_B)
     for prog, wns in (("multiline", (20, 40)), ("circle", (12.5,))):
         for wn in wns:
             preset = {20: "multiline-sine", 40: "multiline-sine40", 12.5: "circle-sine"}[wn]
             for axis, amp, unit in (("x", 0.2, "m"), ("z", 0.2, "m"), ("yaw", 2, "deg")):
-                rows[f"{prog}/sine-{axis}-{amp:g}{unit}-{wn:g}"] = Row(prog, (f"sine:{axis}:{amp}:{wn}",), preset, SINE_B)
+                rows[f"{prog}/sine-{axis}-{amp:g}{unit}-{wn:g}"] = Row(
+                    prog, (f"sine:{axis}:{amp}:{wn}",), preset, SINE_B
+                )
     rows["x/none"] = Row("x", (), "x-b", {})
     rows["x/linear-x-0.5m-b"] = Row("x", ("linear:x:0.5",), "x-b", {"pos_max_m": 0.01})
     # the paper's failure: two metascans that hardly overlap, almost no improvement, and the warning
-    rows["x/linear-x-0.5m-a-paper"] = Row("x", ("linear:x:0.5",), None, {"fails": 0.5}, params="x-a:paper",
-                                          expect_warning="linking them to the first")
+    rows["x/linear-x-0.5m-a-paper"] = Row(
+        "x", ("linear:x:0.5",), None, {"fails": 0.5}, params="x-a:paper", expect_warning="linking them to the first"
+    )
     for seed in (0, 1, 2):
         for prog in ("multiline", "circle", "x"):
             if seed:
@@ -106,12 +113,21 @@ def _rows() -> dict[str, Row]:
 ROWS = _rows()
 GROUPS = {
     "all": list(ROWS),
-    "table": [n for n, r in ROWS.items() if r.seed == 0 and "random-walk" not in n and not n.split("/")[1].startswith(
-        ("mix", "turning"))],
+    "table": [
+        n
+        for n, r in ROWS.items()
+        if r.seed == 0 and "random-walk" not in n and not n.split("/")[1].startswith(("mix", "turning"))
+    ],
     "random-walk": [n for n, r in ROWS.items() if "random-walk" in n or "none-seed" in n],
     "mixtures": [n for n in ROWS if n.split("/")[1].startswith(("mix", "turning"))],
-    "quick": ["multiline/none", "multiline/linear-x-1m", "multiline/sine-z-0.2m-40", "multiline/random-walk-seed0",
-              "circle/sine-x-0.2m-12.5", "x/linear-x-0.5m-b"],
+    "quick": [
+        "multiline/none",
+        "multiline/linear-x-1m",
+        "multiline/sine-z-0.2m-40",
+        "multiline/random-walk-seed0",
+        "circle/sine-x-0.2m-12.5",
+        "x/linear-x-0.5m-b",
+    ],
 }
 
 
@@ -187,11 +203,22 @@ def run_row(name: str, work: Path, config: str | None = None) -> dict:
     pos0, rot0 = _traj_errors(inp.trajectory.T_world_sensor, Tt)
     rep = res.report
     out = {
-        "row": name, "config": config, "program": row.program, "seed": row.seed, "profiles": len(survey),
-        "wall_s": wall, "input_pos_max_m": float(pos0.max()), "input_rot_max_deg": float(rot0.max()),
-        "pos_max_m": float(pos.max()), "pos_p95_m": float(np.percentile(pos, 95)), "rot_max_deg": float(rot.max()),
-        "stages_s": {k: round(v, 2) for k, v in rep.wall_s.items()}, "iterations": len(rep.iterations),
-        "converged": rep.converged, "range_bias_m": rep.range_bias_m, "warnings": rep.warnings,
+        "row": name,
+        "config": config,
+        "program": row.program,
+        "seed": row.seed,
+        "profiles": len(survey),
+        "wall_s": wall,
+        "input_pos_max_m": float(pos0.max()),
+        "input_rot_max_deg": float(rot0.max()),
+        "pos_max_m": float(pos.max()),
+        "pos_p95_m": float(np.percentile(pos, 95)),
+        "rot_max_deg": float(rot.max()),
+        "stages_s": {k: round(v, 2) for k, v in rep.wall_s.items()},
+        "iterations": len(rep.iterations),
+        "converged": rep.converged,
+        "range_bias_m": rep.range_bias_m,
+        "warnings": rep.warnings,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     out.update(_cloud_errors(res.survey, truth))
@@ -205,7 +232,11 @@ def _child(name: str, work: Path, config: str | None) -> dict:
         args += ["--config", config]
     r = subprocess.run(args, capture_output=True, text=True)
     if r.returncode != 0:
-        return {"row": name, "config": config, "error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed"}
+        return {
+            "row": name,
+            "config": config,
+            "error": r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "failed",
+        }
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
@@ -239,8 +270,10 @@ def check(name: str, res: dict, results: dict[tuple[str, str], dict]) -> list[st
 
 
 def _table(names: list[str], configs: list[str], results: dict[tuple[str, str], dict]) -> str:
-    head = (f"{'row':34s} {'config':18s} {'pos max m':>10s} {'rot max':>8s} {'surf p95':>9s} {'p95 in':>8s} "
-            f"{'wall s':>7s} {'RSS GB':>6s}  checks")
+    head = (
+        f"{'row':34s} {'config':18s} {'pos max m':>10s} {'rot max':>8s} {'surf p95':>9s} {'p95 in':>8s} "
+        f"{'wall s':>7s} {'RSS GB':>6s}  checks"
+    )
     lines = [head, "-" * len(head)]
     for name in names:
         for config in configs:
@@ -251,9 +284,11 @@ def _table(names: list[str], configs: list[str], results: dict[tuple[str, str], 
                 lines.append(f"{name:34s} {config:18s} ERROR {res['error']}")
                 continue
             marks = check(name, res, results) if config in ("default", ROWS[name].params) else []
-            lines.append(f"{name:34s} {config:18s} {res['pos_max_m']:10.4f} {res['rot_max_deg']:8.3f} "
-                         f"{res['surf_p95_m']:9.4f} {res['input_surf_p95_m']:8.4f} {res['wall_s']:7.1f} "
-                         f"{res['peak_rss_mb'] / 1024:6.2f}  {' '.join(marks)}")
+            lines.append(
+                f"{name:34s} {config:18s} {res['pos_max_m']:10.4f} {res['rot_max_deg']:8.3f} "
+                f"{res['surf_p95_m']:9.4f} {res['input_surf_p95_m']:8.4f} {res['wall_s']:7.1f} "
+                f"{res['peak_rss_mb'] / 1024:6.2f}  {' '.join(marks)}"
+            )
     return "\n".join(lines)
 
 
@@ -264,8 +299,10 @@ def _speed_lines(names: list[str], results: dict[tuple[str, str], dict]) -> list
         p = results.get((name, ROWS[name].preset or ""))
         if d and p and "error" not in d and "error" not in p:
             r = d["wall_s"] / p["wall_s"]
-            out.append(f"{name:34s} default {d['wall_s']:6.1f} s / preset {p['wall_s']:6.1f} s = {r:4.2f} "
-                       f"{'ok' if r <= 2.0 else 'MISSED'} (<= 2)")
+            out.append(
+                f"{name:34s} default {d['wall_s']:6.1f} s / preset {p['wall_s']:6.1f} s = {r:4.2f} "
+                f"{'ok' if r <= 2.0 else 'MISSED'} (<= 2)"
+            )
     return out
 
 
@@ -290,7 +327,9 @@ def _scaling(work: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, default=Path(os.environ.get("CTBENCH_BENCH_WORK", "/tmp/ctbench-bench-ctslam")))
+    ap.add_argument(
+        "--work", type=Path, default=Path(os.environ.get("CTBENCH_BENCH_WORK", "/tmp/ctbench-bench-ctslam"))
+    )
     ap.add_argument("--rows", default="all", help="comma-separated row names or a group (see --list)")
     ap.add_argument("--presets", action="store_true", help="also run each row's tuned preset (and compare wall times)")
     ap.add_argument("--config", help="run this preset instead of the default (NAME or NAME:paper)")
@@ -334,8 +373,10 @@ def main() -> None:
             t0 = time.perf_counter()
             r = _child(name, a.work, None if config == "default" else config)
             results[(name, config)] = r
-            msg = r.get("error") or (f"pos max {r['pos_max_m']:.4f} m, rot max {r['rot_max_deg']:.3f} deg, "
-                                     f"surf p95 {r['surf_p95_m']:.4f} m, {r['wall_s']:.0f} s")
+            msg = r.get("error") or (
+                f"pos max {r['pos_max_m']:.4f} m, rot max {r['rot_max_deg']:.3f} deg, "
+                f"surf p95 {r['surf_p95_m']:.4f} m, {r['wall_s']:.0f} s"
+            )
             print(f"[{time.perf_counter() - t0:5.0f} s] {name} ({config}): {msg}", flush=True)
     print()
     print(_table(names, configs, results))

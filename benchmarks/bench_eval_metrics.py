@@ -55,8 +55,22 @@ def main() -> None:
     run = args.run
     if not (run / "corrected" / "cloud.ply").is_file():
         print(f"{run} holds no finished run; making it (ctbench run, several minutes)")
-        subprocess.run([sys.executable, "-m", "eval", "run", "--program", "multiline", "--distortion", "linear:x:1.0",
-                        "--out", str(run)], check=True, cwd=ROOT)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "eval",
+                "run",
+                "--program",
+                "multiline",
+                "--distortion",
+                "linear:x:1.0",
+                "--out",
+                str(run),
+            ],
+            check=True,
+            cwd=ROOT,
+        )
     print(f"load average before: {_load()}")
 
     from scipy.spatial import cKDTree
@@ -73,27 +87,42 @@ def main() -> None:
     del tree
     base = b_wall + q_wall
     n_q = len(est.cloud)
-    print(f"1. kd-tree baseline: cKDTree of {len(truth.xyz_m) / 1e6:.2f} M truth points {b_wall:.2f} s, "
-          f"{n_q / 1e6:.2f} M nearest-neighbour queries {q_wall:.2f} s ({n_q / q_wall / 1e6:.2f} M queries/s); "
-          f"baseline {base:.2f} s")
+    print(
+        f"1. kd-tree baseline: cKDTree of {len(truth.xyz_m) / 1e6:.2f} M truth points {b_wall:.2f} s, "
+        f"{n_q / 1e6:.2f} M nearest-neighbour queries {q_wall:.2f} s ({n_q / q_wall / 1e6:.2f} M queries/s); "
+        f"baseline {base:.2f} s"
+    )
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "eval"
-        res, wall, cpu = _timed(lambda: evaluate_dirs(run / "corrected", out, truth_dir=run / "dataset",
-                                                      input_dir=run / "distorted", rrd=out / "recording.rrd"))
+        res, wall, cpu = _timed(
+            lambda: evaluate_dirs(
+                run / "corrected",
+                out,
+                truth_dir=run / "dataset",
+                input_dir=run / "distorted",
+                rrd=out / "recording.rrd",
+            )
+        )
         stages = json.loads(res.metrics_path.read_text())["wall_time_s"]
-    print(f"2. evaluation stage (metrics, figures, rerun recording): wall {wall:.2f} s = {wall / base:.2f}x the "
-          f"baseline, cpu {cpu:.2f} s")
-    print("   stages (s; map and surface ran in a second thread, the reflectance figures in a third): "
-          + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+    print(
+        f"2. evaluation stage (metrics, figures, rerun recording): wall {wall:.2f} s = {wall / base:.2f}x the "
+        f"baseline, cpu {cpu:.2f} s"
+    )
+    print(
+        "   stages (s; map and surface ran in a second thread, the reflectance figures in a third): "
+        + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
+    )
 
     if not args.no_distorted:
         dist = read_survey_cloud(run / "distorted").cloud.xyz_m
         tree = M.build_reference_tree(truth.xyz_m)
         c, w, c_cpu = _timed(lambda: M.cloud_to_cloud(dist, truth.xyz_m, reference_tree=tree))
-        print(f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {c.n_far} beyond 5 cm, "
-              f"{int(np.sum(c.distances_m > 0.5))} beyond 0.5 m, max {c.stats.max:.2f} m): wall {w:.2f} s = "
-              f"{w / base:.2f}x the baseline (cpu {c_cpu:.2f} s), {c.n_approximate} points approximate")
+        print(
+            f"3. C2C of the distorted cloud ({len(dist) / 1e6:.2f} M points, {c.n_far} beyond 5 cm, "
+            f"{int(np.sum(c.distances_m > 0.5))} beyond 0.5 m, max {c.stats.max:.2f} m): wall {w:.2f} s = "
+            f"{w / base:.2f}x the baseline (cpu {c_cpu:.2f} s), {c.n_approximate} points approximate"
+        )
         # a failed correction, metres off: every 4th corrected point with a drift growing to 8 m
         q = est.cloud.xyz_m[::4] + np.linspace(0.0, 8.0, len(est.cloud.xyz_m[::4]))[:, None] * [1.0, 0.0, 0.0]
         bounded, w_b, c_b = _timed(lambda: M.cloud_to_cloud(q, truth.xyz_m, reference_tree=tree))
@@ -101,11 +130,13 @@ def main() -> None:
         over = (bounded.distances_m - exact.distances_m) / np.maximum(exact.distances_m, 1e-12)
         appr = over[over > 0]
         tol = f"within {100 * bounded.far_tolerance:g} %" if bounded.n_approximate else "(none: all exact)"
-        print(f"   an 8 m drift ({len(q) / 1e6:.2f} M points, {int(np.sum(exact.distances_m > 2.0))} beyond 2 m): default "
-              f"wall {w_b:.2f} s = {w_b / base:.2f}x (cpu {c_b:.2f} s), {bounded.n_approximate} points {tol}, observed "
-              f"overestimate max {100 * (appr.max() if appr.size else 0):.2f} %, mean "
-              f"{100 * (appr.mean() if appr.size else 0):.3f} %; exact everywhere wall {w_e:.2f} s = {w_e / base:.2f}x "
-              f"(cpu {c_e:.2f} s)")
+        print(
+            f"   an 8 m drift ({len(q) / 1e6:.2f} M points, {int(np.sum(exact.distances_m > 2.0))} beyond 2 m): default "
+            f"wall {w_b:.2f} s = {w_b / base:.2f}x (cpu {c_b:.2f} s), {bounded.n_approximate} points {tol}, observed "
+            f"overestimate max {100 * (appr.max() if appr.size else 0):.2f} %, mean "
+            f"{100 * (appr.mean() if appr.size else 0):.3f} %; exact everywhere wall {w_e:.2f} s = {w_e / base:.2f}x "
+            f"(cpu {c_e:.2f} s)"
+        )
     print(f"load average after: {_load()}")
 
 

@@ -35,8 +35,13 @@ def streams():
     st = EPOCH + 0.02 * np.arange(N)
     r = rng.uniform(0.5, 40, (N, B)).astype(np.float32)
     r[rng.random((N, B)) < 0.1] = np.nan
-    P = Profiles(st, r, rng.uniform(0, 255, (N, B)).astype(np.float32),
-                 -2.35619449019234492 + np.deg2rad(0.5) * np.arange(B), 1 / 36000)
+    P = Profiles(
+        st,
+        r,
+        rng.uniform(0, 255, (N, B)).astype(np.float32),
+        -2.35619449019234492 + np.deg2rad(0.5) * np.arange(B),
+        1 / 36000,
+    )
     M = int(N * 0.02 / 0.012)
     js = EPOCH + 0.0031 + 0.012 * np.arange(M)
     J = JointStream(js, rng.normal(size=(M, 6)), tuple(f"joint_a{i}" for i in range(1, 7)))
@@ -60,8 +65,10 @@ def peak_beyond_result(label, fn, result_bytes):
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     res = result_bytes(out)
-    print(f"{label:<44s} (traced run {dt:.1f} s)  peak {peak / 1e6:.0f} MB, result arrays {res / 1e6:5.0f} MB, "
-          f"beyond {(peak - res) / 1e6:5.0f} MB")
+    print(
+        f"{label:<44s} (traced run {dt:.1f} s)  peak {peak / 1e6:.0f} MB, result arrays {res / 1e6:5.0f} MB, "
+        f"beyond {(peak - res) / 1e6:5.0f} MB"
+    )
     return out
 
 
@@ -91,20 +98,26 @@ def ply_against_plyfile(P: Profiles, d: Path) -> None:
     cloud = Survey(P, Trajectory(P.stamps_s, T)).points_world()
     t_own, _ = best_of(lambda: write_cloud(d / "own.ply", cloud))
     cols = read_ply(d / "own.ply")
-    comments = [ln[len("comment "):] for ln in (d / "own.ply").read_bytes()[:400].decode("ascii", "replace").split("\n")
-                if ln.startswith("comment ")]
+    comments = [
+        ln[len("comment ") :]
+        for ln in (d / "own.ply").read_bytes()[:400].decode("ascii", "replace").split("\n")
+        if ln.startswith("comment ")
+    ]
 
     def plyfile_write(path, text=False):
         rec = np.empty(len(cols["x"]), dtype=[(k, v.dtype.newbyteorder("<")) for k, v in cols.items()])
         for k, v in cols.items():
             rec[k] = v
-        plyfile.PlyData([plyfile.PlyElement.describe(rec, "vertex")], text=text, byte_order="<",
-                        comments=comments).write(str(path))
+        plyfile.PlyData(
+            [plyfile.PlyElement.describe(rec, "vertex")], text=text, byte_order="<", comments=comments
+        ).write(str(path))
 
     t_pf, _ = best_of(lambda: plyfile_write(d / "pf.ply"))
     same = (d / "own.ply").read_bytes() == (d / "pf.ply").read_bytes()
-    print(f"{'PLY write, ' + str(len(cloud)) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
-          f"ratio {t_pf / t_own:4.2f}  same bytes {same}")
+    print(
+        f"{'PLY write, ' + str(len(cloud)) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+        f"ratio {t_pf / t_own:4.2f}  same bytes {same}"
+    )
 
     def plyfile_read(path):
         v = plyfile.PlyData.read(str(path))["vertex"]
@@ -113,8 +126,10 @@ def ply_against_plyfile(P: Profiles, d: Path) -> None:
     t_own, a = best_of(lambda: read_ply(d / "own.ply"))
     t_pf, b = best_of(lambda: plyfile_read(d / "own.ply"))
     same = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
-    print(f"{'PLY read binary (plyfile: mmap + copies)':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
-          f"ratio {t_pf / t_own:4.2f}  same values {same}")
+    print(
+        f"{'PLY read binary (plyfile: mmap + copies)':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+        f"ratio {t_pf / t_own:4.2f}  same values {same}"
+    )
     n = 200_000
     write_ply(d / "small.ply", {k: v[:n] for k, v in cols.items()})
     cols = read_ply(d / "small.ply")
@@ -122,8 +137,10 @@ def ply_against_plyfile(P: Profiles, d: Path) -> None:
     t_own, a = best_of(lambda: read_ply(d / "ascii.ply"))
     t_pf, b = best_of(lambda: plyfile_read(d / "ascii.ply"))
     same = all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
-    print(f"{'PLY read ascii, ' + str(n) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
-          f"ratio {t_pf / t_own:4.2f}  same values {same}")
+    print(
+        f"{'PLY read ascii, ' + str(n) + ' points':<44s} own {t_own:6.3f} s  plyfile {t_pf:6.3f} s  "
+        f"ratio {t_pf / t_own:4.2f}  same values {same}"
+    )
 
 
 def main():
@@ -149,11 +166,18 @@ def main():
         del rec
         timed("read_recording ROS1 (poses)", lambda: read_recording(d / "rec.bag", pose_topic="/rsi/tool_pose", **kw))
         # memory in a separate pass: tracemalloc slows the reader down several times
-        peak_beyond_result("  memory: read_recording ROS1 (joints)",
-                           lambda: read_recording(d / "rec.bag", **kw), rec_bytes)
+        peak_beyond_result(
+            "  memory: read_recording ROS1 (joints)", lambda: read_recording(d / "rec.bag", **kw), rec_bytes
+        )
         for storage in ("mcap", "sqlite3"):
-            timed(f"write_ros2_bag {storage}", lambda storage=storage: write_ros2_bag(d / f"r2{storage}", P, J, PS, storage=storage))
-            timed(f"read_recording ROS2 {storage} (joints)", lambda storage=storage: read_recording(d / f"r2{storage}", **kw))
+            timed(
+                f"write_ros2_bag {storage}",
+                lambda storage=storage: write_ros2_bag(d / f"r2{storage}", P, J, PS, storage=storage),
+            )
+            timed(
+                f"read_recording ROS2 {storage} (joints)",
+                lambda storage=storage: read_recording(d / f"r2{storage}", **kw),
+            )
         T = se3.make_T(se3.R_from_rotvec(np.zeros((N, 3))), np.zeros((N, 3)))
         s = Survey(P, Trajectory(P.stamps_s, T))
         timed("write_survey (TUM + PLY + JSON)", lambda: write_survey(d / "survey", s))

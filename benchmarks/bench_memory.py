@@ -34,8 +34,9 @@ LIMIT_MIB = 8 * 1024
 def run_stage(name: str, args: list[str], cwd: Path) -> dict:
     """Run ``python -m eval ARGS``; return wall time, exit code, peak RSS (wait4) and polled RSS."""
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "eval", *args], cwd=cwd, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "eval", *args], cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     polled = [0]
     done = threading.Event()
 
@@ -56,8 +57,10 @@ def run_stage(name: str, args: list[str], cwd: Path) -> dict:
     th.start()
     # read the pipes in threads so that a chatty stage cannot block on a full pipe before wait4
     chunks: dict[str, str] = {}
-    readers = [threading.Thread(target=lambda n=n, f=f: chunks.__setitem__(n, f.read()), daemon=True)
-               for n, f in (("out", p.stdout), ("err", p.stderr))]
+    readers = [
+        threading.Thread(target=lambda n=n, f=f: chunks.__setitem__(n, f.read()), daemon=True)
+        for n, f in (("out", p.stdout), ("err", p.stderr))
+    ]
     for r in readers:
         r.start()
     _, status, ru = os.wait4(p.pid, 0)
@@ -67,8 +70,15 @@ def run_stage(name: str, args: list[str], cwd: Path) -> dict:
         r.join()
     th.join()
     wall = time.perf_counter() - t0
-    return {"stage": name, "rc": p.returncode, "wall_s": wall, "peak_mib": ru.ru_maxrss / 1024.0,
-            "polled_mib": polled[0] / 2**20, "out": chunks.get("out", ""), "err": chunks.get("err", "")}
+    return {
+        "stage": name,
+        "rc": p.returncode,
+        "wall_s": wall,
+        "peak_mib": ru.ru_maxrss / 1024.0,
+        "polled_mib": polled[0] / 2**20,
+        "out": chunks.get("out", ""),
+        "err": chunks.get("err", ""),
+    }
 
 
 def main() -> None:
@@ -87,8 +97,10 @@ def main() -> None:
         work = args.keep or Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         stages = [
-            ("simulate", ["simulate", "--program", args.program, "--time-scale", str(args.time_scale), "--out", "ds",
-                          "--force"]),
+            (
+                "simulate",
+                ["simulate", "--program", args.program, "--time-scale", str(args.time_scale), "--out", "ds", "--force"],
+            ),
             ("cloud", ["cloud", "ds", "--out", "cloud", "--force"]),
             ("distort", ["distort", "cloud", "--out", "distorted", "--linear", "x:1.0", "--force"]),
         ]
@@ -101,30 +113,55 @@ def main() -> None:
             estimate = "corrected"
         else:
             print("note: no correct stage (command missing or --skip-correct); evaluating the distorted survey")
-        stages.append(("evaluate", ["evaluate", "--estimate", estimate, "--input", "distorted", "--truth", "ds",
-                                    "--out", "eval", "--force"]))
+        stages.append(
+            (
+                "evaluate",
+                [
+                    "evaluate",
+                    "--estimate",
+                    estimate,
+                    "--input",
+                    "distorted",
+                    "--truth",
+                    "ds",
+                    "--out",
+                    "eval",
+                    "--force",
+                ],
+            )
+        )
 
-        print(f"full pipeline, program {args.program}, time scale {args.time_scale}, preset {preset}; "
-              f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
-              f"{psutil.virtual_memory().total / 2**30:.1f} GiB RAM")
+        print(
+            f"full pipeline, program {args.program}, time scale {args.time_scale}, preset {preset}; "
+            f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; "
+            f"{psutil.virtual_memory().total / 2**30:.1f} GiB RAM"
+        )
         print(f"{'stage':<10} {'wall s':>8} {'peak RSS MiB':>13} {'polled MiB':>11} {'of 8 GB':>8}  summary")
         results = []
         for name, cmd in stages:
             r = run_stage(name, cmd, work)
             results.append(r)
             first = (r["out"].strip().splitlines() or [""])[0]
-            print(f"{name:<10} {r['wall_s']:8.1f} {r['peak_mib']:13.0f} {r['polled_mib']:11.0f} "
-                  f"{100 * r['peak_mib'] / LIMIT_MIB:7.1f}%  {first[:110]}", flush=True)
+            print(
+                f"{name:<10} {r['wall_s']:8.1f} {r['peak_mib']:13.0f} {r['polled_mib']:11.0f} "
+                f"{100 * r['peak_mib'] / LIMIT_MIB:7.1f}%  {first[:110]}",
+                flush=True,
+            )
             if r["rc"] != 0:
                 print(f"  {name} failed (exit {r['rc']}): {r['err'].strip().splitlines()[-1:]}")
                 break
         peak = max(r["peak_mib"] for r in results)
         worst = max(results, key=lambda r: r["peak_mib"])["stage"]
         ok = all(r["rc"] == 0 for r in results) and peak < LIMIT_MIB
-        print(f"largest peak: {peak:.0f} MiB ({worst}) = {100 * peak / LIMIT_MIB:.1f}% of the 8 GB limit; "
-              f"total wall {sum(r['wall_s'] for r in results):.0f} s -> {'OK' if ok else 'NOT OK'}")
-        sizes = {p.name: sum(f.stat().st_size for f in p.rglob('*') if f.is_file()) / 2**20
-                 for p in sorted(work.iterdir()) if p.is_dir()}
+        print(
+            f"largest peak: {peak:.0f} MiB ({worst}) = {100 * peak / LIMIT_MIB:.1f}% of the 8 GB limit; "
+            f"total wall {sum(r['wall_s'] for r in results):.0f} s -> {'OK' if ok else 'NOT OK'}"
+        )
+        sizes = {
+            p.name: sum(f.stat().st_size for f in p.rglob("*") if f.is_file()) / 2**20
+            for p in sorted(work.iterdir())
+            if p.is_dir()
+        }
         print("output sizes: " + ", ".join(f"{k} {v:.0f} MiB" for k, v in sizes.items()))
 
 

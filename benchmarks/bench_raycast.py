@@ -70,8 +70,10 @@ def main() -> None:
     t0 = time.perf_counter()
     origins, dirs = circle_rays(args.profiles)
     n_rays = origins.shape[0] * origins.shape[1]
-    print(f"scene {scene.name}: {scene.n_faces} triangles; {args.profiles} profiles = {n_rays / 1e6:.2f} M rays "
-          f"(generated in {time.perf_counter() - t0:.1f} s)")
+    print(
+        f"scene {scene.name}: {scene.n_faces} triangles; {args.profiles} profiles = {n_rays / 1e6:.2f} M rays "
+        f"(generated in {time.perf_counter() - t0:.1f} s)"
+    )
 
     # the bare cast: the embreex scene trimesh built, float32 arrays prepared outside the timing
     o32 = np.ascontiguousarray((origins.reshape(-1, 3) - caster.embree_shift_m).astype(np.float32))
@@ -81,11 +83,14 @@ def main() -> None:
     runs = {
         "bare embreex cast": lambda: caster.embree_scene.run(o32, d32),
         "measure, default noise": (lambda m: lambda: m.measure(caster, origins, dirs, np.random.default_rng(1)))(
-            Lms141Model.from_rng(NoiseConfig(), rng)),
+            Lms141Model.from_rng(NoiseConfig(), rng)
+        ),
         "measure, NoiseConfig.none()": (lambda m: lambda: m.measure(caster, origins, dirs, np.random.default_rng(1)))(
-            Lms141Model(NoiseConfig.none())),
+            Lms141Model(NoiseConfig.none())
+        ),
         "measure, default, no overlap": (lambda m: lambda: m.measure(serial, origins, dirs, np.random.default_rng(1)))(
-            Lms141Model.from_rng(NoiseConfig(), np.random.default_rng(0))),
+            Lms141Model.from_rng(NoiseConfig(), np.random.default_rng(0))
+        ),
     }
     # rounds interleave the runs so that a change of the machine's load hits all of them alike
     wall = {k: [] for k in runs}
@@ -101,14 +106,18 @@ def main() -> None:
     for k in runs:
         w, c = min(wall[k]), min(cpu[k])
         ratio = np.median(np.array(wall[k]) / np.array(wall[bare]))
-        line = (f"{k:30s} wall {w:6.2f} s {n_rays / w / 1e6:5.2f} M rays/s, ratio {w / min(wall[bare]):.2f}x "
-                f"(per round median {ratio:.2f}x) | cpu {c:6.2f} s, ratio {c / min(cpu[bare]):.2f}x")
+        line = (
+            f"{k:30s} wall {w:6.2f} s {n_rays / w / 1e6:5.2f} M rays/s, ratio {w / min(wall[bare]):.2f}x "
+            f"(per round median {ratio:.2f}x) | cpu {c:6.2f} s, ratio {c / min(cpu[bare]):.2f}x"
+        )
         if k == bare:
             line += f" | misses {np.mean(out[k] < 0) * 100:.3f} %"
         else:
             bt = out[k]
-            line += (f" | valid {bt.valid.mean() * 100:.1f} %, mixed {bt.mixed.mean() * 100:.2f} %, "
-                     f"dropped {bt.dropped.mean() * 100:.2f} %")
+            line += (
+                f" | valid {bt.valid.mean() * 100:.1f} %, mixed {bt.mixed.mean() * 100:.2f} %, "
+                f"dropped {bt.dropped.mean() * 100:.2f} %"
+            )
         print(line)
     print(f"after: {load_note()}")
 

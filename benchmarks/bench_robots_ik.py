@@ -51,10 +51,12 @@ def main() -> None:
         q = solve_path(arm, T, arm.home_q_rad, stamps)
         dt = time.perf_counter() - t
         e = pose_error(T, arm.fk(q))
-        print(f"solve_path: {M} samples in {dt:.3f} s ({M / dt:.0f} samples/s); "
-              f"max residual {np.linalg.norm(e[:, :3], axis=1).max():.2e} m / "
-              f"{np.linalg.norm(e[:, 3:], axis=1).max():.2e} rad; a6 "
-              f"{np.degrees(q[:, 5].min()):.1f}..{np.degrees(q[:, 5].max()):.1f} deg")
+        print(
+            f"solve_path: {M} samples in {dt:.3f} s ({M / dt:.0f} samples/s); "
+            f"max residual {np.linalg.norm(e[:, :3], axis=1).max():.2e} m / "
+            f"{np.linalg.norm(e[:, 3:], axis=1).max():.2e} rad; a6 "
+            f"{np.degrees(q[:, 5].min()):.1f}..{np.degrees(q[:, 5].max()):.1f} deg"
+        )
 
 
 if __name__ == "__main__":

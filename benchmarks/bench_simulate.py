@@ -54,18 +54,37 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ds"
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "eval", "simulate", "--program", args.program, "--time-scale",
-                        str(args.time_scale), "--out", str(out)], check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "eval",
+                "simulate",
+                "--program",
+                args.program,
+                "--time-scale",
+                str(args.time_scale),
+                "--out",
+                str(out),
+            ],
+            check=True,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+        )
         wall = time.perf_counter() - t0
         peak_gb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024**2
         meta = json.loads((out / "dataset.json").read_text())
         n_prof = meta["counts"]["profiles"]
         n_rays = n_prof * meta["counts"]["beams"]
         bag_mb = (out / "recording.bag").stat().st_size / 1e6
-    print(f"{args.program} x{args.time_scale}: {n_prof} profiles ({meta['counts']['profiles_moving']} moving), "
-          f"{n_rays / 1e6:.2f} M rays, bag {bag_mb:.0f} MB")
-    print(f"1. ctbench simulate end to end (subprocess, start-up and bag included): wall {wall:.1f} s "
-          f"-> {n_prof / wall:.0f} profiles/s, {n_rays / wall / 1e6:.2f} M rays/s; peak memory {peak_gb:.2f} GB")
+    print(
+        f"{args.program} x{args.time_scale}: {n_prof} profiles ({meta['counts']['profiles_moving']} moving), "
+        f"{n_rays / 1e6:.2f} M rays, bag {bag_mb:.0f} MB"
+    )
+    print(
+        f"1. ctbench simulate end to end (subprocess, start-up and bag included): wall {wall:.1f} s "
+        f"-> {n_prof / wall:.0f} profiles/s, {n_rays / wall / 1e6:.2f} M rays/s; peak memory {peak_gb:.2f} GB"
+    )
 
     from eval.stages.simulate import build_sim_config
     from sim import lms141
@@ -76,8 +95,10 @@ def main() -> None:
         res = simulate(cfg, Path(tmp) / "ds", parallel=True)
     tm = dict(res.timings_s)
     arm = tm.pop("execute", 0.0)
-    print(f"2. in this process, arm in a child: wall {res.wall_s:.2f} s; main thread: {_shares(tm, res.wall_s)}; "
-          f"the arm's child ran {arm:.2f} s ({100 * arm / res.wall_s:.0f} %) beside it")
+    print(
+        f"2. in this process, arm in a child: wall {res.wall_s:.2f} s; main thread: {_shares(tm, res.wall_s)}; "
+        f"the arm's child ran {arm:.2f} s ({100 * arm / res.wall_s:.0f} %) beside it"
+    )
 
     data, scan_cpu, cpu_total = _serial_run(cfg)
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,8 +106,10 @@ def main() -> None:
         write_dataset(data, Path(tmp) / "ds")
         tm = {**data.timings_s, "write": time.perf_counter() - t0}
     wall3 = sum(tm.values())
-    print(f"3. arm in this process (stages in sequence): wall {wall3:.2f} s (cpu {cpu_total + tm['write']:.2f} s); "
-          f"{_shares(tm, wall3)}")
+    print(
+        f"3. arm in this process (stages in sequence): wall {wall3:.2f} s (cpu {cpu_total + tm['write']:.2f} s); "
+        f"{_shares(tm, wall3)}"
+    )
     scan_wall = tm["scan"]
 
     # the rays of run 3 again, from the truth, and a bare cast of them (float32, embree's own scene)
@@ -104,10 +127,14 @@ def main() -> None:
         t0, c0 = time.perf_counter(), time.process_time()
         prim = caster.embree_scene.run(o32, d32)
         best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)
-    print(f"4. bare embreex cast of the same {len(o32) / 1e6:.2f} M rays: {best:.2f} s wall, {best_cpu:.2f} s cpu "
-          f"({len(o32) / best / 1e6:.2f} M rays/s, misses {np.mean(prim < 0) * 100:.2f} %)")
-    print(f"   ray-casting stage (poses per beam + cast + refine + noise + truth points): {scan_wall:.2f} s wall "
-          f"-> {scan_wall / best:.2f}x the bare cast; {scan_cpu:.2f} s cpu -> {scan_cpu / best_cpu:.2f}x (aim <= 1.5x)")
+    print(
+        f"4. bare embreex cast of the same {len(o32) / 1e6:.2f} M rays: {best:.2f} s wall, {best_cpu:.2f} s cpu "
+        f"({len(o32) / best / 1e6:.2f} M rays/s, misses {np.mean(prim < 0) * 100:.2f} %)"
+    )
+    print(
+        f"   ray-casting stage (poses per beam + cast + refine + noise + truth points): {scan_wall:.2f} s wall "
+        f"-> {scan_wall / best:.2f}x the bare cast; {scan_cpu:.2f} s cpu -> {scan_cpu / best_cpu:.2f}x (aim <= 1.5x)"
+    )
     print(f"load average after: {_load()}")
 
 

@@ -49,8 +49,10 @@ def main() -> None:
         run_sweep(sweep, Path(tmp) / "parallel", workers=2)
         parallel = time.perf_counter() - t0
         same = rows(Path(tmp) / "serial" / "results.csv") == rows(Path(tmp) / "parallel" / "results.csv")
-    print(f"{len(sweep.cells)} cells: serial {serial:.1f} s, 2 workers {parallel:.1f} s, "
-          f"ratio {parallel / serial:.2f} (target < 0.65); identical results: {same}")
+    print(
+        f"{len(sweep.cells)} cells: serial {serial:.1f} s, 2 workers {parallel:.1f} s, "
+        f"ratio {parallel / serial:.2f} (target < 0.65); identical results: {same}"
+    )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

@@ -132,7 +132,9 @@ def distort_trajectory(traj: Trajectory, specs: Sequence[DistortionSpec]) -> Tra
     if any(np.any(off[a] != 0) for a in ROTATION_AXES):
         Rd = np.einsum(
             "nij,njk,nkl->nil",
-            _rot_stack(2, off["yaw"]), _rot_stack(1, off["pitch"]), _rot_stack(0, off["roll"]),
+            _rot_stack(2, off["yaw"]),
+            _rot_stack(1, off["pitch"]),
+            _rot_stack(0, off["roll"]),
         )
         T[:, :3, :3] = np.einsum("nij,njk->nik", T[:, :3, :3], Rd)
     return Trajectory(traj.stamps_s, T)
@@ -199,4 +201,4 @@ def parse_distortion(text: str) -> DistortionSpec:
     except InputError as e:
         msg = str(e)
         head = f"--{kind} {rest!r}: "
-        raise InputError(f"--distortion {text!r}: {msg[len(head):] if msg.startswith(head) else msg}") from None
+        raise InputError(f"--distortion {text!r}: {msg[len(head) :] if msg.startswith(head) else msg}") from None

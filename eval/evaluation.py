@@ -46,8 +46,17 @@ from slam.types import PointCloud, Survey, Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EvaluateOptions", "Truth", "SurveyCloud", "read_survey_cloud", "Evaluation", "load_truth", "evaluate",
-           "evaluate_dirs", "EvaluateDirsResult"]
+__all__ = [
+    "EvaluateOptions",
+    "Truth",
+    "SurveyCloud",
+    "read_survey_cloud",
+    "Evaluation",
+    "load_truth",
+    "evaluate",
+    "evaluate_dirs",
+    "EvaluateDirsResult",
+]
 
 Progress = Callable[[str, float], None]
 
@@ -64,17 +73,28 @@ class EvaluateOptions(BaseModel):
     c2c_k: int = Field(6, ge=3, description="neighbours of the plane model (CloudCompare's kNN default)")
     c2c_max_distance_m: float | None = Field(None, gt=0, description="points farther are counted apart")
     c2c_exact_within_m: float = Field(
-        2.0, gt=0, description="C2C distances up to this are exact; farther ones (a failed correction, metres "
-                               "off) are measured to within c2c_far_tolerance at a bounded cost when there are "
-                               "more than 200 000 of them")
+        2.0,
+        gt=0,
+        description="C2C distances up to this are exact; farther ones (a failed correction, metres "
+        "off) are measured to within c2c_far_tolerance at a bounded cost when there are "
+        "more than 200 000 of them",
+    )
     c2c_far_tolerance: float | None = Field(
-        0.05, gt=0, description="largest relative overestimate of a C2C distance beyond c2c_exact_within_m "
-                                "(None: exact everywhere, at a cost growing with the distance)")
+        0.05,
+        gt=0,
+        description="largest relative overestimate of a C2C distance beyond c2c_exact_within_m "
+        "(None: exact everywhere, at a cost growing with the distance)",
+    )
     histogram_bins: int = Field(64, ge=2)
     input_c2c_max_points: int | None = Field(
-        500_000, ge=1, description="C2C of the input (distorted) cloud on a systematic subsample of at most this many "
-                                   "points (None: all); its far-off points make exact queries slow")
-    ape_align: bool = Field(False, description="Umeyama SE(3) alignment before APE (off: the first pose fixes the frame)")
+        500_000,
+        ge=1,
+        description="C2C of the input (distorted) cloud on a systematic subsample of at most this many "
+        "points (None: all); its far-off points make exact queries slow",
+    )
+    ape_align: bool = Field(
+        False, description="Umeyama SE(3) alignment before APE (off: the first pose fixes the frame)"
+    )
     rpe_delta: float = Field(100.0, gt=0)
     rpe_delta_unit: Literal["profiles", "m"] = "profiles"
     rpe_all_pairs: bool = False
@@ -108,8 +128,9 @@ class Evaluation:
     notes: tuple[str, ...] = ()
 
 
-def _traj_vs(estimate: SurveyCloud, ref_traj: Trajectory, ref_ids: np.ndarray | None,
-             opts: EvaluateOptions) -> tuple[M.TrajectoryErrors, dict]:
+def _traj_vs(
+    estimate: SurveyCloud, ref_traj: Trajectory, ref_ids: np.ndarray | None, opts: EvaluateOptions
+) -> tuple[M.TrajectoryErrors, dict]:
     """Trajectory errors, matching by stamp first and by profile id when the stamps differ."""
     kw: dict[str, Any] = {}
     try:
@@ -129,8 +150,14 @@ def _trajectory_metrics(estimate: SurveyCloud, ref_traj: Trajectory, ref_ids, op
     out = M.metrics_to_dict(trajectory=e, ape_result=a, prefix=prefix)
     if len(estimate) > (opts.rpe_delta if opts.rpe_delta_unit == "profiles" else 1):
         try:
-            r = M.rpe(estimate.trajectory, ref_traj, delta=opts.rpe_delta, delta_unit=opts.rpe_delta_unit,
-                      all_pairs=opts.rpe_all_pairs, interpolate=opts.interpolate)
+            r = M.rpe(
+                estimate.trajectory,
+                ref_traj,
+                delta=opts.rpe_delta,
+                delta_unit=opts.rpe_delta_unit,
+                all_pairs=opts.rpe_all_pairs,
+                interpolate=opts.interpolate,
+            )
             if len(r.pairs):
                 out.update(M.metrics_to_dict(rpe_result=r, prefix=prefix))
         except InputError as ex:
@@ -155,10 +182,12 @@ def _c2c_notes(c2c: M.C2CResult, what: str, n_points: int) -> list[str]:
     if c2c.step > 1:
         notes.append(f"{what} C2C on a systematic subsample: every {c2c.step}th of {n_points} points")
     if c2c.n_approximate:
-        notes.append(f"{what} C2C: {c2c.n_approximate} of {len(c2c.distances_m)} points are farther than "
-                     f"{c2c.far_exact_m:g} m from the reference; their distances are measured on the reference "
-                     f"thinned to one point per voxel and are too large by at most {100 * c2c.far_tolerance:g} % "
-                     f"(the others are exact)")
+        notes.append(
+            f"{what} C2C: {c2c.n_approximate} of {len(c2c.distances_m)} points are farther than "
+            f"{c2c.far_exact_m:g} m from the reference; their distances are measured on the reference "
+            f"thinned to one point per voxel and are too large by at most {100 * c2c.far_tolerance:g} % "
+            f"(the others are exact)"
+        )
     return notes
 
 
@@ -171,12 +200,21 @@ def _side_jobs(pool, est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth 
         return fn(*a, **kw), round(time.perf_counter() - t0, 3)
 
     def quality():
-        q = M.map_quality(est_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
-                          max_query_points=opts.mme_max_query_points)
+        q = M.map_quality(
+            est_pc.xyz_m,
+            radius_m=opts.mme_radius_m,
+            min_neighbors=opts.mme_min_neighbors,
+            max_query_points=opts.mme_max_query_points,
+        )
         qi = None
         if in_pc is not None and len(in_pc):
-            qi = M.map_quality(in_pc.xyz_m, radius_m=opts.mme_radius_m, min_neighbors=opts.mme_min_neighbors,
-                               max_query_points=opts.mme_max_query_points, cloud_step=q.cloud_step)
+            qi = M.map_quality(
+                in_pc.xyz_m,
+                radius_m=opts.mme_radius_m,
+                min_neighbors=opts.mme_min_neighbors,
+                max_query_points=opts.mme_max_query_points,
+                cloud_step=q.cloud_step,
+            )
         return q, qi
 
     jobs = {}
@@ -184,7 +222,9 @@ def _side_jobs(pool, est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth 
         jobs["map"] = pool.submit(timed, quality)
     if truth is not None and opts.truth_surface and truth.scene is not None:
         mesh = getattr(truth.scene, "mesh", truth.scene)
-        jobs["surface"] = pool.submit(timed, M.surface_distances, est_pc.xyz_m, mesh, max_points=opts.surface_max_points)
+        jobs["surface"] = pool.submit(
+            timed, M.surface_distances, est_pc.xyz_m, mesh, max_points=opts.surface_max_points
+        )
     return jobs
 
 
@@ -192,14 +232,30 @@ def _truth_metrics(est_pc: PointCloud, in_pc: PointCloud | None, truth: Truth, m
     """Per-point truth errors of the estimate (and the input) into ``metrics``; returns the
     estimate's :class:`TruthPointErrors` and the input's truth rows (or None)."""
     lookup = M.TruthLookup(truth.profile, truth.beam)
-    tp = M.truth_point_errors(est_pc.xyz_m, est_pc.profile, est_pc.beam, truth.xyz_m, truth.profile, truth.beam,
-                              truth_flags=truth.mixed, lookup=lookup)
+    tp = M.truth_point_errors(
+        est_pc.xyz_m,
+        est_pc.profile,
+        est_pc.beam,
+        truth.xyz_m,
+        truth.profile,
+        truth.beam,
+        truth_flags=truth.mixed,
+        lookup=lookup,
+    )
     metrics.update(M.metrics_to_dict(truth_points=tp))
     metrics["truth.dropout_share"] = truth.dropout_share
     rows_in = None
     if in_pc is not None:
-        tpi = M.truth_point_errors(in_pc.xyz_m, in_pc.profile, in_pc.beam, truth.xyz_m, truth.profile, truth.beam,
-                                   truth_flags=truth.mixed, lookup=lookup)
+        tpi = M.truth_point_errors(
+            in_pc.xyz_m,
+            in_pc.profile,
+            in_pc.beam,
+            truth.xyz_m,
+            truth.profile,
+            truth.beam,
+            truth_flags=truth.mixed,
+            lookup=lookup,
+        )
         metrics.update(M.metrics_to_dict(truth_points=tpi, prefix="input."))
         metrics["input.truth.dropout_share"] = truth.dropout_share
         rows_in = tpi.truth_index
@@ -212,11 +268,19 @@ def _c2c_metrics(est_pc, in_pc, ref_xyz, rows_est, rows_in, opts: EvaluateOption
     truth is the primary); returns the estimate's result and the keyword arguments used."""
     tree = M.build_reference_tree(ref_xyz)
     lap("c2c_tree")
-    c2c_kw = dict(local_model=opts.c2c_local_model, k=opts.c2c_k, max_distance_m=opts.c2c_max_distance_m,
-                  bins=opts.histogram_bins, reference_tree=tree, far_exact_m=opts.c2c_exact_within_m,
-                  far_tolerance=opts.c2c_far_tolerance, near_m=min(0.05, opts.c2c_exact_within_m))
-    c2c = M.cloud_to_cloud(est_pc.xyz_m, ref_xyz, **c2c_kw,
-                           order=_tree_order(tree, rows_est) if rows_est is not None else None)
+    c2c_kw = dict(
+        local_model=opts.c2c_local_model,
+        k=opts.c2c_k,
+        max_distance_m=opts.c2c_max_distance_m,
+        bins=opts.histogram_bins,
+        reference_tree=tree,
+        far_exact_m=opts.c2c_exact_within_m,
+        far_tolerance=opts.c2c_far_tolerance,
+        near_m=min(0.05, opts.c2c_exact_within_m),
+    )
+    c2c = M.cloud_to_cloud(
+        est_pc.xyz_m, ref_xyz, **c2c_kw, order=_tree_order(tree, rows_est) if rows_est is not None else None
+    )
     metrics.update(M.metrics_to_dict(cloud=c2c))
     notes += _c2c_notes(c2c, "the estimate's", len(est_pc))
     if in_pc is not None and len(in_pc):
@@ -236,8 +300,10 @@ def _side_results(side: dict, metrics: dict, notes: list, wall: dict):
         ts, wall["surface"] = side["surface"].result()
         metrics.update(M.metrics_to_dict(truth_surface=ts))
         if ts.subsampled:
-            notes.append(f"truth surface distance on a deterministic subsample: one point in "
-                         f"{int(ts.index[1] - ts.index[0])} ({len(ts.index)} of {ts.n_total})")
+            notes.append(
+                f"truth surface distance on a deterministic subsample: one point in "
+                f"{int(ts.index[1] - ts.index[0])} ({len(ts.index)} of {ts.n_total})"
+            )
     if "map" in side:
         (q, qi), wall["map"] = side["map"].result()
         metrics.update(M.metrics_to_dict(quality=q))
@@ -311,9 +377,9 @@ def evaluate(
         if truth is not None and ref is not None:  # also against the reference survey, as the paper did
             _, m_ref = _trajectory_metrics(est, ref.trajectory, ref.profile_id, opts, prefix="reference.")
             metrics.update(m_ref)
-            metrics.update(M.metrics_to_dict(
-                cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **c2c_kw),
-                prefix="reference."))
+            metrics.update(
+                M.metrics_to_dict(cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **c2c_kw), prefix="reference.")
+            )
             lap("reference")
 
         report("map", 0.0)
@@ -401,24 +467,41 @@ def evaluate_dirs(
     if rrd is not None and not force and Path(rrd).exists():
         raise InputError(f"--rrd {rrd} exists; pass --force to overwrite it")
     t0 = time.perf_counter()
-    warm = threading.Thread(target=_warm_imports, args=(opts.figures, rrd is not None), name="eval-imports", daemon=True)
+    warm = threading.Thread(
+        target=_warm_imports, args=(opts.figures, rrd is not None), name="eval-imports", daemon=True
+    )
     warm.start()  # while the folders are read and the metrics computed (mostly outside the GIL)
     estimate = read_survey_cloud(estimate_dir)
     reference = read_survey_cloud(reference_dir) if reference_dir is not None else None
     input_survey = read_survey_cloud(input_dir) if input_dir is not None else None
-    truth, notes = (load_truth(truth_dir, with_scene=opts.truth_surface or rrd is not None) if truth_dir is not None
-                    else (None, []))
+    truth, notes = (
+        load_truth(truth_dir, with_scene=opts.truth_surface or rrd is not None) if truth_dir is not None else (None, [])
+    )
     read_s = round(time.perf_counter() - t0, 3)
     primary_name = "truth" if truth is not None else "reference survey"
     rrd_final: Path | None = None
-    with atomic_output_dir(out, force) as tmp, ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-views") as pool:
+    with (
+        atomic_output_dir(out, force) as tmp,
+        ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-views") as pool,
+    ):
         # the reflectance figures need no metric: drawn (matplotlib, mostly under the GIL) while
         # the metrics are computed (kd-trees and numpy, mostly outside it)
-        views = (pool.submit(R.draw_cloud_views, tmp, corrected=estimate, corrected_cloud=estimate.cloud,
-                             input_survey=input_survey, input_cloud=input_survey.cloud if input_survey else None,
-                             max_points=opts.figure_max_points) if opts.figures else None)
-        ev = evaluate(estimate, reference=reference, truth=truth, input_survey=input_survey, options=opts,
-                      progress=progress)
+        views = (
+            pool.submit(
+                R.draw_cloud_views,
+                tmp,
+                corrected=estimate,
+                corrected_cloud=estimate.cloud,
+                input_survey=input_survey,
+                input_cloud=input_survey.cloud if input_survey else None,
+                max_points=opts.figure_max_points,
+            )
+            if opts.figures
+            else None
+        )
+        ev = evaluate(
+            estimate, reference=reference, truth=truth, input_survey=input_survey, options=opts, progress=progress
+        )
         notes = list(notes) + list(ev.notes)
         wall = {"read": read_s, **ev.wall_time_s}
         meta = {
@@ -463,8 +546,9 @@ def evaluate_dirs(
             wall["figures"] = round(time.perf_counter() - t1, 3)
         if rrd is not None:
             t1 = time.perf_counter()
-            rrd_final = _place_rrd(Path(rrd), out, tmp, lambda p: _write_rrd(p, estimate, reference, truth,
-                                                                             input_survey, ev, opts, notes))
+            rrd_final = _place_rrd(
+                Path(rrd), out, tmp, lambda p: _write_rrd(p, estimate, reference, truth, input_survey, ev, opts, notes)
+            )
             wall["rrd"] = round(time.perf_counter() - t1, 3)
         doc = dict(ev.metrics)
         doc["wall_time_s"] = wall
@@ -472,8 +556,9 @@ def evaluate_dirs(
         doc["evaluation.inputs"] = {k: meta[k] for k in ("estimate", "reference", "truth", "input")}
         doc["evaluation.notes"] = notes
         write_json(tmp / "metrics.json", doc)
-    return EvaluateDirsResult(out_dir=out, metrics_path=out / "metrics.json", report_path=report_path,
-                              rrd_path=rrd_final, evaluation=ev)
+    return EvaluateDirsResult(
+        out_dir=out, metrics_path=out / "metrics.json", report_path=report_path, rrd_path=rrd_final, evaluation=ev
+    )
 
 
 def _warm_imports(figures: bool, rrd: bool) -> None:
@@ -527,8 +612,16 @@ def _bag_joints(bag: Path, robot: str, offset_s: float, rate_hz: float):
     return arm, JointStream(t_all[keep], q, tuple(arm.joint_names))
 
 
-def _write_rrd(path: Path, estimate: SurveyCloud, reference: SurveyCloud | None, truth: Truth | None,
-               input_survey: SurveyCloud | None, ev: Evaluation, opts: EvaluateOptions, notes: list[str]) -> None:
+def _write_rrd(
+    path: Path,
+    estimate: SurveyCloud,
+    reference: SurveyCloud | None,
+    truth: Truth | None,
+    input_survey: SurveyCloud | None,
+    ev: Evaluation,
+    opts: EvaluateOptions,
+    notes: list[str],
+) -> None:
     from eval import viz
 
     trajs: dict[str, Trajectory] = {}
@@ -551,7 +644,9 @@ def _write_rrd(path: Path, estimate: SurveyCloud, reference: SurveyCloud | None,
         try:  # the arm is a bonus: a dataset without a readable bag still gets a recording
             robot = truth.meta.get("robot", "kr16") if isinstance(truth.meta, dict) else "kr16"
             tm = truth.meta.get("truth", {}) if isinstance(truth.meta, dict) else {}
-            offset = float(tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0)))
+            offset = float(
+                tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0))
+            )
             arm, joints = _bag_joints(truth.path / "recording.bag", str(robot), offset, ARM_RATE_HZ)
         except Exception as e:
             notes.append(f"rerun: arm not shown ({e})")

@@ -58,7 +58,9 @@ def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Tru
 
     d = Path(dataset_dir)
     if not d.is_dir():
-        raise InputError(f"--truth {d}: not a dataset folder (need truth/trajectory.tum, truth/points.ply, dataset.json)")
+        raise InputError(
+            f"--truth {d}: not a dataset folder (need truth/trajectory.tum, truth/points.ply, dataset.json)"
+        )
     for rel in ("truth/trajectory.tum", "truth/points.ply", "dataset.json"):
         if not (d / rel).is_file():
             raise InputError(f"--truth {d}: {rel} is missing (is this a folder written by `ctbench simulate`?)")
@@ -72,8 +74,10 @@ def load_truth(dataset_dir: Path | str, *, with_scene: bool = True) -> tuple[Tru
         mixed = cols["mixed"].astype(bool)
     else:
         xyz, prof, beam = read_truth_points(d / "truth" / "points.ply")
-        notes.append("the truth points carry no mixed-pixel flags (a dataset of an older ctbench): the per-point "
-                     "truth error is over every point")
+        notes.append(
+            "the truth points carry no mixed-pixel flags (a dataset of an older ctbench): the per-point "
+            "truth error is over every point"
+        )
     scene = None
     if with_scene:
         cfg = meta.get("config", {}) if isinstance(meta, dict) else {}
@@ -171,8 +175,13 @@ def _check_survey_cloud(traj: Trajectory, cloud: PointCloud, meta) -> tuple[np.n
     if not isinstance(meta, dict) or meta.get("format") != sio.FORMAT:
         return None
     runs, B, per_beam = meta.get("profile_id_runs"), meta.get("n_beams"), meta.get("per_beam_poses")
-    if not isinstance(runs, list) or not all(isinstance(r, list) and len(r) == 2 and all(
-            isinstance(v, int) and not isinstance(v, bool) for v in r) and r[1] >= 0 for r in runs):
+    if not isinstance(runs, list) or not all(
+        isinstance(r, list)
+        and len(r) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
+        and r[1] >= 0
+        for r in runs
+    ):
         return None
     if not isinstance(B, int) or isinstance(B, bool) or B < 0 or not isinstance(per_beam, bool):
         return None

@@ -115,8 +115,14 @@ class _Raster:
         return img.reshape(self.shape)
 
 
-def _raster(xyz: np.ndarray, keep: np.ndarray, view: str, ray_dirs: np.ndarray | None,
-            bounds_m: tuple[np.ndarray, np.ndarray] | None, width_px: int) -> _Raster:
+def _raster(
+    xyz: np.ndarray,
+    keep: np.ndarray,
+    view: str,
+    ray_dirs: np.ndarray | None,
+    bounds_m: tuple[np.ndarray, np.ndarray] | None,
+    width_px: int,
+) -> _Raster:
     """The z-buffer of the points ``keep`` (P,) bool of xyz (P, 3) in ``view`` (see rasterize_view)."""
     d, up = (np.asarray(a, dtype=float) for a in VIEWS[view])
     right = np.cross(d, up)
@@ -288,10 +294,21 @@ def plot_trajectory_errors(
         col = f"C{k}"
         t = e.stamps_s - t0
         a1.plot(t, e.position_error_m, color=col, lw=1.0, label=f"{label} (max {e.position.max:.4f} m)")
-        a2.plot(t, np.degrees(e.viewing_angle_rad), color=col, lw=1.0,
-                label=f"{label}: viewing direction (max {math.degrees(e.viewing.max):.3f}°)")
-        a2.plot(t, np.degrees(e.orientation_error_rad), color=col, lw=0.8, ls=":",
-                label=f"{label}: rotation angle (max {math.degrees(e.orientation.max):.3f}°)")
+        a2.plot(
+            t,
+            np.degrees(e.viewing_angle_rad),
+            color=col,
+            lw=1.0,
+            label=f"{label}: viewing direction (max {math.degrees(e.viewing.max):.3f}°)",
+        )
+        a2.plot(
+            t,
+            np.degrees(e.orientation_error_rad),
+            color=col,
+            lw=0.8,
+            ls=":",
+            label=f"{label}: rotation angle (max {math.degrees(e.orientation.max):.3f}°)",
+        )
     a1.set_ylabel("point-to-point distance [m]")
     a1.set_title("position error")
     a1.grid(True, alpha=0.3)
@@ -499,8 +516,15 @@ def write_report(
     if not out.is_dir():
         raise InputError(f"write_report: output folder {out} does not exist")
     if views is None:
-        views = draw_cloud_views(out, corrected=corrected, corrected_cloud=corrected_cloud, input_survey=input_survey,
-                                 input_cloud=input_cloud, max_points=max_points, width_px=width_px)
+        views = draw_cloud_views(
+            out,
+            corrected=corrected,
+            corrected_cloud=corrected_cloud,
+            input_survey=input_survey,
+            input_cloud=input_cloud,
+            max_points=max_points,
+            width_px=width_px,
+        )
     figures = dict(views.figures)
     if point_errors_m is not None and views.corrected_xyz is not None:
         sel, xyz = views.corrected_sel, views.corrected_xyz

@@ -87,13 +87,14 @@ def _mark(folder: Path, stage: str, section: dict, wall_s: float) -> None:
 
 def _strip_input(metrics: dict) -> tuple[dict, dict]:
     """Split evaluate()'s metrics into (input, estimate) by the ``input.`` prefix."""
-    inp = {k[len("input."):]: v for k, v in metrics.items() if k.startswith("input.")}
+    inp = {k[len("input.") :]: v for k, v in metrics.items() if k.startswith("input.")}
     est = {k: v for k, v in metrics.items() if not k.startswith("input.")}
     return inp, est
 
 
-def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: Progress | None = None,
-                 variant: str | None = None) -> RunResult:
+def run_pipeline(
+    spec: RunSpec, out: Path | str, force: bool = False, progress: Progress | None = None, variant: str | None = None
+) -> RunResult:
     """Run every stage of ``spec`` into ``out`` (see the module docstring).
 
     Parameters
@@ -140,8 +141,20 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
 
     # every option a later stage needs is checked before the first stage runs: a bad --preset,
     # --slam key or distortion must not cost a simulation first
-    sim_cfg = build_sim_config(spec.program, spec.seed, spec.time_scale, spec.scene, spec.robot, spec.rsi_delay_ms,
-                               spec.laser_offset_ms, 0.0, 0.0, spec.calib_error, spec.noise, dict(spec.params))
+    sim_cfg = build_sim_config(
+        spec.program,
+        spec.seed,
+        spec.time_scale,
+        spec.scene,
+        spec.robot,
+        spec.rsi_delay_ms,
+        spec.laser_offset_ms,
+        0.0,
+        0.0,
+        spec.calib_error,
+        spec.noise,
+        dict(spec.params),
+    )
     _distortion_specs(spec.distortions)
     params = slam_params_for(spec) if spec.correct else None
     cal_opts = None
@@ -152,24 +165,48 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
     out.mkdir(parents=True, exist_ok=True)
 
     # dataset
-    dataset = stage("dataset", spec.section("dataset"),
-                    lambda f: simulate(sim_cfg, f, force=True, progress=cb("simulate")))
+    dataset = stage(
+        "dataset", spec.section("dataset"), lambda f: simulate(sim_cfg, f, force=True, progress=cb("simulate"))
+    )
 
     # cloud
     offset_ms = (spec.rsi_delay_ms - spec.laser_offset_ms) if spec.sync == "truth" else None
-    cloud = stage("cloud", spec.section("cloud"),
-                  lambda f: run_cloud(dataset, f, offset_ms=offset_ms, no_sync=spec.sync == "none",
-                                      per_beam_poses=spec.per_beam_poses, force=True, progress=cb("cloud")))
+    cloud = stage(
+        "cloud",
+        spec.section("cloud"),
+        lambda f: run_cloud(
+            dataset,
+            f,
+            offset_ms=offset_ms,
+            no_sync=spec.sync == "none",
+            per_beam_poses=spec.per_beam_poses,
+            force=True,
+            progress=cb("cloud"),
+        ),
+    )
 
     # calibration: estimated from the recording, the cloud built again with it
     base = cloud
     if cal_opts is not None:
-        calib = stage("calibration", spec.section("calibration"),
-                      lambda f: _calibrate(dataset, cloud, f, cal_opts, light=spec.evaluation == "metrics",
-                                           progress=cb("calibrate")))
-        base = stage("calibrated", spec.section("calibrated"),
-                     lambda f: run_cloud(dataset, f, calibration=calib / "calibration.yaml",
-                                         per_beam_poses=spec.per_beam_poses, force=True, progress=cb("calibrated")))
+        calib = stage(
+            "calibration",
+            spec.section("calibration"),
+            lambda f: _calibrate(
+                dataset, cloud, f, cal_opts, light=spec.evaluation == "metrics", progress=cb("calibrate")
+            ),
+        )
+        base = stage(
+            "calibrated",
+            spec.section("calibrated"),
+            lambda f: run_cloud(
+                dataset,
+                f,
+                calibration=calib / "calibration.yaml",
+                per_beam_poses=spec.per_beam_poses,
+                force=True,
+                progress=cb("calibrated"),
+            ),
+        )
 
     # distorted
     current = base
@@ -181,29 +218,52 @@ def run_pipeline(spec: RunSpec, out: Path | str, force: bool = False, progress: 
     # corrected
     corrected = None
     if params is not None:
-        corrected = stage(f"corrected{suffix}", {**spec.section("corrected"), "params": params.model_dump(mode="json")},
-                          lambda f: _correct(uncorrected, f, params, cb("correct")))
+        corrected = stage(
+            f"corrected{suffix}",
+            {**spec.section("corrected"), "params": params.model_dump(mode="json")},
+            lambda f: _correct(uncorrected, f, params, cb("correct")),
+        )
 
     # eval
     ev_section = {**spec.model_dump(mode="json"), "stage": "eval"}
     light = spec.evaluation == "metrics"
-    ev_opts = EvaluateOptions(figures=not light, map_quality=not light,
-                              **({"surface_max_points": 100_000} if light else {}))
+    ev_opts = EvaluateOptions(
+        figures=not light, map_quality=not light, **({"surface_max_points": 100_000} if light else {})
+    )
     ev_dir = out / f"eval{suffix}"
     rrd = (ev_dir / "recording.rrd") if spec.rrd and not light else None
     estimate = corrected if corrected is not None else uncorrected
-    stage(f"eval{suffix}", ev_section, lambda f: evaluate_dirs(
-        estimate, f, truth_dir=dataset, input_dir=uncorrected if corrected is not None else None, rrd=rrd,
-        force=True, options=ev_opts, title=_title(spec), progress=cb("evaluate")))
+    stage(
+        f"eval{suffix}",
+        ev_section,
+        lambda f: evaluate_dirs(
+            estimate,
+            f,
+            truth_dir=dataset,
+            input_dir=uncorrected if corrected is not None else None,
+            rrd=rrd,
+            force=True,
+            options=ev_opts,
+            title=_title(spec),
+            progress=cb("evaluate"),
+        ),
+    )
     metrics = read_json(ev_dir / "metrics.json")
     m_in, m_est = _strip_input(metrics)
     if corrected is None:
         m_in, m_est = m_est, {}
     write_json(out / f"run{suffix}.json", {"spec": spec.model_dump(mode="json"), "stages_run": ran, "wall_s": wall})
     report = ev_dir / "report.md"
-    return RunResult(out_dir=out, spec=spec, metrics_input=m_in, metrics_corrected=m_est, stages_run=tuple(ran),
-                     wall_s=wall, report=report if report.exists() else None,
-                     rrd=rrd if rrd is not None and rrd.exists() else None)
+    return RunResult(
+        out_dir=out,
+        spec=spec,
+        metrics_input=m_in,
+        metrics_corrected=m_est,
+        stages_run=tuple(ran),
+        wall_s=wall,
+        report=report if report.exists() else None,
+        rrd=rrd if rrd is not None and rrd.exists() else None,
+    )
 
 
 def _title(spec: RunSpec) -> str:
@@ -225,8 +285,9 @@ def _calibrate(dataset: Path, cloud: Path, out: Path, options, light: bool, prog
     from slam.calibrate import CalibrationError
 
     offset_s = float(read_json(cloud / "sync.json").get("rsi_delay_s", 0.0))
-    run = run_calibrate(dataset, out, offset_ms=offset_s * 1e3, options=options, map_quality=not light, force=True,
-                        progress=progress)
+    run = run_calibrate(
+        dataset, out, offset_ms=offset_s * 1e3, options=options, map_quality=not light, force=True, progress=progress
+    )
     if not run.result.converged:
         import shutil
 
@@ -238,13 +299,23 @@ def _distort(inp: Path, out: Path, distortions: tuple[str, ...]) -> None:
     from eval.stages.distort import run_distort
 
     kinds = [d.partition(":") for d in distortions]
-    run_distort(inp, out, linear=[r for k, _, r in kinds if k == "linear"],
-                sine=[r for k, _, r in kinds if k == "sine"], force=True,
-                random_walk=[r for k, _, r in kinds if k == "random-walk"])
+    run_distort(
+        inp,
+        out,
+        linear=[r for k, _, r in kinds if k == "linear"],
+        sine=[r for k, _, r in kinds if k == "sine"],
+        force=True,
+        random_walk=[r for k, _, r in kinds if k == "random-walk"],
+    )
 
 
 def _correct(inp: Path, out: Path, params, progress) -> None:
     from eval.stages.correct import run_correct
 
-    run_correct(inp, out, params, force=True,
-                progress=(lambda done, total, stage: progress(stage, done / max(total, 1))) if progress else None)
+    run_correct(
+        inp,
+        out,
+        params,
+        force=True,
+        progress=(lambda done, total, stage: progress(stage, done / max(total, 1))) if progress else None,
+    )

@@ -46,10 +46,15 @@ class RunSpec(BaseModel):
     calib_dpitch_deg: float = 0.0
     calib_dyaw_deg: float = 0.0
     sync: Literal["standstill", "none", "truth"] = Field(
-        "standstill", description="standstill: estimate the offset; none: stamps as recorded; truth: the injected offset")
+        "standstill",
+        description="standstill: estimate the offset; none: stamps as recorded; truth: the injected offset",
+    )
     per_beam_poses: bool = True
-    calibrate: bool = Field(False, description="self-calibration (ctbench calibrate) after the cloud, the cloud "
-                                               "built again with its result before distort / correct")
+    calibrate: bool = Field(
+        False,
+        description="self-calibration (ctbench calibrate) after the cloud, the cloud "
+        "built again with its result before distort / correct",
+    )
     calibrate_estimate: str = Field("mount,time,range", description="what the calibration estimates (--estimate)")
     distortions: tuple[str, ...] = Field((), description="e.g. linear:x:1.0, sine:x:0.2:20, random-walk:yaw:2:1")
     preset: str | None = None
@@ -57,7 +62,8 @@ class RunSpec(BaseModel):
     correct: bool = True
     rrd: bool = True
     evaluation: Literal["full", "metrics"] = Field(
-        "full", description="full: figures, map quality, every metric; metrics: numbers only (for sweep cells)")
+        "full", description="full: figures, map quality, every metric; metrics: numbers only (for sweep cells)"
+    )
 
     @field_validator("calibrate_estimate")
     @classmethod
@@ -100,8 +106,18 @@ class RunSpec(BaseModel):
 
     def section(self, stage: str) -> dict:
         """The part of the spec a stage depends on (with everything upstream of it)."""
-        sim_keys = ["program", "params", "seed", "time_scale", "scene", "robot", "noise", "rsi_delay_ms",
-                    "laser_offset_ms", *CALIB_KEYS]
+        sim_keys = [
+            "program",
+            "params",
+            "seed",
+            "time_scale",
+            "scene",
+            "robot",
+            "noise",
+            "rsi_delay_ms",
+            "laser_offset_ms",
+            *CALIB_KEYS,
+        ]
         cal = ["calibrate", "calibrate_estimate"] if self.calibrate else []
         keys = {
             "dataset": sim_keys,

@@ -47,10 +47,17 @@ log = logging.getLogger(__name__)
 
 #: metrics copied into results.csv, before (the uncorrected input) and after correction
 #: (truth.point_error_*: over the points the simulator did not flag as mixed pixels)
-RESULT_METRICS = ("cloud.c2c_mean_m", "cloud.c2c_p95_m", "cloud.c2c_max_m", "truth.point_error_mean_m",
-                  "truth.point_error_median_m", "truth.point_error_p95_m",
-                  "truth.surface_distance_mean_m", "trajectory.position_error_max_m",
-                  "trajectory.orientation_error_max_deg")
+RESULT_METRICS = (
+    "cloud.c2c_mean_m",
+    "cloud.c2c_p95_m",
+    "cloud.c2c_max_m",
+    "truth.point_error_mean_m",
+    "truth.point_error_median_m",
+    "truth.point_error_p95_m",
+    "truth.surface_distance_mean_m",
+    "trajectory.position_error_max_m",
+    "trajectory.orientation_error_max_deg",
+)
 SWEEP_FILE_KEYS = {"name", "description", "base", "grid", "cells"}
 
 
@@ -94,8 +101,10 @@ def _nest(flat: dict, where: str) -> dict:
         if "." in k:
             head, sub = k.split(".", 1)
             if head not in ("slam", "params"):
-                raise InputError(f"{where}: unknown key {k!r}; dotted keys must start with slam. or params.; "
-                                 f"valid keys: {', '.join(valid_keys())}")
+                raise InputError(
+                    f"{where}: unknown key {k!r}; dotted keys must start with slam. or params.; "
+                    f"valid keys: {', '.join(valid_keys())}"
+                )
             out.setdefault(head, {})[sub] = v
         else:
             if k in ("slam", "params") and isinstance(v, dict):
@@ -134,12 +143,18 @@ def load_sweep(path: Path | str, quick: bool = False) -> Sweep:
         raise InputError(f"{p}: not valid TOML ({e})") from None
     bad = sorted(set(data) - SWEEP_FILE_KEYS)
     if bad:
-        raise InputError(f"{p}: unknown top-level key(s) {', '.join(bad)}; allowed: {', '.join(sorted(SWEEP_FILE_KEYS))}")
+        raise InputError(
+            f"{p}: unknown top-level key(s) {', '.join(bad)}; allowed: {', '.join(sorted(SWEEP_FILE_KEYS))}"
+        )
     base = data.get("base", {})
     grid = data.get("grid", {})
     cells = data.get("cells", [{}])
-    if not isinstance(base, dict) or not isinstance(grid, dict) or not isinstance(cells, list) or \
-            not all(isinstance(c, dict) for c in cells):
+    if (
+        not isinstance(base, dict)
+        or not isinstance(grid, dict)
+        or not isinstance(cells, list)
+        or not all(isinstance(c, dict) for c in cells)
+    ):
         raise InputError(f"{p}: [base] and [grid] must be tables and [[cells]] an array of tables")
     base, grid, cells = _flatten(base), _flatten(grid), [_flatten(c) for c in cells]
     for k, v in grid.items():
@@ -194,9 +209,14 @@ def run_cell(spec_json: dict, cell_dir: str, max_attempts: int = MAX_ATTEMPTS, i
             return done
         attempts = _attempts(d)
         if attempts >= max_attempts:
-            out = CellResult(cell_id=d.name, status="failed", spec=spec_json, attempts=attempts,
-                             error=f"the process running this cell died {attempts} times before it finished "
-                                   f"(last pids {_attempt_pids(d)}); given up after {max_attempts} attempts")
+            out = CellResult(
+                cell_id=d.name,
+                status="failed",
+                spec=spec_json,
+                attempts=attempts,
+                error=f"the process running this cell died {attempts} times before it finished "
+                f"(last pids {_attempt_pids(d)}); given up after {max_attempts} attempts",
+            )
             _write_cell(d, out)
             return out.__dict__
         _start_attempt(d, attempts + 1)
@@ -205,9 +225,15 @@ def run_cell(spec_json: dict, cell_dir: str, max_attempts: int = MAX_ATTEMPTS, i
         try:
             try:
                 res = run_pipeline(spec, d / "run")
-                out = CellResult(cell_id=d.name, status="ok", spec=spec_json, metrics_before=res.metrics_input,
-                                 metrics_after=res.metrics_corrected, wall_s=round(time.perf_counter() - t0, 3),
-                                 attempts=attempts + 1)
+                out = CellResult(
+                    cell_id=d.name,
+                    status="ok",
+                    spec=spec_json,
+                    metrics_before=res.metrics_input,
+                    metrics_after=res.metrics_corrected,
+                    wall_s=round(time.perf_counter() - t0, 3),
+                    attempts=attempts + 1,
+                )
             except BaseException as e:  # a failed cell is recorded, the sweep goes on
                 if not isinstance(e, Exception):  # KeyboardInterrupt, the CLI's Interrupted, SystemExit: stop
                     _start_attempt(d, attempts)  # stopped on purpose: not a death of the process
@@ -215,9 +241,14 @@ def run_cell(spec_json: dict, cell_dir: str, max_attempts: int = MAX_ATTEMPTS, i
                         os._exit(130)  # a stopped pool worker: its stage outputs are cleaned up by now
                     raise
                 log.debug("cell %s failed:\n%s", d.name, traceback.format_exc())
-                out = CellResult(cell_id=d.name, status="failed", spec=spec_json,
-                                 wall_s=round(time.perf_counter() - t0, 3), error=f"{type(e).__name__}: {e}",
-                                 attempts=attempts + 1)
+                out = CellResult(
+                    cell_id=d.name,
+                    status="failed",
+                    spec=spec_json,
+                    wall_s=round(time.perf_counter() - t0, 3),
+                    error=f"{type(e).__name__}: {e}",
+                    attempts=attempts + 1,
+                )
             _write_cell(d, out)
         finally:
             _WORKER["busy"] = False
@@ -311,8 +342,14 @@ def _finished(cell_dir: Path, spec_json: dict) -> dict | None:
     return None
 
 
-def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_address: str | None = None,
-              progress: Callable[[int, int], None] | None = None, max_attempts: int = MAX_ATTEMPTS) -> list[CellResult]:
+def run_sweep(
+    sweep: Sweep,
+    out: Path | str,
+    workers: int | None = None,
+    dask_address: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    max_attempts: int = MAX_ATTEMPTS,
+) -> list[CellResult]:
     """Run every cell not yet finished in ``out``; write results.csv; return all cell results.
 
     Parameters
@@ -333,8 +370,15 @@ def run_sweep(sweep: Sweep, out: Path | str, workers: int | None = None, dask_ad
     if max_attempts < 1:
         raise InputError(f"--max-attempts must be at least 1, got {max_attempts}")
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    write_json(out / "sweep.json", {"name": sweep.name, "source": sweep.source, "varied": list(sweep.varied),
-                                    "cells": [s.model_dump(mode="json") for s in sweep.cells]})
+    write_json(
+        out / "sweep.json",
+        {
+            "name": sweep.name,
+            "source": sweep.source,
+            "varied": list(sweep.varied),
+            "cells": [s.model_dump(mode="json") for s in sweep.cells],
+        },
+    )
     jobs: dict[str, dict] = {}
     results: dict[str, dict] = {}
     for i, spec in enumerate(sweep.cells):
@@ -380,8 +424,12 @@ def _run_dask(jobs: dict, out: Path, address: str, name: str, max_attempts: int,
     from dask.distributed import as_completed as dask_completed
 
     with Client(address, timeout="30s") as client:
-        futs = {client.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True,
-                              key=f"ctbench-{name}-{cid}", pure=False): cid for cid, sj in jobs.items()}
+        futs = {
+            client.submit(
+                run_cell, sj, str(out / "cells" / cid), max_attempts, True, key=f"ctbench-{name}-{cid}", pure=False
+            ): cid
+            for cid, sj in jobs.items()
+        }
         for f in dask_completed(list(futs)):
             cid = futs[f]
             try:
@@ -402,17 +450,26 @@ def _run_pool(jobs: dict, out: Path, n: int, max_attempts: int, record) -> None:
     while left:
         if fruitless > max_attempts:
             for cid in list(left):
-                record(cid, _failed(cid, left.pop(cid), out / "cells",
-                                    f"the local worker pool broke {fruitless} times in a row before any cell ended"))
+                record(
+                    cid,
+                    _failed(
+                        cid,
+                        left.pop(cid),
+                        out / "cells",
+                        f"the local worker pool broke {fruitless} times in a row before any cell ended",
+                    ),
+                )
             break
-        pool = ProcessPoolExecutor(max_workers=min(n, len(left)), mp_context=mp.get_context("spawn"),
-                                   initializer=_worker_init)
+        pool = ProcessPoolExecutor(
+            max_workers=min(n, len(left)), mp_context=mp.get_context("spawn"), initializer=_worker_init
+        )
         futs = {}
         broken = False
         n_left = len(left)
         try:
-            futs = {pool.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True): cid
-                    for cid, sj in left.items()}
+            futs = {
+                pool.submit(run_cell, sj, str(out / "cells" / cid), max_attempts, True): cid for cid, sj in left.items()
+            }
             for f in as_completed(futs):
                 try:
                     r = f.result()
@@ -448,8 +505,11 @@ def write_results_csv(path: Path, sweep: Sweep, cells: list[CellResult]) -> None
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols + mcols + ["wall_s", "attempts", "error"])
     for c in cells:
-        flat = {**c.spec, **{f"slam.{k}": v for k, v in c.spec.get("slam", {}).items()},
-                **{f"params.{k}": v for k, v in c.spec.get("params", {}).items()}}
+        flat = {
+            **c.spec,
+            **{f"slam.{k}": v for k, v in c.spec.get("slam", {}).items()},
+            **{f"params.{k}": v for k, v in c.spec.get("params", {}).items()},
+        }
         row = [c.cell_id, c.status] + [_cell(flat.get(k)) for k in cols[2:]]
         row += [_cell(c.metrics_before.get(m)) for m in RESULT_METRICS]
         row += [_cell(c.metrics_after.get(m)) for m in RESULT_METRICS]

@@ -72,9 +72,11 @@ def summarise(rows: list[dict]) -> list[str]:
         for (prog, mode), pts in sorted(groups.items()):
             d, e = np.array(pts).T
             dd = doubling_delay_ms(d, e)
-            lines.append(f"{prog}, {mode}: map error {e[np.argmin(d)]:.4f} m at {d.min():g} ms, "
-                         f"{e[np.argmax(d)]:.4f} m at {d.max():g} ms; doubles at "
-                         + (f"{dd:.1f} ms" if dd is not None else f"> {d.max():g} ms (never within the sweep)"))
+            lines.append(
+                f"{prog}, {mode}: map error {e[np.argmin(d)]:.4f} m at {d.min():g} ms, "
+                f"{e[np.argmax(d)]:.4f} m at {d.max():g} ms; doubles at "
+                + (f"{dd:.1f} ms" if dd is not None else f"> {d.max():g} ms (never within the sweep)")
+            )
     calib = [k for k in CALIB_KEYS if ok and k in ok[0]]
     after_cal = {}  # (key, value) -> map error of the calibrated cloud ("before" of a calibrating cell)
     for r in ok:
@@ -92,8 +94,12 @@ def summarise(rows: list[dict]) -> list[str]:
             c = after_cal.pop((key, v), None)
             tail = "" if c is None else f", {c:.4f} m after calibration"
             if b is not None and a is not None:
-                lines.append(f"{key} = {v:g}: map error {b:.4f} m before, {a:.4f} m after correction "
-                             f"({100 * (1 - a / b):.0f} % absorbed){tail}" if b > 0 else f"{key} = {v:g}: {b} -> {a}")
+                lines.append(
+                    f"{key} = {v:g}: map error {b:.4f} m before, {a:.4f} m after correction "
+                    f"({100 * (1 - a / b):.0f} % absorbed){tail}"
+                    if b > 0
+                    else f"{key} = {v:g}: {b} -> {a}"
+                )
         for (_k, v), c in sorted((kv, c) for kv, c in after_cal.items() if kv[0] == key):
             if c is not None:
                 lines.append(f"{key} = {v:g}: map error {c:.4f} m after calibration")
@@ -135,8 +141,14 @@ def plot_sweep(out: Path | str) -> list[Path]:
         fig, axes = plt.subplots(1, len(calib), figsize=(3.2 * len(calib), 3.6), squeeze=False)
         for ax, key in zip(axes[0], calib):
             alone = [r for r in rows if all(_num(r.get(k)) in (None, 0.0) for k in calib if k != key)]
-            pts = sorted(((_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before")),
-                           _num(r.get(f"{MAP_ERROR}_after"))) for r in alone if not _calibrated(r)), key=lambda p: p[0])
+            pts = sorted(
+                (
+                    (_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")))
+                    for r in alone
+                    if not _calibrated(r)
+                ),
+                key=lambda p: p[0],
+            )
             x = np.array([p[0] for p in pts])
             for idx, label in ((1, "before"), (2, "after ct-SLAM")):
                 y = np.array([np.nan if p[idx] is None else p[idx] for p in pts], float)
@@ -156,7 +168,9 @@ def plot_sweep(out: Path | str) -> list[Path]:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
-    pairs = [(_num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")), r.get("program", "?")) for r in rows]
+    pairs = [
+        (_num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")), r.get("program", "?")) for r in rows
+    ]
     pairs = [p for p in pairs if p[0] is not None and p[1] is not None]
     if pairs:
         fig, ax = plt.subplots(figsize=(4.8, 4.5))
@@ -177,7 +191,12 @@ def plot_sweep(out: Path | str) -> list[Path]:
         plt.close(fig)
         written.append(p)
     summary = out / "summary.md"
-    summary.write_text("# Sweep summary\n\n" + "\n".join(f"- {s}" for s in summarise(
-        read_results(out / "results.csv"))) + "\n\n" + "\n".join(f"![{p.stem}]({p.name})" for p in written) + "\n")
+    summary.write_text(
+        "# Sweep summary\n\n"
+        + "\n".join(f"- {s}" for s in summarise(read_results(out / "results.csv")))
+        + "\n\n"
+        + "\n".join(f"![{p.stem}]({p.name})" for p in written)
+        + "\n"
+    )
     written.append(summary)
     return written

@@ -39,8 +39,16 @@ from slam.types import JointStream, PointCloud, Survey, Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ENTITY_PATHS", "TIMELINE", "RecordingInfo", "SpawnResult", "write_recording", "arm_samples", "spawn_viewer",
-           "find_viewer"]
+__all__ = [
+    "ENTITY_PATHS",
+    "TIMELINE",
+    "RecordingInfo",
+    "SpawnResult",
+    "write_recording",
+    "arm_samples",
+    "spawn_viewer",
+    "find_viewer",
+]
 
 TIMELINE = "time"
 ENTITY_PATHS = {
@@ -273,7 +281,10 @@ def write_recording(
 
     for name, traj in trajectories.items():
         col = _TRAJ_COLOURS.get(name, (200, 200, 200))
-        static(f"{ENTITY_PATHS['trajectory']}/{_name(name)}", rr.LineStrips3D([traj.positions_m], colors=[col], radii=[0.003]))
+        static(
+            f"{ENTITY_PATHS['trajectory']}/{_name(name)}",
+            rr.LineStrips3D([traj.positions_m], colors=[col], radii=[0.003]),
+        )
 
     for name, pc in clouds.items():
         sel = subsample_indices(len(pc), max_points)
@@ -296,7 +307,9 @@ def write_recording(
         n = _name(name)
         base = ENTITY_PATHS["series"]
         columns(f"{base}/position_m/{n}", e.stamps_s, rr.Scalars.columns(scalars=e.position_error_m))
-        columns(f"{base}/orientation_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.orientation_error_rad)))
+        columns(
+            f"{base}/orientation_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.orientation_error_rad))
+        )
         columns(f"{base}/viewing_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.viewing_angle_rad)))
 
     rec.flush()
@@ -323,8 +336,18 @@ def spawn_viewer(rrd_path: Path | str) -> SpawnResult:
     p = Path(rrd_path)
     exe = find_viewer()
     if exe is None:
-        return SpawnResult(False, f"no rerun viewer found (install rerun-sdk or put `rerun` on PATH); open {p} later with `rerun {p}`")
+        return SpawnResult(
+            False, f"no rerun viewer found (install rerun-sdk or put `rerun` on PATH); open {p} later with `rerun {p}`"
+        )
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        return SpawnResult(False, f"no display (DISPLAY / WAYLAND_DISPLAY unset); open {p} on a desktop with `rerun {p}`")
-    proc = subprocess.Popen([exe, str(p)], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        return SpawnResult(
+            False, f"no display (DISPLAY / WAYLAND_DISPLAY unset); open {p} on a desktop with `rerun {p}`"
+        )
+    proc = subprocess.Popen(
+        [exe, str(p)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     return SpawnResult(True, f"started the rerun viewer (pid {proc.pid}) on {p}")

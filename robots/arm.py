@@ -155,8 +155,7 @@ class _Chain:
         """World pose (R (M,3,3), p (M,3)) of frame k of ``frame_ids``."""
         j = self.frame_joint[k]
         if j < 0:
-            return (np.broadcast_to(self.frame_R[k], (M, 3, 3)),
-                    np.broadcast_to(self.frame_p[k], (M, 3)))
+            return (np.broadcast_to(self.frame_R[k], (M, 3, 3)), np.broadcast_to(self.frame_p[k], (M, 3)))
         return Rs[j] @ self.frame_R[k], ps[j] + Rs[j] @ self.frame_p[k]
 
 
@@ -251,10 +250,10 @@ class Arm:
         c = self._chain
         out = np.empty((len(q), 4, 4))
         for a in range(0, len(q), _BLOCK):
-            qb = q[a:a + _BLOCK]
+            qb = q[a : a + _BLOCK]
             Rs, ps = c.joint_frames(qb)
             R, p = c.frame_pose(Rs, ps, 0, len(qb))
-            out[a:a + _BLOCK] = _homogeneous(R, p)
+            out[a : a + _BLOCK] = _homogeneous(R, p)
         return out[0] if single else out
 
     def fk_links(self, q_rad: np.ndarray) -> np.ndarray:
@@ -273,11 +272,11 @@ class Arm:
         L = len(self.link_names)
         out = np.empty((len(q), L, 4, 4))
         for a in range(0, len(q), _BLOCK):
-            qb = q[a:a + _BLOCK]
+            qb = q[a : a + _BLOCK]
             Rs, ps = c.joint_frames(qb)
             for k in range(L):
                 R, p = c.frame_pose(Rs, ps, k + 1, len(qb))
-                out[a:a + _BLOCK, k] = _homogeneous(R, p)
+                out[a : a + _BLOCK, k] = _homogeneous(R, p)
         return out[0] if single else out
 
     def fk_jacobian(self, q_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -328,9 +327,7 @@ class Arm:
             fid = self.pin_model.getFrameId(self.flange_frame)
             pin.computeJointJacobians(self.pin_model, data, q[0])
             pin.updateFramePlacements(self.pin_model, data)
-            return np.array(
-                pin.getFrameJacobian(self.pin_model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-            )
+            return np.array(pin.getFrameJacobian(self.pin_model, data, fid, pin.LOCAL_WORLD_ALIGNED))
         return self.fk_jacobian(q)[1]
 
     def pybullet_urdf(self) -> Path:
@@ -372,8 +369,7 @@ def _token_inertial() -> ET.Element:
     inert = ET.Element("inertial")
     ET.SubElement(inert, "origin", xyz="0 0 0", rpy="0 0 0")
     ET.SubElement(inert, "mass", value="0.001")
-    ET.SubElement(inert, "inertia", ixx="1e-07", ixy="0", ixz="0", iyy="1e-07", iyz="0",
-                  izz="1e-07")
+    ET.SubElement(inert, "inertia", ixx="1e-07", ixy="0", ixz="0", iyy="1e-07", iyz="0", izz="1e-07")
     return inert
 
 
@@ -409,8 +405,13 @@ def _kinematic_copy(src: Path, tool_link: str) -> str:
         ET.SubElement(joint, "parent", link=tool_link)
         ET.SubElement(joint, "child", link=FLANGE_LINK)
     ET.indent(root)
-    return "<?xml version=\"1.0\"?>\n<!-- ctbench kinematic copy of " + str(src) + \
-        " (geometry removed, flange added) -->\n" + ET.tostring(root, encoding="unicode") + "\n"
+    return (
+        '<?xml version="1.0"?>\n<!-- ctbench kinematic copy of '
+        + str(src)
+        + " (geometry removed, flange added) -->\n"
+        + ET.tostring(root, encoding="unicode")
+        + "\n"
+    )
 
 
 def _erd_source(name: str):
@@ -438,8 +439,7 @@ def _reduce_to_arm(model: pin.Model, q_ref: np.ndarray, flange: str):
     j = model.frames[fid].parentJoint
     while j > 0:
         jm = model.joints[j]
-        if jm.nq == 1 and jm.shortname().startswith(("JointModelR",)) and \
-                "Unbounded" not in jm.shortname():
+        if jm.nq == 1 and jm.shortname().startswith(("JointModelR",)) and "Unbounded" not in jm.shortname():
             keep.add(j)
         j = model.parents[j]
     lock = [j for j in range(1, model.njoints) if j not in keep]
@@ -450,8 +450,9 @@ def _reduce_to_arm(model: pin.Model, q_ref: np.ndarray, flange: str):
     return model, lock
 
 
-def _build(name: str, model: pin.Model, urdf_path: Path, flange: str, lower, upper, speeds,
-           home, source: Path | None) -> Arm:
+def _build(
+    name: str, model: pin.Model, urdf_path: Path, flange: str, lower, upper, speeds, home, source: Path | None
+) -> Arm:
     if model.nq != model.njoints - 1:
         raise RobotError(f"arm {name!r}: only 1-DoF revolute joints are supported")
     if not model.existFrame(flange):
@@ -488,9 +489,15 @@ def _load_kr16() -> Arm:
     except Exception as exc:
         raise RobotError(f"arm URDF {KR16_URDF}: pinocchio cannot parse it ({exc})") from exc
     return _build(
-        "kr16", model, KR16_URDF, "flange",
-        model.lowerPositionLimit, model.upperPositionLimit,
-        np.radians(_KR16_SPEEDS_DEG_S), np.radians(_KR16_HOME_DEG), None,
+        "kr16",
+        model,
+        KR16_URDF,
+        "flange",
+        model.lowerPositionLimit,
+        model.upperPositionLimit,
+        np.radians(_KR16_SPEEDS_DEG_S),
+        np.radians(_KR16_HOME_DEG),
+        None,
     )
 
 
@@ -519,8 +526,9 @@ def _load_erd(name: str) -> Arm:
         if full.existJointName(nm) and model_full.joints[j].nq == 1:
             q_ref[model_full.joints[j].idx_q] = robot.q0[full.joints[full.getJointId(nm)].idx_q]
     model, _ = _reduce_to_arm(model_full, q_ref, FLANGE_LINK)
-    q_arm = np.array([q_ref[model_full.joints[model_full.getJointId(model.names[j])].idx_q]
-                      for j in range(1, model.njoints)])
+    q_arm = np.array(
+        [q_ref[model_full.joints[model_full.getJointId(model.names[j])].idx_q] for j in range(1, model.njoints)]
+    )
     lower = np.array(model.lowerPositionLimit)
     upper = np.array(model.upperPositionLimit)
     if name.startswith("ur") and model.nq == 6:

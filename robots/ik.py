@@ -38,8 +38,7 @@ _MAX_STEP_RAD = 0.3
 
 def _log3(R: np.ndarray) -> np.ndarray:
     """Rotation vectors (M,3) of rotation matrices (M,3,3), robust at 0 and near pi."""
-    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
-                        R[:, 1, 0] - R[:, 0, 1]], axis=-1)
+    w = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=-1)
     s = np.linalg.norm(w, axis=-1)
     c = np.clip(0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0), -1.0, 1.0)
     th = np.arctan2(s, c)
@@ -355,8 +354,7 @@ def solve_path(
         Tc, jac = arm.fk_jacobian(q[ia])
         e = pose_error(T[ia], Tc)
         e_all[ia] = e
-        done = (np.linalg.norm(e[:, :3], axis=1) < TOL_POS_M) & \
-            (np.linalg.norm(e[:, 3:], axis=1) < TOL_ROT_RAD)
+        done = (np.linalg.norm(e[:, :3], axis=1) < TOL_POS_M) & (np.linalg.norm(e[:, 3:], axis=1) < TOL_ROT_RAD)
         active[ia[done]] = False
         nd = ~done
         if not np.any(nd):
@@ -404,5 +402,4 @@ def _choose_turns(arm: Arm, q: np.ndarray) -> None:
         if kmin <= kmax:
             k = min(max(0, kmin), kmax)
             q[:, j] += two_pi * k
-            log.info("solve_path: %s shifted by %+d turn(s) to fit its limits",
-                     arm.joint_names[j], k)
+            log.info("solve_path: %s shifted by %+d turn(s) to fit its limits", arm.joint_names[j], k)

@@ -77,8 +77,7 @@ def perturb_mount(T_flange_sensor: np.ndarray, error6) -> np.ndarray:
     e = np.asarray(error6, dtype=float).reshape(-1)
     if e.shape != (6,) or not np.all(np.isfinite(e)):
         raise RobotError(
-            f"mount error must be 6 finite numbers (dx, dy, dz m, droll, dpitch, dyaw rad), "
-            f"got {error6!r}"
+            f"mount error must be 6 finite numbers (dx, dy, dz m, droll, dpitch, dyaw rad), got {error6!r}"
         )
     D = np.eye(4)
     D[:3, :3] = _rot(0, e[3]) @ _rot(1, e[4]) @ _rot(2, e[5])

@@ -10,6 +10,13 @@ from scenes.loading import load_mesh, load_scene  # noqa: E402
 from scenes.scene import REMISSION, Scene  # noqa: E402
 
 __all__ = [
-    "SceneError", "Scene", "REMISSION", "laboratory", "load_mesh", "load_scene",
-    "CLEAR_RADIUS_M", "CLEAR_Z_RANGE_M", "LABEL_NAMES",
+    "SceneError",
+    "Scene",
+    "REMISSION",
+    "laboratory",
+    "load_mesh",
+    "load_scene",
+    "CLEAR_RADIUS_M",
+    "CLEAR_Z_RANGE_M",
+    "LABEL_NAMES",
 ]

@@ -33,8 +33,22 @@ CLEAR_Z_RANGE_M = (0.05, 2.6)
 """Heights (m) over which the clear cylinder is kept free (the floor and a thin mat lie below)."""
 
 LABEL_NAMES = (
-    "floor", "ceiling", "wall", "pilaster", "pillar", "door", "board", "lamp", "duct", "fence",
-    "table", "shelf", "cabinet", "box", "mat", "controller",
+    "floor",
+    "ceiling",
+    "wall",
+    "pilaster",
+    "pillar",
+    "door",
+    "board",
+    "lamp",
+    "duct",
+    "fence",
+    "table",
+    "shelf",
+    "cabinet",
+    "box",
+    "mat",
+    "controller",
 )
 _LABEL = {n: i for i, n in enumerate(LABEL_NAMES)}
 
@@ -73,8 +87,19 @@ class _Builder:
             self.labels.append(np.full(len(F), _LABEL[label], dtype=np.int16))
         self.n_vertices += len(V)
 
-    def box(self, cx: float, cy: float, z0: float, sx: float, sy: float, sz: float, yaw: float,
-            material: str, label: str, refl: float | None = None) -> None:
+    def box(
+        self,
+        cx: float,
+        cy: float,
+        z0: float,
+        sx: float,
+        sy: float,
+        sz: float,
+        yaw: float,
+        material: str,
+        label: str,
+        refl: float | None = None,
+    ) -> None:
         """A box of extents (sx, sy, sz) m standing on height z0, centred at (cx, cy), turned by yaw."""
         V = _BOX_V * np.array([sx, sy, sz]) + np.array([0.0, 0.0, 0.5 * sz])
         V[:, :2] = V[:, :2] @ _rot2(yaw).T
@@ -82,8 +107,12 @@ class _Builder:
         self.add(V, [(_BOX_F, self.reflectance(material) if refl is None else refl, label)])
 
     def build(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        return (np.concatenate(self.vertices), np.concatenate(self.faces),
-                np.concatenate(self.refl), np.concatenate(self.labels))
+        return (
+            np.concatenate(self.vertices),
+            np.concatenate(self.faces),
+            np.concatenate(self.refl),
+            np.concatenate(self.labels),
+        )
 
 
 class _Rect:
@@ -172,8 +201,9 @@ def _to_world(local_xy, c, yaw: float) -> np.ndarray:
 # furniture: each maker draws its sizes first (footprint), then emits boxes for a placement
 
 
-def _cardboard_boxes_on(b: _Builder, c, yaw: float, w: float, d: float, z0: float,
-                        max_h: float, n_max: int, max_turn: float = 0.25) -> None:
+def _cardboard_boxes_on(
+    b: _Builder, c, yaw: float, w: float, d: float, z0: float, max_h: float, n_max: int, max_turn: float = 0.25
+) -> None:
     """0..n_max cardboard boxes side by side on a surface of w x d at height z0 (item frame).
 
     A box may overhang its surface by a few centimetres when it is turned; that is harmless.
@@ -289,7 +319,7 @@ def _room_polygon(rng) -> tuple[np.ndarray, float, float]:
     prev, here, nxt = corners[k - 1], corners[k], corners[(k + 1) % 4]
     a = here + cut * (prev - here) / np.linalg.norm(prev - here)
     c = here + cut * (nxt - here) / np.linalg.norm(nxt - here)
-    poly = np.concatenate([corners[:k], [a, c], corners[k + 1:]])
+    poly = np.concatenate([corners[:k], [a, c], corners[k + 1 :]])
     world = (poly - robot_uv) @ _rot2(yaw).T
     return world, yaw, H
 
@@ -305,9 +335,14 @@ def _shell(b: _Builder, room: _Room, H: float) -> None:
     a0, b0 = np.arange(K), (np.arange(K) + 1) % K
     a1, b1 = a0 + K, b0 + K
     walls = np.concatenate([np.stack([a0, b1, b0], 1), np.stack([a0, a1, b1], 1)])  # normal inward
-    b.add(V, [(floor, b.reflectance("grey_cardboard"), "floor"),
-              (ceiling, b.reflectance("white_plaster"), "ceiling"),
-              (walls, b.reflectance("white_plaster"), "wall")])
+    b.add(
+        V,
+        [
+            (floor, b.reflectance("grey_cardboard"), "floor"),
+            (ceiling, b.reflectance("white_plaster"), "ceiling"),
+            (walls, b.reflectance("white_plaster"), "wall"),
+        ],
+    )
 
 
 def _fence(b: _Builder, rng) -> float:
@@ -365,8 +400,7 @@ def laboratory(seed: int = 0) -> Scene:
 
     # the black rubber mat lies on the floor inside the cell (below the clear cylinder)
     ang, r = rng.uniform(0, 2 * math.pi), rng.uniform(1.2, 1.6)
-    b.box(r * math.cos(ang), r * math.sin(ang), 0.0, 1.0, 0.6, 0.01, rng.uniform(0, math.pi),
-          "black_rubber", "mat")
+    b.box(r * math.cos(ang), r * math.sin(ang), 0.0, 1.0, 0.6, 0.01, rng.uniform(0, math.pi), "black_rubber", "mat")
 
     # wall features: door and black board on different walls, pilasters; they reserve floor space
     walls = np.argsort(-room.lengths, kind="stable")  # long walls, short walls, the chamfer
@@ -469,5 +503,4 @@ def laboratory(seed: int = 0) -> Scene:
 
     V, F, refl, labels = b.build()
     mesh = trimesh.Trimesh(vertices=V, faces=F, process=False, validate=False)
-    return Scene(mesh=mesh, reflectance=refl, name=f"laboratory(seed={seed})", labels=labels,
-                 label_names=LABEL_NAMES)
+    return Scene(mesh=mesh, reflectance=refl, name=f"laboratory(seed={seed})", labels=labels, label_names=LABEL_NAMES)

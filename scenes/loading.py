@@ -54,8 +54,11 @@ def load_mesh(path: str | Path, reflectance: float = 0.5) -> Scene:
     if not parts:
         raise SceneError(f"mesh file {p}: holds no triangles")
     mesh = parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
-    mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=np.float64),
-                           faces=np.asarray(mesh.faces, dtype=np.int64), process=False)
+    mesh = trimesh.Trimesh(
+        vertices=np.asarray(mesh.vertices, dtype=np.float64),
+        faces=np.asarray(mesh.faces, dtype=np.int64),
+        process=False,
+    )
     if not np.all(np.isfinite(mesh.vertices)):
         raise SceneError(f"mesh file {p}: has NaN or infinite vertices")
     log.info("mesh file %s: %d triangles in %d part(s)", p, len(mesh.faces), len(parts))

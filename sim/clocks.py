@@ -50,8 +50,9 @@ class RsiSamples:
     q_rad: np.ndarray
 
 
-def sample_rsi(truth_stamps_s: np.ndarray, truth_q_rad: np.ndarray, cfg: ClockConfig,
-               rng: np.random.Generator) -> RsiSamples:
+def sample_rsi(
+    truth_stamps_s: np.ndarray, truth_q_rad: np.ndarray, cfg: ClockConfig, rng: np.random.Generator
+) -> RsiSamples:
     """Sample the actual joint angles (K,J) at the RSI cycle and stamp them on the RSI clock."""
     t0, t1 = float(truth_stamps_s[0]), float(truth_stamps_s[-1])
     n = int(np.floor((t1 - t0) / cfg.rsi_period_s + 1e-9)) + 1
@@ -67,7 +68,9 @@ def sample_rsi(truth_stamps_s: np.ndarray, truth_q_rad: np.ndarray, cfg: ClockCo
     return RsiSamples(t_true_s=t, stamps_s=stamps, q_rad=q)
 
 
-def laser_times(t_end_s: float, sweep_s: float, cfg: ClockConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def laser_times(
+    t_end_s: float, sweep_s: float, cfg: ClockConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """True first-beam times (N,) and absolute laser stamps (N,) of every profile in [0, t_end_s].
 
     The scanner's phase against the RSI cycle is drawn from ``rng`` so that the two streams are

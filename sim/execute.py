@@ -55,8 +55,9 @@ class _Gains:
     max_force_scale: float = 50.0
 
 
-def controller_targets(stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def controller_targets(
+    stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Controller times (K,), target angles (K, J) and velocities (K, J) of a planned path.
 
     The cubic spline (clamped: zero velocity at both ends) through the planner's samples,
@@ -72,8 +73,17 @@ def controller_targets(stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: fl
     return t, spline(t), spline(t, 1)
 
 
-def _track(urdf: str, arm_name: str, joint_names: tuple[str, ...], q_target: np.ndarray, qd_target: np.ndarray,
-           q_out: np.ndarray, rate_hz: float, gains: _Gains, publish: Callable[[int], None]) -> None:
+def _track(
+    urdf: str,
+    arm_name: str,
+    joint_names: tuple[str, ...],
+    q_target: np.ndarray,
+    qd_target: np.ndarray,
+    q_out: np.ndarray,
+    rate_hz: float,
+    gains: _Gains,
+    publish: Callable[[int], None],
+) -> None:
     """The pybullet loop: writes the actual angles of step k into ``q_out[k]`` (K, J).
 
     ``publish(m)`` is called whenever rows [0, m) are final (every :data:`PUBLISH_EVERY` rows
@@ -88,16 +98,17 @@ def _track(urdf: str, arm_name: str, joint_names: tuple[str, ...], q_target: np.
         pb.setTimeStep(1.0 / rate_hz, physicsClientId=cid)
         pb.setPhysicsEngineParameter(numSubSteps=0, physicsClientId=cid)
         body = pb.loadURDF(urdf, useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
-        names = {pb.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j
-                 for j in range(pb.getNumJoints(body, physicsClientId=cid))}
+        names = {
+            pb.getJointInfo(body, j, physicsClientId=cid)[1].decode(): j
+            for j in range(pb.getNumJoints(body, physicsClientId=cid))
+        }
         missing = [nm for nm in joint_names if nm not in names]
         if missing:
             raise RobotError(f"pybullet model of {arm_name} lacks joints {missing}")
         idx = [names[nm] for nm in joint_names]
         for j, q0 in zip(idx, q_target[0]):
             pb.resetJointState(body, j, float(q0), 0.0, physicsClientId=cid)
-            pb.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
-                              physicsClientId=cid)
+            pb.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0, physicsClientId=cid)
         J = len(idx)
         forces = [100.0 * gains.max_force_scale] * J
         kp = [gains.position_gain] * J
@@ -108,8 +119,17 @@ def _track(urdf: str, arm_name: str, joint_names: tuple[str, ...], q_target: np.
         get_states = pb.getJointStates
         mode = pb.POSITION_CONTROL
         for k in range(1, n):
-            set_motors(body, idx, mode, targetPositions=q_target[k], targetVelocities=qd_target[k],
-                       positionGains=kp, velocityGains=kd, forces=forces, physicsClientId=cid)
+            set_motors(
+                body,
+                idx,
+                mode,
+                targetPositions=q_target[k],
+                targetVelocities=qd_target[k],
+                positionGains=kp,
+                velocityGains=kd,
+                forces=forces,
+                physicsClientId=cid,
+            )
             step(physicsClientId=cid)
             q_out[k] = [s[0] for s in get_states(body, idx, physicsClientId=cid)]
             if k % PUBLISH_EVERY == 0:
@@ -119,9 +139,16 @@ def _track(urdf: str, arm_name: str, joint_names: tuple[str, ...], q_target: np.
         pb.disconnect(physicsClientId=cid)
 
 
-def execute(arm, stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: float = 1000.0,
-            position_gain: float = 0.6, velocity_gain: float = 1.0, max_force_scale: float = 50.0,
-            progress: Callable[[float], None] | None = None) -> ArmTruth:
+def execute(
+    arm,
+    stamps_s: np.ndarray,
+    q_plan_rad: np.ndarray,
+    rate_hz: float = 1000.0,
+    position_gain: float = 0.6,
+    velocity_gain: float = 1.0,
+    max_force_scale: float = 50.0,
+    progress: Callable[[float], None] | None = None,
+) -> ArmTruth:
     """Track ``q_plan_rad`` (M,J) given at ``stamps_s`` (M,) with pybullet position control.
 
     Parameters
@@ -138,8 +165,15 @@ def execute(arm, stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: float = 
     -------
     ArmTruth at ``rate_hz`` covering [stamps_s[0], stamps_s[-1]].
     """
-    with start_execution(arm, stamps_s, q_plan_rad, rate_hz, parallel=False,
-                         gains=_Gains(position_gain, velocity_gain, max_force_scale), progress=progress) as run:
+    with start_execution(
+        arm,
+        stamps_s,
+        q_plan_rad,
+        rate_hz,
+        parallel=False,
+        gains=_Gains(position_gain, velocity_gain, max_force_scale),
+        progress=progress,
+    ) as run:
         return run.result()
 
 
@@ -170,10 +204,19 @@ class Execution:
     parallel : whether the loop runs in a child process.
     """
 
-    def __init__(self, arm, stamps_s, q_plan_rad, rate_hz, parallel: bool, gains: _Gains,
-                 progress: Callable[[float], None] | None) -> None:
-        self.stamps_s, self._q_target, qd_target = controller_targets(np.asarray(stamps_s, float),
-                                                                       np.asarray(q_plan_rad, float), rate_hz)
+    def __init__(
+        self,
+        arm,
+        stamps_s,
+        q_plan_rad,
+        rate_hz,
+        parallel: bool,
+        gains: _Gains,
+        progress: Callable[[float], None] | None,
+    ) -> None:
+        self.stamps_s, self._q_target, qd_target = controller_targets(
+            np.asarray(stamps_s, float), np.asarray(q_plan_rad, float), rate_hz
+        )
         self.parallel = bool(parallel)
         self._progress = progress
         self._n = len(self.stamps_s)
@@ -193,23 +236,37 @@ class Execution:
         # (tmpfs where there is one): no copy, nothing to pickle. It is a fresh interpreter
         # (not multiprocessing), which never re-imports the caller's main module.
         shm = Path("/dev/shm")
-        self._dir = Path(tempfile.mkdtemp(prefix="ctbench-arm-", dir=shm if shm.is_dir() and os.access(shm, os.W_OK)
-                                          else None))
+        self._dir = Path(
+            tempfile.mkdtemp(prefix="ctbench-arm-", dir=shm if shm.is_dir() and os.access(shm, os.W_OK) else None)
+        )
         np.save(self._dir / "q_target.npy", self._q_target)
         np.save(self._dir / "qd_target.npy", qd_target)
         self._mm = np.lib.format.open_memmap(self._dir / "q.npy", mode="w+", dtype=np.float64, shape=(self._n, J))
         self._q = self._mm.view(np.ndarray)
-        (self._dir / "job.json").write_text(json.dumps({
-            "urdf": args[0], "arm": args[1], "joints": list(args[2]), "rate_hz": rate_hz,
-            "gains": [gains.position_gain, gains.velocity_gain, gains.max_force_scale], "parent": os.getpid()}))
+        (self._dir / "job.json").write_text(
+            json.dumps(
+                {
+                    "urdf": args[0],
+                    "arm": args[1],
+                    "joints": list(args[2]),
+                    "rate_hz": rate_hz,
+                    "gains": [gains.position_gain, gains.velocity_gain, gains.max_force_scale],
+                    "parent": os.getpid(),
+                }
+            )
+        )
         r, w = os.pipe()
         # this very package first on the path: `python -c` would put the working directory
         # there, and another checkout's sim/ in it would be imported instead
         root = str(Path(__file__).resolve().parents[1])
         code = "import sys; sys.path.insert(0, sys.argv[1]); from sim.execute import _child; _child(sys.argv[2], int(sys.argv[3]))"
         try:
-            self._proc = subprocess.Popen([sys.executable, "-c", code, root, str(self._dir), str(w)], pass_fds=(w,),
-                                          stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", code, root, str(self._dir), str(w)],
+                pass_fds=(w,),
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+            )
         except BaseException:
             os.close(r)
             raise
@@ -262,8 +319,9 @@ class Execution:
         if self._error is not None:
             kind, _, text = self._error.partition(": ")
             raise RobotError(text if kind == "RobotError" else f"pybullet execution failed: {self._error}")
-        raise RobotError(f"the pybullet process of the arm ended (exit code {code}) after "
-                         f"{self._done} of {self._n} steps")
+        raise RobotError(
+            f"the pybullet process of the arm ended (exit code {code}) after {self._done} of {self._n} steps"
+        )
 
     def result(self) -> ArmTruth:
         """The whole truth (waits for the last step)."""
@@ -296,9 +354,16 @@ class Execution:
         self.close()
 
 
-def start_execution(arm, stamps_s: np.ndarray, q_plan_rad: np.ndarray, rate_hz: float = 1000.0, *,
-                    parallel: bool | None = None, gains: _Gains | None = None,
-                    progress: Callable[[float], None] | None = None) -> Execution:
+def start_execution(
+    arm,
+    stamps_s: np.ndarray,
+    q_plan_rad: np.ndarray,
+    rate_hz: float = 1000.0,
+    *,
+    parallel: bool | None = None,
+    gains: _Gains | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> Execution:
     """Execute a planned path (see :func:`execute`), in a child process when ``parallel``.
 
     ``parallel=None`` runs in a child when :func:`can_run_in_child`. Without a child the loop
@@ -331,8 +396,17 @@ def _child(folder: str, fd: int) -> None:
             # rows are stored in the shared mapping before this write(2) reports them
             out.write(b"%d\n" % m)
 
-        _track(job["urdf"], job["arm"], tuple(job["joints"]), q_target, qd_target, rows, float(job["rate_hz"]),
-               _Gains(*job["gains"]), publish)
+        _track(
+            job["urdf"],
+            job["arm"],
+            tuple(job["joints"]),
+            q_target,
+            qd_target,
+            rows,
+            float(job["rate_hz"]),
+            _Gains(*job["gains"]),
+            publish,
+        )
         del rows, q
     except BaseException as e:  # reported to the parent, which raises it there
         msg = f"{type(e).__name__}: {e}".replace("\n", " ")

@@ -225,8 +225,11 @@ class RayCaster:
         mesh = scene.mesh
         self._intersector = ray_pyembree.RayMeshIntersector(mesh, scale_to_box=False)
         wrap = getattr(self._intersector, "_scene", None)  # trimesh's cached embreex wrapper
-        if wrap is not None and isinstance(getattr(wrap, "scene", None), rtcore_scene.EmbreeScene) \
-                and getattr(wrap, "scale", None) == 1.0:
+        if (
+            wrap is not None
+            and isinstance(getattr(wrap, "scene", None), rtcore_scene.EmbreeScene)
+            and getattr(wrap, "scale", None) == 1.0
+        ):
             self.embree_scene = wrap.scene
             self.embree_shift_m = np.asarray(wrap.origin, dtype=np.float64)
         else:  # a trimesh without that wrapper: build the same embreex scene here
@@ -234,9 +237,11 @@ class RayCaster:
 
             self.embree_shift_m = np.asarray(mesh.vertices, dtype=np.float64).min(axis=0)
             self.embree_scene = rtcore_scene.EmbreeScene()
-            TriangleMesh(scene=self.embree_scene,
-                         vertices=(np.asarray(mesh.vertices) - self.embree_shift_m).astype(np.float32),
-                         indices=np.asarray(mesh.faces).astype(np.int32))
+            TriangleMesh(
+                scene=self.embree_scene,
+                vertices=(np.asarray(mesh.vertices) - self.embree_shift_m).astype(np.float32),
+                indices=np.asarray(mesh.faces).astype(np.int32),
+            )
         self._run = self.embree_scene.run
         self._shift = self.embree_shift_m
 
@@ -274,8 +279,7 @@ class RayCaster:
         self._plane_id = np.append(pid.astype(np.int64).ravel(), -1)
         # barycentric below which a hit may lie within EDGE_TOL_M of a non-coplanar edge
         finite_alt = alt[np.isfinite(alt) & (alt > 0)]
-        self._bary_prefilter = np.float32(
-            min(1.0, self.EDGE_TOL_M / finite_alt.min()) if finite_alt.size else 0.0)
+        self._bary_prefilter = np.float32(min(1.0, self.EDGE_TOL_M / finite_alt.min()) if finite_alt.size else 0.0)
         self._grid = None
         self.n_faces = F
 
@@ -324,8 +328,7 @@ class RayCaster:
             raise ScannerError(f"RayCaster.cast_profiles: origins {o.shape} and dirs {d.shape}, need two (N, B, 3)")
         return [self._cast_rows(o, d, sl) for sl in profile_chunks(d.shape[0], d.shape[1])]
 
-    def cast_refined(self, o: np.ndarray, d: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def cast_refined(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """First hits of rays with float64 ranges (the hot path of :meth:`Lms141Model.measure`).
 
         Parameters
@@ -440,7 +443,9 @@ class RayCaster:
         if none.any():
             P = self._plane[face32[none]]
             with np.errstate(divide="ignore", invalid="ignore"):
-                best_t[none] = (P[:, 3] - np.einsum("ij,ij->i", P[:, :3], o[none])) / np.einsum("ij,ij->i", P[:, :3], d[none])
+                best_t[none] = (P[:, 3] - np.einsum("ij,ij->i", P[:, :3], o[none])) / np.einsum(
+                    "ij,ij->i", P[:, :3], d[none]
+                )
         return best_f, best_t
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -544,8 +549,14 @@ class Lms141Model:
     def with_bias(self, bias_m: float) -> Lms141Model:
         return Lms141Model(self.noise, float(bias_m))
 
-    def measure(self, caster: RayCaster, origins_m: np.ndarray, dirs: np.ndarray,
-                rng: np.random.Generator, hits: list | None = None) -> ScanBatch:
+    def measure(
+        self,
+        caster: RayCaster,
+        origins_m: np.ndarray,
+        dirs: np.ndarray,
+        rng: np.random.Generator,
+        hits: list | None = None,
+    ) -> ScanBatch:
         """Measure N whole profiles.
 
         Parameters
@@ -579,7 +590,7 @@ class Lms141Model:
             except ValueError:
                 raise ScannerError(f"Lms141Model.measure: origins {o.shape} do not match dirs {d.shape}") from None
         N, B = d.shape[:2]
-        probe = d.reshape(-1, 3)[:: 97]
+        probe = d.reshape(-1, 3)[::97]
         if len(probe) and np.max(np.abs(np.einsum("ij,ij->i", probe, probe) - 1.0)) > 1e-6:
             raise ScannerError("Lms141Model.measure: beam directions must be unit vectors")
         seeds = rng.integers(0, 2**63 - 1, size=4)
@@ -602,9 +613,22 @@ class Lms141Model:
             n = sl.stop - sl.start
             t, face, cos, refl = caster._refine(oc, dc, res)
             face_out[sl] = face.reshape(n, B)
-            self._profiles(caster, t.reshape(n, B), face.reshape(n, B), cos.reshape(n, B), refl.reshape(n, B),
-                           g_mix, g_drop, g_range, g_int,
-                           ranges[sl], intens[sl], truth[sl], mixed_out[sl], drop_out[sl])
+            self._profiles(
+                caster,
+                t.reshape(n, B),
+                face.reshape(n, B),
+                cos.reshape(n, B),
+                refl.reshape(n, B),
+                g_mix,
+                g_drop,
+                g_range,
+                g_int,
+                ranges[sl],
+                intens[sl],
+                truth[sl],
+                mixed_out[sl],
+                drop_out[sl],
+            )
 
         if hits is not None:
             for sl, h in zip(chunks, hits):
@@ -624,8 +648,9 @@ class Lms141Model:
                 finish(sl, *cast(sl))
         return ScanBatch(ranges, intens, truth, face_out, mixed_out, drop_out)
 
-    def _profiles(self, caster, t, face, cos, refl, g_mix, g_drop, g_range, g_int,
-                  ranges, intens, truth, mixed_out, drop_out) -> None:
+    def _profiles(
+        self, caster, t, face, cos, refl, g_mix, g_drop, g_range, g_int, ranges, intens, truth, mixed_out, drop_out
+    ) -> None:
         """Noise model for (n, B) central-ray hits (t inf and face -1 on a miss); writes into
         the output slices. Written for few passes over the arrays: this is the hot path."""
         cfg = self.noise
@@ -712,7 +737,9 @@ class Lms141Model:
         fR = np.zeros(n * B)
         fL = np.zeros(n * B)
         fR[key] = np.clip(0.5 - e / (BEAM_DIVERGENCE_RAD + SPOT_AT_ZERO_M / np.take(tf, key)), 0.0, 0.5)
-        fL[key + 1] = np.clip(0.5 - (ANGLE_INCREMENT_RAD - e) / (BEAM_DIVERGENCE_RAD + SPOT_AT_ZERO_M / np.take(tf, key + 1)), 0.0, 0.5)
+        fL[key + 1] = np.clip(
+            0.5 - (ANGLE_INCREMENT_RAD - e) / (BEAM_DIVERGENCE_RAD + SPOT_AT_ZERO_M / np.take(tf, key + 1)), 0.0, 0.5
+        )
         b = np.flatnonzero((fR > 0) | (fL > 0))
         b = b[np.take(ff, b) >= 0]  # a beam whose central ray misses reports nothing
         if len(b) == 0:

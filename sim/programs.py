@@ -179,8 +179,9 @@ class _Motion:
     roll1_rad: float
 
 
-def _sequential(motions: list[_Motion], heading_rad: float, pitch_rad: float, ramp_s: float,
-                t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sequential(
+    motions: list[_Motion], heading_rad: float, pitch_rad: float, ramp_s: float, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Positions (M,3) and rotations (M,3,3) of a sequence of motions at times t (0 = first motion)."""
     pos = np.empty((len(t), 3))
     roll = np.empty(len(t))
@@ -211,11 +212,25 @@ def _motions(prog) -> list[_Motion]:
             sgn = 1.0 if k % 2 == 0 else -1.0
             p0 = np.array([prog.distance_m, -sgn * half, z])
             p1 = np.array([prog.distance_m, sgn * half, z])
-            out.append(_Motion(motion_duration(prog.length_m, prog.speed_m_s, prog.ramp_s), p0, p1,
-                               -sgn * roll_half, sgn * roll_half))
+            out.append(
+                _Motion(
+                    motion_duration(prog.length_m, prog.speed_m_s, prog.ramp_s),
+                    p0,
+                    p1,
+                    -sgn * roll_half,
+                    sgn * roll_half,
+                )
+            )
             if k < prog.n_lines - 1 and prog.raise_m != 0:
-                out.append(_Motion(motion_duration(prog.raise_m, prog.raise_speed_m_s, prog.ramp_s), p1,
-                                   p1 + np.array([0, 0, prog.raise_m]), sgn * roll_half, sgn * roll_half))
+                out.append(
+                    _Motion(
+                        motion_duration(prog.raise_m, prog.raise_speed_m_s, prog.ramp_s),
+                        p1,
+                        p1 + np.array([0, 0, prog.raise_m]),
+                        sgn * roll_half,
+                        sgn * roll_half,
+                    )
+                )
         return out
     if isinstance(prog, XProgram):
         out = []
@@ -232,8 +247,9 @@ def _motions(prog) -> list[_Motion]:
             if k > 0:
                 prev = out[-1]
                 turn = np.degrees(abs(roll - prev.roll1_rad))
-                out.append(_Motion(motion_duration(turn, prog.turn_speed_deg_s, prog.ramp_s), p0, p0,
-                                   prev.roll1_rad, roll))
+                out.append(
+                    _Motion(motion_duration(turn, prog.turn_speed_deg_s, prog.ramp_s), p0, p0, prev.roll1_rad, roll)
+                )
             out.append(_Motion(motion_duration(prog.length_m, prog.speed_m_s, prog.ramp_s), p0, p1, roll, roll))
         return out
     raise ProgramError(f"no sequential motions for {type(prog).__name__}")
@@ -243,8 +259,9 @@ def _circle_poses(prog: CircleProgram, t: np.ndarray, duration: float) -> tuple[
     arc = np.radians(prog.arc_deg)
     u = smooth_progress(t, duration, prog.ramp_s)
     theta = -arc / 2 + arc * u
-    pos = np.stack([prog.radius_m * np.cos(theta), prog.radius_m * np.sin(theta),
-                    np.full_like(theta, prog.height_m)], axis=-1)
+    pos = np.stack(
+        [prog.radius_m * np.cos(theta), prog.radius_m * np.sin(theta), np.full_like(theta, prog.height_m)], axis=-1
+    )
     # n_rolls sub-motions between -roll/2 and +roll/2, reversing each time
     roll_amp = np.radians(prog.roll_deg)
     seg = duration / prog.n_rolls
@@ -293,8 +310,9 @@ def plan(prog, time_scale: float = 1.0, rate_hz: float = 100.0) -> CartesianPath
     else:
         heading = 0.0
         pos, R = _sequential(_motions(scaled), heading, np.radians(prog.tool_pitch_deg), scaled.ramp_s, tm)
-    return CartesianPath(stamps_s=t, T_base_flange=se3.make_T(R, pos),
-                         moving_interval_s=(stand, stand + D), program=prog.name)
+    return CartesianPath(
+        stamps_s=t, T_base_flange=se3.make_T(R, pos), moving_interval_s=(stand, stand + D), program=prog.name
+    )
 
 
 def expected_moving_profiles(prog, time_scale: float = 1.0) -> int:

@@ -57,10 +57,13 @@ class SimConfig(BaseModel):
     clocks: ClockConfig = Field(default_factory=ClockConfig)
     calib_error: tuple[float, float, float, float, float, float] = Field(
         (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-        description="mount error dx, dy, dz (m), droll, dpitch, dyaw (deg) in the sensor frame")
+        description="mount error dx, dy, dz (m), droll, dpitch, dyaw (deg) in the sensor frame",
+    )
     plan_rate_hz: float = Field(100.0, ge=20)
     control_rate_hz: float = Field(1000.0, ge=1000)
-    chunk_profiles: int = Field(500, ge=1, description="profiles per ray-casting chunk (fixed: part of the seeded stream)")
+    chunk_profiles: int = Field(
+        500, ge=1, description="profiles per ray-casting chunk (fixed: part of the seeded stream)"
+    )
 
     @field_validator("calib_error")
     @classmethod
@@ -212,8 +215,14 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
     if parallel is None:
         parallel = can_run_in_child()
     # with the arm in a child, the scan's progress is the one to show (it follows the arm's)
-    with start_execution(arm, path.stamps_s, q_plan, cfg.control_rate_hz, parallel=parallel,
-                         progress=None if parallel else (lambda f: report("execute", f))) as run:
+    with start_execution(
+        arm,
+        path.stamps_s,
+        q_plan,
+        cfg.control_rate_hz,
+        parallel=parallel,
+        progress=None if parallel else (lambda f: report("execute", f)),
+    ) as run:
         clock.lap("execute" if not run.parallel else "arm_start")
         scene = load_scene(cfg.scene, seed=cfg.seed)
         T_fs_nominal = default_T_flange_sensor()
@@ -237,8 +246,15 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
     rsi = sample_rsi(truth.stamps_s, truth.q_rad, cfg.clocks, rng_clock)
     joints = JointStream(rsi.stamps_s, rsi.q_rad, arm.joint_names)
     tool = PoseStream(rsi.stamps_s, arm.fk(rsi.q_rad))
-    profiles = Profiles(stamps_s=laser_stamps, ranges_m=scan.ranges, intensities=scan.intens, angles_rad=angles,
-                        beam_dt_s=beam_dt, range_min_m=lms141.RANGE_MIN_M, range_max_m=lms141.RANGE_MAX_M)
+    profiles = Profiles(
+        stamps_s=laser_stamps,
+        ranges_m=scan.ranges,
+        intensities=scan.intens,
+        angles_rad=angles,
+        beam_dt_s=beam_dt,
+        range_min_m=lms141.RANGE_MIN_M,
+        range_max_m=lms141.RANGE_MAX_M,
+    )
     truth_traj = Trajectory(laser_stamps, scan.T_first)
     N = len(t_first)
     t0m, t1m = path.moving_interval_s
@@ -253,12 +269,18 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
         "seed": cfg.seed,
         "config": cfg.model_dump(mode="json"),
         "scene": scene.name,
-        "counts": {"profiles": int(N), "profiles_moving": int(moving.sum()), "joint_samples": int(len(joints)),
-                   "points": int(len(scan.points)), "beams": int(B),
-                   # beams whose central ray hit the scene, of them those whose weak return was
-                   # dropped, and the valid ones whose range a mixed pixel changed (points.ply 'mixed')
-                   "beams_hit": scan.n_hit, "beams_dropped": scan.n_dropped,
-                   "beams_mixed": int(np.count_nonzero(scan.mixed))},
+        "counts": {
+            "profiles": int(N),
+            "profiles_moving": int(moving.sum()),
+            "joint_samples": int(len(joints)),
+            "points": int(len(scan.points)),
+            "beams": int(B),
+            # beams whose central ray hit the scene, of them those whose weak return was
+            # dropped, and the valid ones whose range a mixed pixel changed (points.ply 'mixed')
+            "beams_hit": scan.n_hit,
+            "beams_dropped": scan.n_dropped,
+            "beams_mixed": int(np.count_nonzero(scan.mixed)),
+        },
         "truth": {
             "T_flange_sensor": T_fs_true,
             "rsi_delay_s": cfg.clocks.rsi_delay_s,
@@ -274,11 +296,24 @@ def run_simulation(cfg: SimConfig, progress: Progress | None = None, parallel: b
     timings = clock.rounded()
     if run.parallel and arm_wall_s is not None:
         timings["execute"] = round(arm_wall_s, 3)  # in the child, overlapping the scan
-    return SimData(cfg=cfg, arm_name=arm.name, scene_name=scene.name, truth=truth, t_first_s=t_first,
-                   profiles=profiles, joints=joints, tool=tool, truth_trajectory=truth_traj, truth_points_m=scan.points,
-                   truth_profile=scan.profile, truth_beam=scan.beam, truth_mixed=scan.mixed, T_flange_sensor_true=T_fs_true,
-                   meta=meta,
-                   timings_s=timings)
+    return SimData(
+        cfg=cfg,
+        arm_name=arm.name,
+        scene_name=scene.name,
+        truth=truth,
+        t_first_s=t_first,
+        profiles=profiles,
+        joints=joints,
+        tool=tool,
+        truth_trajectory=truth_traj,
+        truth_points_m=scan.points,
+        truth_profile=scan.profile,
+        truth_beam=scan.beam,
+        truth_mixed=scan.mixed,
+        T_flange_sensor_true=T_fs_true,
+        meta=meta,
+        timings_s=timings,
+    )
 
 
 @dataclass(frozen=True)
@@ -297,8 +332,18 @@ class _Scan:
     n_dropped: int
 
 
-def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, model: lms141.Lms141Model,
-          caster: lms141.RayCaster, rng_noise: np.random.Generator, clock: _Timer, report) -> _Scan:
+def _scan(
+    cfg: SimConfig,
+    arm,
+    run,
+    T_fs_true: np.ndarray,
+    t_first: np.ndarray,
+    model: lms141.Lms141Model,
+    caster: lms141.RayCaster,
+    rng_noise: np.random.Generator,
+    clock: _Timer,
+    report,
+) -> _Scan:
     """Every profile, in chunks of ``cfg.chunk_profiles`` (each with its own seeded stream).
 
     With ``caster.overlap`` a worker thread computes the rays of the next chunk and casts them
@@ -377,10 +422,19 @@ def _scan(cfg: SimConfig, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, 
     else:
         for c in range(len(starts)):
             finish(c, *cast(geometry(c)))
-    cat = (lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype))
+    cat = lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype)
     pts = np.concatenate(pts_chunks) if pts_chunks else np.empty((0, 3))
-    return _Scan(ranges, intens, T_first, pts, cat(prof_chunks, np.int32), cat(beam_chunks, np.int32),
-                 cat(mix_chunks, bool), n_hit, n_dropped)
+    return _Scan(
+        ranges,
+        intens,
+        T_first,
+        pts,
+        cat(prof_chunks, np.int32),
+        cat(beam_chunks, np.int32),
+        cat(mix_chunks, bool),
+        n_hit,
+        n_dropped,
+    )
 
 
 def write_truth(path: Path, data: SimData) -> None:
@@ -388,10 +442,21 @@ def write_truth(path: Path, data: SimData) -> None:
     profile beam int32) and ``mixed`` (uchar, 1 where a mixed pixel changed the measured range:
     such a beam may lie metres off its truth point; readers that do not know it ignore it)."""
     xyz = np.asarray(data.truth_points_m, dtype=np.float64).reshape(-1, 3)
-    write_ply(path, {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "profile": data.truth_profile.astype(np.int32),
-                     "beam": data.truth_beam.astype(np.int32), "mixed": data.truth_mixed.astype(np.uint8)},
-              comments=("ctbench truth points: noise-free hit of every valid beam, metres, robot base frame; "
-                        "mixed = 1 where a mixed pixel changed the measured range",))
+    write_ply(
+        path,
+        {
+            "x": xyz[:, 0],
+            "y": xyz[:, 1],
+            "z": xyz[:, 2],
+            "profile": data.truth_profile.astype(np.int32),
+            "beam": data.truth_beam.astype(np.int32),
+            "mixed": data.truth_mixed.astype(np.uint8),
+        },
+        comments=(
+            "ctbench truth points: noise-free hit of every valid beam, metres, robot base frame; "
+            "mixed = 1 where a mixed pixel changed the measured range",
+        ),
+    )
 
 
 def write_dataset(data: SimData, out: Path | str, force: bool = False) -> None:
@@ -414,8 +479,9 @@ def write_dataset(data: SimData, out: Path | str, force: bool = False) -> None:
         write_json(tmp / "dataset.json", data.meta)
 
 
-def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Progress | None = None,
-             parallel: bool | None = None) -> SimResult:
+def simulate(
+    cfg: SimConfig, out: Path | str, force: bool = False, progress: Progress | None = None, parallel: bool | None = None
+) -> SimResult:
     """Simulate one recording and write the dataset folder ``out`` (see DESIGN.md, Files).
 
     Parameters
@@ -441,8 +507,16 @@ def simulate(cfg: SimConfig, out: Path | str, force: bool = False, progress: Pro
     now = time.perf_counter()
     timings = {**data.timings_s, "write": round(now - t0, 3)}
     c = data.meta["counts"]
-    log.info("simulated %s: %d profiles, %d points in %.1f s", cfg.program.name, c["profiles"], c["points"],
-             now - t_start)
-    return SimResult(out_dir=out, n_profiles=c["profiles"], n_profiles_moving=c["profiles_moving"],
-                     n_joint_samples=c["joint_samples"], n_points=c["points"],
-                     duration_s=float(data.truth.stamps_s[-1]), timings_s=timings, wall_s=round(now - t_start, 3))
+    log.info(
+        "simulated %s: %d profiles, %d points in %.1f s", cfg.program.name, c["profiles"], c["points"], now - t_start
+    )
+    return SimResult(
+        out_dir=out,
+        n_profiles=c["profiles"],
+        n_profiles_moving=c["profiles_moving"],
+        n_joint_samples=c["joint_samples"],
+        n_points=c["points"],
+        duration_s=float(data.truth.stamps_s[-1]),
+        timings_s=timings,
+        wall_s=round(now - t_start, 3),
+    )

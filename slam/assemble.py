@@ -99,8 +99,10 @@ def _arm_columns(names: tuple[str, ...], arm_names: tuple[str, ...], robot: str)
 
     idx = match_joint_names(tuple(names), tuple(arm_names))
     if idx is None:
-        raise InputError(f"joint names {list(names)} of the recording do not match arm {robot!r} {list(arm_names)}; "
-                         f"pass --robot NAME for the arm that recorded it")
+        raise InputError(
+            f"joint names {list(names)} of the recording do not match arm {robot!r} {list(arm_names)}; "
+            f"pass --robot NAME for the arm that recorded it"
+        )
     return idx
 
 
@@ -145,8 +147,9 @@ def _arm_stream(recording: Recording, robot_name: str, T_fs: np.ndarray, warning
     return _ArmStream(kind, arm, t_arm, q, T_bf @ T_fs)
 
 
-def _offset(P, arm: _ArmStream, o: AssembleOptions,
-            warnings: list[str]) -> tuple[SyncResult, tuple[float, float] | None]:
+def _offset(
+    P, arm: _ArmStream, o: AssembleOptions, warnings: list[str]
+) -> tuple[SyncResult, tuple[float, float] | None]:
     """Step 2: the offset (estimated, forced or zero) and the moving interval on the laser clock
     (None: unknown, every profile the arm stream covers is kept)."""
     q, t_arm, T_bs = arm.q_rad, arm.stamps_s, arm.T_base_sensor
@@ -157,19 +160,27 @@ def _offset(P, arm: _ArmStream, o: AssembleOptions,
     arm_act = moving = None
     if not o.keep_all:
         try:
-            arm_act = detect_arm_activity(t_arm, q_rad=q, T_base_flange=None if q is not None else T_bs,
-                                          options=o.sync.standstills)
+            arm_act = detect_arm_activity(
+                t_arm, q_rad=q, T_base_flange=None if q is not None else T_bs, options=o.sync.standstills
+            )
             moving = (arm_act.moving_s[0] - delay, arm_act.moving_s[1] - delay)
         except SyncError as e:
             warnings.append(f"no standstills in the arm stream ({e}); keeping every profile")
             log.warning("assemble: %s", warnings[-1])
-    sync = SyncResult(rsi_delay_s=delay, uncertainty_s=0.0, method="none" if o.no_sync else "forced", arm=arm_act,
-                      moving_interval_s=moving, counts={"profiles": len(P), "arm_samples": len(t_arm)})
+    sync = SyncResult(
+        rsi_delay_s=delay,
+        uncertainty_s=0.0,
+        method="none" if o.no_sync else "forced",
+        arm=arm_act,
+        moving_interval_s=moving,
+        counts={"profiles": len(P), "arm_samples": len(t_arm)},
+    )
     return sync, moving
 
 
-def _profiles_kept(P, t_l: np.ndarray, moving: tuple[float, float] | None, keep_all: bool, delay_s: float,
-                   warnings: list[str]) -> tuple[Any, int, int]:
+def _profiles_kept(
+    P, t_l: np.ndarray, moving: tuple[float, float] | None, keep_all: bool, delay_s: float, warnings: list[str]
+) -> tuple[Any, int, int]:
     """Step 3: the profiles whose whole sweep lies in ``moving`` (unless ``keep_all`` or it is None)
     and that the arm stream (``t_l``, laser clock) covers, with the counts of those outside either."""
     sweep = (P.n_beams - 1) * P.beam_dt_s
@@ -182,20 +193,24 @@ def _profiles_kept(P, t_l: np.ndarray, moving: tuple[float, float] | None, keep_
     covered = (P.stamps_s >= t_l[0]) & (P.stamps_s <= t_l[-1])
     n_outside = int((sel & ~covered).sum())
     if n_outside:
-        warnings.append(f"dropped {n_outside} profile(s) outside the arm stream's time span "
-                        f"[{t_l[0]:.3f}, {t_l[-1]:.3f}] s (laser clock)")
+        warnings.append(
+            f"dropped {n_outside} profile(s) outside the arm stream's time span "
+            f"[{t_l[0]:.3f}, {t_l[-1]:.3f}] s (laser clock)"
+        )
         log.warning("assemble: %s", warnings[-1])
     sel &= covered
     if not sel.any():
         raise InputError(
             f"empty interval: no laser profile (stamps {P.stamps_s[0]:.3f} .. {P.stamps_s[-1]:.3f} s) lies in the arm "
             f"stream (laser clock {t_l[0]:.3f} .. {t_l[-1]:.3f} s after an offset of {delay_s * 1e3:.3f} ms)"
-            + ("" if moving is None else f" and the moving interval {moving[0]:.3f} .. {moving[1]:.3f} s"))
+            + ("" if moving is None else f" and the moving interval {moving[0]:.3f} .. {moving[1]:.3f} s")
+        )
     return P.select(np.nonzero(sel)[0]), n_standstill, n_outside
 
 
-def _profile_poses(ts: np.ndarray, arm: _ArmStream, t_l: np.ndarray, T_fs: np.ndarray,
-                   interpolation: str) -> tuple[np.ndarray, str]:
+def _profile_poses(
+    ts: np.ndarray, arm: _ArmStream, t_l: np.ndarray, T_fs: np.ndarray, interpolation: str
+) -> tuple[np.ndarray, str]:
     """Step 4: one sensor pose (N, 4, 4) per profile stamp ``ts`` and how it was interpolated."""
     q = arm.q_rad
     if q is not None and interpolation == "joint" and len(t_l) >= 4:
@@ -203,8 +218,9 @@ def _profile_poses(ts: np.ndarray, arm: _ArmStream, t_l: np.ndarray, T_fs: np.nd
     return se3.interpolate_poses(t_l, arm.T_base_sensor, ts), "pose SLERP + linear"
 
 
-def assemble(recording: Recording, options: AssembleOptions | None = None,
-             progress: Progress | None = None) -> AssembleResult:
+def assemble(
+    recording: Recording, options: AssembleOptions | None = None, progress: Progress | None = None
+) -> AssembleResult:
     """Build the survey of ``recording`` (see the module docstring).
 
     Parameters
@@ -268,6 +284,7 @@ def assemble(recording: Recording, options: AssembleOptions | None = None,
         "warnings": warnings,
         "timings_s": clock.timings_s,
     }
-    log.info("assemble: %d of %d profiles kept, offset %.3f ms (%s)", len(kept), len(P), sync.rsi_delay_s * 1e3,
-             sync.method)
+    log.info(
+        "assemble: %d of %d profiles kept, offset %.3f ms (%s)", len(kept), len(P), sync.rsi_delay_s * 1e3, sync.method
+    )
     return AssembleResult(survey=survey, sync=sync, meta=meta, cpu_s=clock.cpu_s)

@@ -295,8 +295,9 @@ class SplinePoseInterpolator:
         T = np.asarray(T, dtype=float)
         n = len(self.stamps_s)
         if n < 1 or T.shape != (n, 4, 4):
-            raise ValueError(f"SplinePoseInterpolator: need (N,) stamps and (N,4,4) poses, got {self.stamps_s.shape}, "
-                             f"{T.shape}")
+            raise ValueError(
+                f"SplinePoseInterpolator: need (N,) stamps and (N,4,4) poses, got {self.stamps_s.shape}, {T.shape}"
+            )
         q = quat_xyzw_from_R(T[:, :3, :3])
         if n > 1:  # q and -q are the same rotation: keep neighbours on the same side
             flip = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
@@ -306,15 +307,18 @@ class SplinePoseInterpolator:
         self._t0 = self.stamps_s[0]
         # one spline of (x y z qx qy qz qw): the same coefficients as one spline per quantity, one
         # interval search per time
-        self._spline = None if n == 1 else CubicSpline(self.stamps_s - self._t0, np.concatenate([T[:, :3, 3], q], 1),
-                                                       axis=0)
+        self._spline = (
+            None if n == 1 else CubicSpline(self.stamps_s - self._t0, np.concatenate([T[:, :3, 3], q], 1), axis=0)
+        )
 
     def _eval(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (M,3) and flat rotation matrices (M,9) at t_s."""
         t = np.asarray(t_s, dtype=float)
         if self._spline is None:
-            return (np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy(),
-                    np.broadcast_to(self._T0[:3, :3].reshape(9), (len(t), 9)).copy())
+            return (
+                np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy(),
+                np.broadcast_to(self._T0[:3, :3].reshape(9), (len(t), 9)).copy(),
+            )
         x = np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0)
         v = self._spline(x)
         q = np.ascontiguousarray(v[:, 3:].T)
@@ -340,8 +344,7 @@ class SplinePoseInterpolator:
         out[:, 2] = s * (qx * qz - qy * qw) * x + s * (qy * qz + qx * qw) * y
         return v[:, :3], out
 
-    def knot_rays(self, knots: np.ndarray, offsets_s: np.ndarray,
-                  d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def knot_rays(self, knots: np.ndarray, offsets_s: np.ndarray, d_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Origins and world directions, component first (3, n, B) each, of the local vectors
         d_local (B, 3) at the times ``stamps_s[knots] + offsets_s`` (knots (n,), offsets (B,) >= 0):
         every offset must lie inside its knot's interval (before the next knot), so that one cubic
@@ -359,10 +362,16 @@ class SplinePoseInterpolator:
         shape = (3, len(k), len(u))
         if self._spline is None:
             R = self._T0[:3, :3]
-            return (np.broadcast_to(self._T0[:3, 3, None, None], shape).copy(),
-                    np.broadcast_to((d @ R.T).T[:, None, :], shape).copy())
-        if len(k) and (k.min() < 0 or k.max() > len(self.stamps_s) - 2 or u.min() < 0
-                       or u.max() >= float(np.diff(self.stamps_s)[k].min())):
+            return (
+                np.broadcast_to(self._T0[:3, 3, None, None], shape).copy(),
+                np.broadcast_to((d @ R.T).T[:, None, :], shape).copy(),
+            )
+        if len(k) and (
+            k.min() < 0
+            or k.max() > len(self.stamps_s) - 2
+            or u.min() < 0
+            or u.max() >= float(np.diff(self.stamps_s)[k].min())
+        ):
             raise ValueError("SplinePoseInterpolator.knot_rays: an offset lies beyond its knot's interval")
         U = u[None, :] ** np.arange(3, -1, -1)[:, None]  # (4, B): u^3, u^2, u, 1 (the PPoly order)
         C = np.ascontiguousarray(self._spline.c[:, k, :].transpose(2, 1, 0))  # (7, n, 4)

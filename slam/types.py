@@ -39,9 +39,7 @@ class Trajectory:
         s = np.asarray(self.stamps_s, dtype=float)
         T = np.asarray(self.T_world_sensor, dtype=float)
         if s.ndim != 1 or T.shape != (len(s), 4, 4):
-            raise InputError(
-                f"Trajectory: stamps {s.shape} and poses {T.shape} do not match (need (N,) and (N,4,4))"
-            )
+            raise InputError(f"Trajectory: stamps {s.shape} and poses {T.shape} do not match (need (N,) and (N,4,4))")
         if not np.all(np.isfinite(s)) or not np.all(np.isfinite(T)):
             raise InputError("Trajectory: stamps or poses contain NaN or infinite values")
         if len(s) > 1 and np.any(np.diff(s) <= 0):
@@ -68,9 +66,7 @@ class Trajectory:
         if clamp:
             t = np.clip(t, lo, hi)
         elif t.size and (t.min() < lo - 1e-12 or t.max() > hi + 1e-12):
-            raise InputError(
-                f"Trajectory.at: times [{t.min():.6f}, {t.max():.6f}] s outside [{lo:.6f}, {hi:.6f}] s"
-            )
+            raise InputError(f"Trajectory.at: times [{t.min():.6f}, {t.max():.6f}] s outside [{lo:.6f}, {hi:.6f}] s")
         return se3.interpolate_poses(self.stamps_s, self.T_world_sensor, t)
 
     def select(self, idx: np.ndarray) -> Trajectory:
@@ -110,12 +106,14 @@ class Profiles:
         it = np.asarray(self.intensities, dtype=np.float32)
         a = np.asarray(self.angles_rad, dtype=float)
         if s.ndim != 1 or r.ndim != 2 or r.shape[0] != len(s) or r.shape[1] != len(a):
-            raise InputError(
-                f"Profiles: stamps {s.shape}, ranges {r.shape}, angles {a.shape} do not match"
-            )
+            raise InputError(f"Profiles: stamps {s.shape}, ranges {r.shape}, angles {a.shape} do not match")
         if it.shape != r.shape:
             raise InputError(f"Profiles: intensities {it.shape} differ from ranges {r.shape}")
-        pid = np.arange(len(s), dtype=np.int64) if self.profile_id is None else np.asarray(self.profile_id, dtype=np.int64)
+        pid = (
+            np.arange(len(s), dtype=np.int64)
+            if self.profile_id is None
+            else np.asarray(self.profile_id, dtype=np.int64)
+        )
         if pid.shape != s.shape:
             raise InputError(f"Profiles: profile_id {pid.shape} differs from stamps {s.shape}")
         object.__setattr__(self, "stamps_s", _frozen(s))
@@ -266,9 +264,7 @@ class Survey:
 
     def __post_init__(self) -> None:
         if len(self.profiles) != len(self.trajectory):
-            raise InputError(
-                f"Survey: {len(self.profiles)} profiles but {len(self.trajectory)} trajectory poses"
-            )
+            raise InputError(f"Survey: {len(self.profiles)} profiles but {len(self.trajectory)} trajectory poses")
         if len(self.profiles) and not np.allclose(self.profiles.stamps_s, self.trajectory.stamps_s, rtol=0, atol=1e-6):
             raise InputError("Survey: trajectory stamps differ from profile stamps")
 
@@ -309,8 +305,15 @@ class Survey:
             stamp_s=stamps,
         )
 
-    def _points_per_beam(self, valid: np.ndarray, n_idx: np.ndarray, b_idx: np.ndarray, stamps: np.ndarray,
-                         d_local: np.ndarray, chunk: int) -> np.ndarray:
+    def _points_per_beam(
+        self,
+        valid: np.ndarray,
+        n_idx: np.ndarray,
+        b_idx: np.ndarray,
+        stamps: np.ndarray,
+        d_local: np.ndarray,
+        chunk: int,
+    ) -> np.ndarray:
         """(P, 3) points of the valid beams, each at the spline pose of its own time.
 
         A profile whose whole sweep ends before the next profile's stamp takes its beams from the
@@ -329,14 +332,14 @@ class Survey:
         r = P.ranges_m
         step = max(1, min(chunk, 128))  # 128 profiles: the temporaries stay in the cache (3 times faster than 2000)
         for start in range(0, len(rows), step):
-            k = rows[start:start + step]
+            k = rows[start : start + step]
             o, d = spline.knot_rays(k, offsets, d_local)
             v = valid[k]
             rk = r[k].astype(float)
             pts = np.stack([(o[i] + d[i] * rk)[v] for i in range(3)], axis=1)
             # the rows' points are consecutive in the output when the rows are (else place each row)
             if k[-1] - k[0] == len(k) - 1:
-                xyz[first[k[0]]:first[k[-1] + 1]] = pts
+                xyz[first[k[0]] : first[k[-1] + 1]] = pts
             else:
                 counts = v.sum(axis=1)
                 at = np.concatenate([np.arange(first[i], first[i] + c) for i, c in zip(k, counts)])

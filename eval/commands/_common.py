@@ -23,8 +23,9 @@ def stage_progress(enabled: bool = True) -> Iterator[Callable[[str, float], None
         if bar is None:
             for b in bars.values():
                 b.close()
-            bar = bars[stage] = tqdm(total=100, desc=f"{stage:>9}", unit="%", leave=False,
-                                     bar_format="{desc} {bar} {percentage:3.0f}%")
+            bar = bars[stage] = tqdm(
+                total=100, desc=f"{stage:>9}", unit="%", leave=False, bar_format="{desc} {bar} {percentage:3.0f}%"
+            )
         bar.n = int(round(100 * min(max(frac, 0.0), 1.0)))
         bar.refresh()
 

@@ -31,24 +31,34 @@ from eval.stages.calibrate import SHOW, build_calibrate_options, run_calibrate, 
 def register(app: typer.Typer) -> None:
     @app.command("calibrate")
     def calibrate_cmd(
-        inp: Path = typer.Argument(..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."),
+        inp: Path = typer.Argument(
+            ..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."
+        ),
         out: Path = typer.Option(..., "--out", help="Output folder."),
-        estimate: str = typer.Option("mount,time,range", "--estimate",
-                                     help="What to estimate: any of mount, time, range (or single components: "
-                                          "x, y, z, roll, pitch, yaw)."),
+        estimate: str = typer.Option(
+            "mount,time,range",
+            "--estimate",
+            help="What to estimate: any of mount, time, range (or single components: x, y, z, roll, pitch, yaw).",
+        ),
         scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: str | None = typer.Option(None, "--joint-topic",
-                                                  help="sensor_msgs/JointState topic [default: /rsi/joint_states]."),
-        pose_topic: str | None = typer.Option(None, "--pose-topic",
-                                                 help="Flange pose topic (PoseStamped, TransformStamped or /tf)."),
+        joint_topic: str | None = typer.Option(
+            None, "--joint-topic", help="sensor_msgs/JointState topic [default: /rsi/joint_states]."
+        ),
+        pose_topic: str | None = typer.Option(
+            None, "--pose-topic", help="Flange pose topic (PoseStamped, TransformStamped or /tf)."
+        ),
         tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
         robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
-        calibration: Path | None = typer.Option(None, "--calibration",
-                                                   help="Initial guess: a calibration file (robot, T_flange_sensor, "
-                                                        "optional time_offset_s, range_offset_m)."),
-        offset_ms: float | None = typer.Option(None, "--offset-ms",
-                                                  help="Initial time offset (arm behind laser), ms [default: the "
-                                                       "calibration file's, else 0]."),
+        calibration: Path | None = typer.Option(
+            None,
+            "--calibration",
+            help="Initial guess: a calibration file (robot, T_flange_sensor, optional time_offset_s, range_offset_m).",
+        ),
+        offset_ms: float | None = typer.Option(
+            None,
+            "--offset-ms",
+            help="Initial time offset (arm behind laser), ms [default: the calibration file's, else 0].",
+        ),
         param: list[str] = typer.Option([], "--param", help="Calibration parameter KEY=VALUE (repeatable)."),
         no_map_quality: bool = typer.Option(False, "--no-map-quality", help="Skip the map quality before/after."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
@@ -60,27 +70,52 @@ def register(app: typer.Typer) -> None:
         opts = build_calibrate_options(estimate, param)
         command = "ctbench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
         with stage_progress() as cb:
-            run = run_calibrate(inp, out, scan_topic=scan_topic, joint_topic=joint_topic, pose_topic=pose_topic,
-                                tf_frames=tf_frames, robot=robot, calibration=calibration, offset_ms=offset_ms,
-                                options=opts, map_quality=not no_map_quality, force=force, command=command, progress=cb)
+            run = run_calibrate(
+                inp,
+                out,
+                scan_topic=scan_topic,
+                joint_topic=joint_topic,
+                pose_topic=pose_topic,
+                tf_frames=tf_frames,
+                robot=robot,
+                calibration=calibration,
+                offset_ms=offset_ms,
+                options=opts,
+                map_quality=not no_map_quality,
+                force=force,
+                command=command,
+                progress=cb,
+            )
         res = run.result
         from slam.calibrate import COMPONENTS
 
-        echo(f"calibrate: {res.counts['profiles_moving']} moving profiles, {res.counts['pairs']} pairs; "
-             + ("converged" if res.converged else "DID NOT CONVERGE: the outputs are written for inspection; "
-                                                  "neither the estimate nor its sigma can be used"))
+        echo(
+            f"calibrate: {res.counts['profiles_moving']} moving profiles, {res.counts['pairs']} pairs; "
+            + (
+                "converged"
+                if res.converged
+                else "DID NOT CONVERGE: the outputs are written for inspection; "
+                "neither the estimate nor its sigma can be used"
+            )
+        )
         init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
         for i, c in enumerate(COMPONENTS):
             if c not in res.estimated:
                 continue
             unit = SHOW[c][0]
             val = show_value(c, init[i] + res.correction[i])
-            tail = f"+- {show_value(c, res.sigma[c])} {unit}" if res.determined[c] else f"{unit} (not determined, initial value kept)"
+            tail = (
+                f"+- {show_value(c, res.sigma[c])} {unit}"
+                if res.determined[c]
+                else f"{unit} (not determined, initial value kept)"
+            )
             echo(f"  {c:6s} {val:>10s} {tail}")
         if run.quality_before and run.quality_after:
-            echo(f"  map entropy {run.quality_before['mean_map_entropy']:.4f} -> {run.quality_after['mean_map_entropy']:.4f}, "
-                 f"plane variance {run.quality_before['mean_plane_variance_m2'] * 1e6:.3f} -> "
-                 f"{run.quality_after['mean_plane_variance_m2'] * 1e6:.3f} mm^2")
+            echo(
+                f"  map entropy {run.quality_before['mean_map_entropy']:.4f} -> {run.quality_after['mean_map_entropy']:.4f}, "
+                f"plane variance {run.quality_before['mean_plane_variance_m2'] * 1e6:.3f} -> "
+                f"{run.quality_after['mean_plane_variance_m2'] * 1e6:.3f} mm^2"
+            )
         for w in list(run.recording_meta.get("warnings", [])) + list(res.warnings):
             echo(f"  warning: {w}")
         echo(f"  {run.out_dir}/ (calibration.yaml, report.md, calibration.json)")

@@ -23,33 +23,57 @@ from eval.stages.cloud import run_cloud
 def register(app: typer.Typer) -> None:
     @app.command("cloud")
     def cloud_cmd(
-        inp: Path = typer.Argument(..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."),
+        inp: Path = typer.Argument(
+            ..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."
+        ),
         out: Path = typer.Option(..., "--out", help="Output folder."),
         scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: str | None = typer.Option(None, "--joint-topic",
-                                                  help="sensor_msgs/JointState topic [default: /rsi/joint_states]."),
-        pose_topic: str | None = typer.Option(None, "--pose-topic",
-                                                 help="Flange pose topic (PoseStamped, TransformStamped or /tf)."),
+        joint_topic: str | None = typer.Option(
+            None, "--joint-topic", help="sensor_msgs/JointState topic [default: /rsi/joint_states]."
+        ),
+        pose_topic: str | None = typer.Option(
+            None, "--pose-topic", help="Flange pose topic (PoseStamped, TransformStamped or /tf)."
+        ),
         tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
         robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
         calibration: Path | None = typer.Option(
-            None, "--calibration", help="YAML/JSON file with robot and T_flange_sensor, optionally time_offset_s "
-                                        "and range_offset_m (applied; from ctbench calibrate)."),
-        offset_ms: float | None = typer.Option(None, "--offset-ms",
-                                                  help="Force the arm stream's delay behind the laser, ms."),
+            None,
+            "--calibration",
+            help="YAML/JSON file with robot and T_flange_sensor, optionally time_offset_s "
+            "and range_offset_m (applied; from ctbench calibrate).",
+        ),
+        offset_ms: float | None = typer.Option(
+            None, "--offset-ms", help="Force the arm stream's delay behind the laser, ms."
+        ),
         no_sync: bool = typer.Option(False, "--no-sync", help="Take the stamps as they are (no time sync)."),
-        per_beam_poses: bool = typer.Option(True, "--per-beam-poses/--per-profile-poses",
-                                            help="Every beam at the pose of its own time, or one pose per profile."),
+        per_beam_poses: bool = typer.Option(
+            True,
+            "--per-beam-poses/--per-profile-poses",
+            help="Every beam at the pose of its own time, or one pose per profile.",
+        ),
         keep_all: bool = typer.Option(False, "--keep-all", help="Keep the standstills too (not only the motion)."),
         fmt: str = typer.Option("ply", "--format", help="'ply' (trajectory.tum + cloud.ply) or 'uos' (3DTK)."),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:
         """Build the 3D cloud of a recording: time sync, kinematics, interpolation, mount."""
         with stage_progress() as cb:
-            run = run_cloud(inp, out, scan_topic=scan_topic, joint_topic=joint_topic, pose_topic=pose_topic,
-                            tf_frames=tf_frames, robot=robot, calibration=calibration, offset_ms=offset_ms,
-                            no_sync=no_sync, per_beam_poses=per_beam_poses, keep_all=keep_all, fmt=fmt,
-                            force=force, progress=cb)
+            run = run_cloud(
+                inp,
+                out,
+                scan_topic=scan_topic,
+                joint_topic=joint_topic,
+                pose_topic=pose_topic,
+                tf_frames=tf_frames,
+                robot=robot,
+                calibration=calibration,
+                offset_ms=offset_ms,
+                no_sync=no_sync,
+                per_beam_poses=per_beam_poses,
+                keep_all=keep_all,
+                fmt=fmt,
+                force=force,
+                progress=cb,
+            )
         res = run.result
         c = res.meta["counts"]
         s = res.sync
@@ -62,4 +86,6 @@ def register(app: typer.Typer) -> None:
         echo(f"cloud: {c['profiles_kept']} of {c['profiles_in']} profiles kept, {run.n_points} points; {sync_txt}")
         for w in list(run.recording_meta.get("warnings", [])) + list(res.meta.get("warnings", [])):
             echo(f"  warning: {w}")
-        echo(f"  {run.out_dir}/ ({'3DTK scans' if fmt == 'uos' else 'trajectory.tum, cloud.ply'}, sync.json, config.json)")
+        echo(
+            f"  {run.out_dir}/ ({'3DTK scans' if fmt == 'uos' else 'trajectory.tum, cloud.ply'}, sync.json, config.json)"
+        )

@@ -22,9 +22,12 @@ def register(app: typer.Typer) -> None:
         inp: Path = typer.Argument(..., metavar="IN", help="Survey folder (trajectory.tum + cloud.ply)."),
         out: Path = typer.Option(..., "--out", help="Output folder."),
         preset: str | None = typer.Option(
-            None, "--preset", help="A tuned preset instead of the default configuration: circle, multiline, "
+            None,
+            "--preset",
+            help="A tuned preset instead of the default configuration: circle, multiline, "
             "multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine, NAME:paper (Table 1: k, l, "
-            "iterations as published) or a .toml file of overrides."),
+            "iterations as published) or a .toml file of overrides.",
+        ),
         k: int | None = typer.Option(None, "--k", help="A metascan every k profiles."),
         l: int | None = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),
         td: float | None = typer.Option(None, "--td", help="Pairs only between points at least td seconds apart."),
@@ -32,7 +35,8 @@ def register(app: typer.Typer) -> None:
         iterations: int | None = typer.Option(None, "--iterations", help="Semi-rigid iterations at most."),
         voxel: float | None = typer.Option(None, "--voxel", help="Point reduction voxel, m."),
         param: list[str] | None = typer.Option(
-            None, "--param", help="Any parameter as a dotted KEY=VALUE (repeatable), e.g. pairs.metric=point."),
+            None, "--param", help="Any parameter as a dotted KEY=VALUE (repeatable), e.g. pairs.metric=point."
+        ),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:
         """Continuous-time SLAM (the paper's): metascans + LUM, then semi-rigid iterations."""
@@ -60,10 +64,12 @@ def register(app: typer.Typer) -> None:
         rep = run.result.report
         its = rep.iterations
         last = its[-1] if its else None
-        echo(f"corrected {rep.n_profiles} profiles: {rep.n_metascans} metascans, {len(its)} semi-rigid "
-             f"iteration(s){' (converged)' if rep.converged else ''}"
-             + (f", last: {last.pairs} pairs, mean change {last.mean_dt_m:.2e} m" if last else "")
-             + f"; {rep.wall_s.get('total', 0.0):.1f} s")
+        echo(
+            f"corrected {rep.n_profiles} profiles: {rep.n_metascans} metascans, {len(its)} semi-rigid "
+            f"iteration(s){' (converged)' if rep.converged else ''}"
+            + (f", last: {last.pairs} pairs, mean change {last.mean_dt_m:.2e} m" if last else "")
+            + f"; {rep.wall_s.get('total', 0.0):.1f} s"
+        )
         if params.range_offset.estimate and its:
             echo(f"  range offset of the scanner: {1000 * rep.range_bias_m:+.1f} mm (removed from the corrected cloud)")
         for w in rep.warnings:

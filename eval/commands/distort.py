@@ -33,13 +33,18 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="Output folder."),
         linear: list[str] | None = typer.Option(None, "--linear", help="AXIS:AMP, linear in time (repeatable)."),
         sine: list[str] | None = typer.Option(
-            None, "--sine", help="AXIS:AMP:WAVENUMBER, WAVENUMBER = periods over the trajectory (repeatable)."),
+            None, "--sine", help="AXIS:AMP:WAVENUMBER, WAVENUMBER = periods over the trajectory (repeatable)."
+        ),
         random_walk: list[str] | None = typer.Option(
-            None, "--random-walk", help="AXIS:AMP[:SEED], a velocity random walk whose largest excursion is AMP "
-            "(repeatable)."),
+            None,
+            "--random-walk",
+            help="AXIS:AMP[:SEED], a velocity random walk whose largest excursion is AMP (repeatable).",
+        ),
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder."),
     ) -> None:
         res = run_distort(inp, out, linear, sine, force, random_walk)
-        echo(f"distorted {res.n_profiles} profiles: {'; '.join(res.labels)} "
-             f"(largest position offset {res.max_offset_m:.3f} m)")
+        echo(
+            f"distorted {res.n_profiles} profiles: {'; '.join(res.labels)} "
+            f"(largest position offset {res.max_offset_m:.3f} m)"
+        )
         echo(f"  {res.out_dir}/ (trajectory.tum, cloud.ply, survey.json, distortion.json)")

@@ -19,8 +19,9 @@ def register(app: typer.Typer) -> None:
         dask: str | None = typer.Option(None, "--dask", help="Address of a Dask scheduler, e.g. tcp://host:8786."),
         quick: bool = typer.Option(False, "--quick", help="Use the -quick variant of the sweep."),
         plots: bool = typer.Option(True, "--plots/--no-plots"),
-        max_attempts: int = typer.Option(3, "--max-attempts", min=1,
-                                         help="Starts of a cell whose worker keeps dying before it is recorded failed."),
+        max_attempts: int = typer.Option(
+            3, "--max-attempts", min=1, help="Starts of a cell whose worker keeps dying before it is recorded failed."
+        ),
     ) -> None:
         """Run every cell of a sweep (finished cells are skipped) and write results.csv and plots."""
         from tqdm import tqdm
@@ -28,8 +29,9 @@ def register(app: typer.Typer) -> None:
         from eval.sweep import load_sweep, run_sweep
 
         sweep = load_sweep(file, quick=quick)
-        bar = tqdm(total=len(sweep.cells), desc="cells", unit="cell", leave=False,
-                   disable=not sys.stderr.isatty())  # no bar in logs: an error stays one line
+        bar = tqdm(
+            total=len(sweep.cells), desc="cells", unit="cell", leave=False, disable=not sys.stderr.isatty()
+        )  # no bar in logs: an error stays one line
 
         def cb(done: int, total: int) -> None:
             bar.n = done

@@ -17,15 +17,17 @@ def register(app: typer.Typer) -> None:
         rows: str | None = typer.Option(None, "--rows", help="Comma-separated row ids (default: all)."),
         seed: int = typer.Option(0, "--seed", min=0),
         force: bool = typer.Option(False, "--force", help="Replace row outputs of another configuration."),
-        presets: bool = typer.Option(True, "--presets/--no-presets",
-                                     help="Also correct every row with its tuned preset (on the same data)."),
+        presets: bool = typer.Option(
+            True, "--presets/--no-presets", help="Also correct every row with its tuned preset (on the same data)."
+        ),
     ) -> None:
         """Run the paper's Table 1 (Circle, Multiline, X with their distortions) with the default configuration
         and each row's tuned preset, the paper's figures beside them."""
         from eval.table import run_table, select_rows
 
         with stage_progress() as cb:
-            res = run_table(out, quick=quick, rows=select_rows(rows), seed=seed, force=force, progress=cb,
-                            presets=presets)
+            res = run_table(
+                out, quick=quick, rows=select_rows(rows), seed=seed, force=force, progress=cb, presets=presets
+            )
         echo(res.markdown.read_text())
         echo(f"table: {res.markdown} and {res.csv}")

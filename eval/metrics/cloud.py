@@ -103,8 +103,11 @@ class _ThinnedLevels:
         cells = np.floor((ref - lo) / v0_m).astype(np.uint64)
         if cells.max(initial=0) >= 2**21:
             raise InputError(f"cloud_to_cloud: reference spans more than {2**21 * v0_m:.0f} m; cannot thin it")
-        code = _spread_bits(cells[:, 0]) | (_spread_bits(cells[:, 1]) << np.uint64(1)) | \
-            (_spread_bits(cells[:, 2]) << np.uint64(2))
+        code = (
+            _spread_bits(cells[:, 0])
+            | (_spread_bits(cells[:, 1]) << np.uint64(1))
+            | (_spread_bits(cells[:, 2]) << np.uint64(2))
+        )
         self._order = np.argsort(code, kind="stable")
         self._code = code[self._order]
         self._ref = ref
@@ -149,7 +152,7 @@ def _far_pass(tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, 
     n_approx = 0
     bound = ub if far_tolerance is None else min(ub, far_exact_m)
     for s in range(0, len(far), chunk):
-        sl = far[s:s + chunk]
+        sl = far[s : s + chunk]
         dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=bound)
     very_far = far[~np.isfinite(dist_s[far])]
     if len(very_far) > far_exact_max_points and ub > bound:
@@ -160,7 +163,7 @@ def _far_pass(tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, 
         very_far = very_far[exact]
     if len(very_far) and ub > bound:  # few enough (or no tolerance): exact, however far
         for s in range(0, len(very_far), chunk):
-            sl = very_far[s:s + chunk]
+            sl = very_far[s : s + chunk]
             dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=ub)
     beyond = dist_s[far] > ub  # an approximate distance beyond the max distance counts as beyond
     dist_s[far[beyond]] = np.inf
@@ -234,12 +237,13 @@ def cloud_to_cloud(
     far = np.flatnonzero(~np.isfinite(dist_s))
     n_approx = 0
     if ub > near_m and len(far):
-        n_approx = _far_pass(tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, far_exact_max_points,
-                             chunk)
+        n_approx = _far_pass(
+            tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, far_exact_max_points, chunk
+        )
     if local_model == "plane":
         ok = np.flatnonzero(np.isfinite(dist_s))
         for s in range(0, len(ok), chunk):
-            sl = ok[s:s + chunk]
+            sl = ok[s : s + chunk]
             _, nb = tree.query(ref[nn_s[sl]], k=k, workers=-1)
             dist_s[sl] = np.minimum(dist_s[sl], _plane_distance(qs[sl], ref[nb]))
     dist = np.empty(len(q))

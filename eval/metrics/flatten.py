@@ -80,13 +80,18 @@ def metrics_to_dict(
     if truth_points is not None:
         tp = truth_points
         _put_stats(out, "truth.point_error", tp.stats, "m", count="points")
-        _put_stats(out, "truth.point_error_all", tp.stats_all if tp.stats_all is not None else tp.stats, "m",
-                   count="points")
+        _put_stats(
+            out, "truth.point_error_all", tp.stats_all if tp.stats_all is not None else tp.stats, "m", count="points"
+        )
         out["truth.point_error_unmatched_points"] = tp.n_unmatched
         matched = len(tp.errors_m) - tp.n_unmatched
-        out["truth.point_error_excludes"] = "mixed pixels" if tp.flagged is not None else "nothing (no flags in the truth)"
+        out["truth.point_error_excludes"] = (
+            "mixed pixels" if tp.flagged is not None else "nothing (no flags in the truth)"
+        )
         out["truth.mixed_pixel_points"] = tp.n_flagged if tp.flagged is not None else None
-        out["truth.mixed_pixel_share"] = (tp.n_flagged / matched if matched else None) if tp.flagged is not None else None
+        out["truth.mixed_pixel_share"] = (
+            (tp.n_flagged / matched if matched else None) if tp.flagged is not None else None
+        )
     if truth_surface is not None:
         _put_stats(out, "truth.surface_distance", truth_surface.stats, "m", count="points")
         out["truth.surface_distance_subsampled"] = bool(truth_surface.subsampled)

@@ -45,7 +45,9 @@ PROBE_POINTS = 500_000
 ADAPTIVE_LEVELS = 4
 
 
-def _local_covariances(q: np.ndarray, tree: cKDTree, cloud: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+def _local_covariances(
+    q: np.ndarray, tree: cKDTree, cloud: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Neighbour count (m,) and covariance (m, 3, 3) of the cloud points within radius of q (m, 3)."""
     m = len(q)
     # sparse neighbour lists as arrays (no Python list per point)
@@ -143,7 +145,7 @@ def map_quality(
         stride = step << int(j)
         sel = np.flatnonzero(lev == j)
         for s in range(0, len(sel), chunk):
-            sl = sel[s:s + chunk]
+            sl = sel[s : s + chunk]
             n_sub[sl], cov[sl] = _local_covariances(q_all[sl], tree_of(stride), cloud[::stride], radius_m)
     dense = n_sub > min_neighbors
     if step > 1:

@@ -49,7 +49,11 @@ def match_poses(
         eid = np.asarray(estimate_ids, dtype=np.int64)
         if eid.shape != (len(estimate),):
             raise InputError(f"match_poses: estimate_ids has shape {eid.shape}, need ({len(estimate)},)")
-        rid = np.arange(len(reference), dtype=np.int64) if reference_ids is None else np.asarray(reference_ids, dtype=np.int64)
+        rid = (
+            np.arange(len(reference), dtype=np.int64)
+            if reference_ids is None
+            else np.asarray(reference_ids, dtype=np.int64)
+        )
         order = np.argsort(rid, kind="stable")
         pos = np.clip(np.searchsorted(rid[order], eid), 0, len(rid) - 1)
         ok = rid[order][pos] == eid
@@ -132,7 +136,12 @@ def trajectory_errors(
     frame is part of the benchmark.
     """
     idx, T_ref, how = match_poses(
-        estimate, reference, interpolate=interpolate, tol_s=tol_s, estimate_ids=estimate_ids, reference_ids=reference_ids
+        estimate,
+        reference,
+        interpolate=interpolate,
+        tol_s=tol_s,
+        estimate_ids=estimate_ids,
+        reference_ids=reference_ids,
     )
     T_est = estimate.T_world_sensor[idx]
     dt = T_est[:, :3, 3] - T_ref[:, :3, 3]
@@ -167,7 +176,9 @@ def trajectory_errors(
     )
 
 
-def umeyama_alignment(src_m: np.ndarray, dst_m: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+def umeyama_alignment(
+    src_m: np.ndarray, dst_m: np.ndarray, with_scale: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Least-squares similarity dst ≈ s R src + t (Umeyama 1991), points (N, 3).
 
     Returns R (3, 3), t (3,), s (1.0 unless ``with_scale``). Raises :class:`InputError` when the

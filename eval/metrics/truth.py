@@ -121,15 +121,27 @@ def truth_point_errors(
     err[ok] = np.sqrt(np.einsum("ij,ij->i", d, d))
     all_stats = Stats.of(err)
     if truth_flags is None:
-        return TruthPointErrors(errors_m=err, truth_index=ti, n_unmatched=int((~ok).sum()), stats=all_stats,
-                                stats_all=all_stats, flagged=None)
+        return TruthPointErrors(
+            errors_m=err,
+            truth_index=ti,
+            n_unmatched=int((~ok).sum()),
+            stats=all_stats,
+            stats_all=all_stats,
+            flagged=None,
+        )
     tf = np.asarray(truth_flags, dtype=bool)
     if tf.shape != (len(txyz),):
         raise InputError(f"truth_point_errors: {tf.shape} truth flags for {len(txyz)} truth points")
     flagged = np.zeros(len(xyz), bool)
     flagged[ok] = tf[ti[ok]]
-    return TruthPointErrors(errors_m=err, truth_index=ti, n_unmatched=int((~ok).sum()),
-                            stats=Stats.of(err[~flagged]), stats_all=all_stats, flagged=flagged)
+    return TruthPointErrors(
+        errors_m=err,
+        truth_index=ti,
+        n_unmatched=int((~ok).sum()),
+        stats=Stats.of(err[~flagged]),
+        stats_all=all_stats,
+        flagged=flagged,
+    )
 
 
 @dataclass(frozen=True)
@@ -292,4 +304,6 @@ def surface_distances(
     order = spatial_order(xyz[idx])
     d = np.empty(len(idx))
     d[order] = index.distances(xyz[idx][order])
-    return SurfaceDistances(distances_m=d, index=idx, n_total=len(xyz), subsampled=len(idx) < len(xyz), stats=Stats.of(d))
+    return SurfaceDistances(
+        distances_m=d, index=idx, n_total=len(xyz), subsampled=len(idx) < len(xyz), stats=Stats.of(d)
+    )

@@ -36,8 +36,15 @@ def parse_tf_frames(text: str | None) -> tuple[str, str] | None:
     return parts[0].strip(), parts[1].strip()
 
 
-def build_options(*, robot: str | None = None, offset_ms: float | None = None, no_sync: bool = False,
-                  per_beam_poses: bool = True, keep_all: bool = False, range_offset_m: float = 0.0):
+def build_options(
+    *,
+    robot: str | None = None,
+    offset_ms: float | None = None,
+    no_sync: bool = False,
+    per_beam_poses: bool = True,
+    keep_all: bool = False,
+    range_offset_m: float = 0.0,
+):
     """CLI-style options into :class:`slam.assemble.AssembleOptions` (errors name the option)."""
     from slam.assemble import AssembleOptions
 
@@ -46,19 +53,37 @@ def build_options(*, robot: str | None = None, offset_ms: float | None = None, n
     if offset_ms is not None and not (offset_ms == offset_ms and abs(offset_ms) != float("inf")):
         raise InputError(f"--offset-ms must be a finite number, got {offset_ms}")
     try:
-        return AssembleOptions(robot=robot, offset_s=None if offset_ms is None else offset_ms / 1000.0,
-                               no_sync=no_sync, per_beam_poses=per_beam_poses, keep_all=keep_all,
-                               range_offset_m=range_offset_m)
+        return AssembleOptions(
+            robot=robot,
+            offset_s=None if offset_ms is None else offset_ms / 1000.0,
+            no_sync=no_sync,
+            per_beam_poses=per_beam_poses,
+            keep_all=keep_all,
+            range_offset_m=range_offset_m,
+        )
     except ValidationError as e:
         first = e.errors()[0]
         raise InputError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
 
 
-def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", joint_topic: str | None = None,
-              pose_topic: str | None = None, tf_frames: str | tuple[str, str] | None = None,
-              robot: str | None = None, calibration: Path | str | None = None, offset_ms: float | None = None,
-              no_sync: bool = False, per_beam_poses: bool = True, keep_all: bool = False, fmt: str = "ply",
-              force: bool = False, progress: Callable[[str, float], None] | None = None) -> CloudRun:
+def run_cloud(
+    inp: Path | str,
+    out: Path | str,
+    *,
+    scan_topic: str = "/scan",
+    joint_topic: str | None = None,
+    pose_topic: str | None = None,
+    tf_frames: str | tuple[str, str] | None = None,
+    robot: str | None = None,
+    calibration: Path | str | None = None,
+    offset_ms: float | None = None,
+    no_sync: bool = False,
+    per_beam_poses: bool = True,
+    keep_all: bool = False,
+    fmt: str = "ply",
+    force: bool = False,
+    progress: Callable[[str, float], None] | None = None,
+) -> CloudRun:
     """Read ``inp``, assemble it (:func:`slam.assemble.assemble`) and write the outputs into ``out``.
 
     The output folder appears complete or not at all (:func:`slam.io.outdir.atomic_output_dir`).
@@ -82,11 +107,20 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
             if offset_ms is None and not no_sync:
                 offset_ms = cal.time_offset_s * 1e3
             else:
-                cal_notes.append(f"the calibration's time offset {cal.time_offset_s * 1e3:.3f} ms is not used: "
-                                 + ("--no-sync" if no_sync else f"--offset-ms {offset_ms:g}") + " given")
+                cal_notes.append(
+                    f"the calibration's time offset {cal.time_offset_s * 1e3:.3f} ms is not used: "
+                    + ("--no-sync" if no_sync else f"--offset-ms {offset_ms:g}")
+                    + " given"
+                )
         range_offset_m = cal.range_offset_m or 0.0
-    opts = build_options(robot=robot, offset_ms=offset_ms, no_sync=no_sync, per_beam_poses=per_beam_poses,
-                         keep_all=keep_all, range_offset_m=range_offset_m)
+    opts = build_options(
+        robot=robot,
+        offset_ms=offset_ms,
+        no_sync=no_sync,
+        per_beam_poses=per_beam_poses,
+        keep_all=keep_all,
+        range_offset_m=range_offset_m,
+    )
     out = Path(out)
     check_output_dir(out, force)  # fail before reading a large bag, not after
 
@@ -96,10 +130,15 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
 
     use_poses = pose_topic is not None or frames is not None
     rec = read_recording(
-        inp, scan_topic=scan_topic,
+        inp,
+        scan_topic=scan_topic,
         joint_topic=None if use_poses else (joint_topic or "/rsi/joint_states"),
-        pose_topic=pose_topic, tf_frames=frames, robot=robot, calibration=calibration,
-        progress=lambda done, total: report("read", done / max(total, 1)))
+        pose_topic=pose_topic,
+        tf_frames=frames,
+        robot=robot,
+        calibration=calibration,
+        progress=lambda done, total: report("read", done / max(total, 1)),
+    )
     res = assemble(rec, opts, progress=report)
     survey = res.survey
     config = {
@@ -125,8 +164,14 @@ def run_cloud(inp: Path | str, out: Path | str, *, scan_topic: str = "/scan", jo
         else:
             from slam.io.survey_io import write_survey
 
-            write_survey(tmp, survey, extra={"assemble": {k: v for k, v in res.meta.items() if k != "timings_s"},
-                                             "rsi_delay_s": res.sync.rsi_delay_s if res.sync else 0.0})
+            write_survey(
+                tmp,
+                survey,
+                extra={
+                    "assemble": {k: v for k, v in res.meta.items() if k != "timings_s"},
+                    "rsi_delay_s": res.sync.rsi_delay_s if res.sync else 0.0,
+                },
+            )
         sync = res.sync.to_dict() if res.sync is not None else {"method": "none", "rsi_delay_s": 0.0}
         sync["assemble"] = res.meta["counts"]
         sync["warnings"] = list(rec.meta.get("warnings", [])) + cal_notes + list(res.meta.get("warnings", []))

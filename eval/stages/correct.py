@@ -23,13 +23,26 @@ class CorrectRun:
     result: Any  # slam.ctslam.SlamResult
 
 
-OPTION_NAMES = {"metascans.k": "--k", "metascans.l": "--l", "pairs.td_s": "--td", "pairs.d_max_m": "--d-max",
-                "solver.iterations": "--iterations", "points.voxel_m": "--voxel"}
+OPTION_NAMES = {
+    "metascans.k": "--k",
+    "metascans.l": "--l",
+    "pairs.td_s": "--td",
+    "pairs.d_max_m": "--d-max",
+    "solver.iterations": "--iterations",
+    "points.voxel_m": "--voxel",
+}
 
 
-def build_params(preset: str | None = None, k: int | None = None, l: int | None = None, td: float | None = None,
-                 d_max: float | None = None, iterations: int | None = None, voxel: float | None = None,
-                 params: list[str] | dict | None = None):
+def build_params(
+    preset: str | None = None,
+    k: int | None = None,
+    l: int | None = None,
+    td: float | None = None,
+    d_max: float | None = None,
+    iterations: int | None = None,
+    voxel: float | None = None,
+    params: list[str] | dict | None = None,
+):
     """SlamParams from a preset (default: the default configuration) and explicit options; errors
     name the option."""
     from pydantic import ValidationError
@@ -40,8 +53,14 @@ def build_params(preset: str | None = None, k: int | None = None, l: int | None 
     base = load_preset(preset) if preset else SlamParams()
     over: dict[str, Any] = dict(params) if isinstance(params, dict) else parse_key_values(params or [], "--param")
     over = {key: _listed(v) for key, v in over.items()}
-    for key, val in (("metascans.k", k), ("metascans.l", l), ("pairs.td_s", td), ("pairs.d_max_m", d_max),
-                     ("solver.iterations", iterations), ("points.voxel_m", voxel)):
+    for key, val in (
+        ("metascans.k", k),
+        ("metascans.l", l),
+        ("pairs.td_s", td),
+        ("pairs.d_max_m", d_max),
+        ("solver.iterations", iterations),
+        ("points.voxel_m", voxel),
+    ):
         if val is not None:
             over[key] = val
     try:

@@ -13,5 +13,14 @@ from slam.calibrate.core import calibrate
 from slam.calibrate.options import COMPONENTS, GROUPS, UNITS, CalibrateOptions, parse_estimate
 from slam.calibrate.result import CalibrationError, CalibrationResult, mount_components
 
-__all__ = ["COMPONENTS", "GROUPS", "UNITS", "CalibrateOptions", "CalibrationError", "CalibrationResult",
-           "calibrate", "mount_components", "parse_estimate"]
+__all__ = [
+    "COMPONENTS",
+    "GROUPS",
+    "UNITS",
+    "CalibrateOptions",
+    "CalibrationError",
+    "CalibrationResult",
+    "calibrate",
+    "mount_components",
+    "parse_estimate",
+]

@@ -36,8 +36,10 @@ def _arm_stream(recording: Recording, robot: str | None) -> tuple[str, np.ndarra
         js = recording.joints
         cols = match_joint_names(tuple(js.names), tuple(arm.joint_names))
         if cols is None:
-            raise InputError(f"joint names {list(js.names)} of the recording do not match arm {name!r} "
-                             f"{list(arm.joint_names)}; pass --robot NAME for the arm that recorded it")
+            raise InputError(
+                f"joint names {list(js.names)} of the recording do not match arm {name!r} "
+                f"{list(arm.joint_names)}; pass --robot NAME for the arm that recorded it"
+            )
         t, q = js.stamps_s, js.q_rad[:, cols]
         keep = np.concatenate([[True], t[1:] > np.maximum.accumulate(t)[:-1]]) if len(t) > 1 else np.ones(len(t), bool)
         t, q = t[keep], q[keep]
@@ -62,7 +64,9 @@ def _fix(st: State, comps: list[int]) -> None:
     st.R_D = se3.R_from_rotvec(rv)
 
 
-def _determined(info: np.ndarray, active: np.ndarray, prior_sigma: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+def _determined(
+    info: np.ndarray, active: np.ndarray, prior_sigma: np.ndarray, ratio: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Which active components the data determine.
 
     A component is determined when its marginal posterior standard deviation (the data's
@@ -97,8 +101,9 @@ def _leak(info: np.ndarray, det: np.ndarray, fixed: np.ndarray, prior_sigma: np.
     return out
 
 
-def _sigma(info: np.ndarray, sig_jk: np.ndarray, det: np.ndarray, active: np.ndarray,
-           prior_sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sigma(
+    info: np.ndarray, sig_jk: np.ndarray, det: np.ndarray, active: np.ndarray, prior_sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(8,) standard deviation of the determined components (0 elsewhere): the larger of the
     jackknife's and the formal one, combined with what the undetermined components leak into them;
     and (8,) the formal one alone (NaN where not determined)."""
@@ -115,12 +120,20 @@ def _nothing_determined(active: np.ndarray) -> None:
         "too little motion: it determines none of the components asked for ("
         + ", ".join(COMPONENTS[i] for i in np.nonzero(active)[0])
         + "); the mount needs the wrist to turn while the sensor sees the same surfaces, the time offset a "
-          "fast motion, the range offset surfaces seen from different distances")
+        "fast motion, the range offset surfaces seen from different distances"
+    )
 
 
-def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
-              T_flange_sensor: np.ndarray | None = None, time_offset_s: float = 0.0, range_offset_m: float = 0.0,
-              robot: str | None = None, progress: Progress | None = None) -> CalibrationResult:
+def calibrate(
+    recording: Recording,
+    options: CalibrateOptions | None = None,
+    *,
+    T_flange_sensor: np.ndarray | None = None,
+    time_offset_s: float = 0.0,
+    range_offset_m: float = 0.0,
+    robot: str | None = None,
+    progress: Progress | None = None,
+) -> CalibrationResult:
     """Estimate the mount, the time offset and the range offset of a recording, targetless.
 
     Parameters
@@ -174,14 +187,16 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     # ---- the moving profiles the arm stream covers (for any offset within a few prior sigmas)
     sweep = (P.n_beams - 1) * P.beam_dt_s
     margin = 0.05 + 2.0 * o.prior_time_s
-    cover = (P.stamps_s + time_offset_s >= motion.span_s[0] + margin) & \
-            (P.stamps_s + sweep + time_offset_s <= motion.span_s[1] - margin)
+    cover = (P.stamps_s + time_offset_s >= motion.span_s[0] + margin) & (
+        P.stamps_s + sweep + time_offset_s <= motion.span_s[1] - margin
+    )
     cov_rows = np.nonzero(cover)[0]
     if len(cov_rows) < 2:
         raise CalibrationError(
             f"too little data: no laser profile (stamps {P.stamps_s[0]:.3f} .. {P.stamps_s[-1]:.3f} s) lies inside the "
             f"arm stream ({motion.span_s[0]:.3f} .. {motion.span_s[1]:.3f} s, arm clock) after the initial time offset "
-            f"{time_offset_s * 1e3:.3f} ms")
+            f"{time_offset_s * 1e3:.3f} ms"
+        )
     _, _, v, w = motion.at(P.stamps_s[cov_rows] + 0.5 * sweep + time_offset_s)
     rate = np.linalg.norm(w, axis=1) + 0.5 * np.linalg.norm(v, axis=1)  # spot speed at 2 m over 2 m, rad/s
     moving = rate > math.radians(o.min_motion_deg_s)
@@ -193,20 +208,34 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
             f"too little motion: the sensor moves (turns faster than {o.min_motion_deg_s:g} deg/s or moves faster than "
             f"{2 * math.radians(o.min_motion_deg_s) * 100:.1f} cm/s) during only "
             f"{moving_s:.1f} s ({len(rows)} of {len(P)} profiles); the calibration needs at least {o.min_moving_s:g} s "
-            f"of motion, with the wrist turning")
+            f"of motion, with the wrist turning"
+        )
     t_start = float(P.stamps_s[rows[0]])
     duration = float(P.stamps_s[rows[-1]] + sweep - t_start)
     block_s = float(np.clip(duration / o.n_blocks, o.min_block_s, o.max_block_s))
-    samples = build_samples(P, rows, group_beams=o.group_beams, max_extent_m=o.group_max_extent_m,
-                            max_line_rms_m=o.group_max_line_rms_m, edge_m=o.edge_filter_m, min_range_m=o.min_range_m,
-                            t_start_s=t_start, block_s=block_s, edge_guard=o.edge_guard)
+    samples = build_samples(
+        P,
+        rows,
+        group_beams=o.group_beams,
+        max_extent_m=o.group_max_extent_m,
+        max_line_rms_m=o.group_max_line_rms_m,
+        edge_m=o.edge_filter_m,
+        min_range_m=o.min_range_m,
+        t_start_s=t_start,
+        block_s=block_s,
+        edge_guard=o.edge_guard,
+    )
     n_blocks = int(samples.block.max()) + 1 if len(samples) else 0
     if n_blocks < 8:
-        raise CalibrationError(f"too little motion: {duration:.1f} s of motion make {n_blocks} time blocks of "
-                               f"{block_s:.2f} s; the calibration needs at least 8 (lower min_block_s)")
+        raise CalibrationError(
+            f"too little motion: {duration:.1f} s of motion make {n_blocks} time blocks of "
+            f"{block_s:.2f} s; the calibration needs at least 8 (lower min_block_s)"
+        )
     if len(samples) < 4 * MIN_PAIRS:
-        raise CalibrationError(f"too few surfaces: only {len(samples)} usable beam groups in {len(rows)} moving "
-                               f"profiles (returns within range, not at depth edges, on lines)")
+        raise CalibrationError(
+            f"too few surfaces: only {len(samples)} usable beam groups in {len(rows)} moving "
+            f"profiles (returns within range, not at depth edges, on lines)"
+        )
     rank = np.searchsorted(rows, samples.profile)
     fine = samples.subset(np.nonzero(rank % max(1, math.ceil(len(samples) / o.max_samples)) == 0)[0])
     coarse = samples.subset(np.nonzero(rank % max(1, math.ceil(len(samples) / o.coarse_samples)) == 0)[0])
@@ -226,24 +255,44 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
 
     def pairs_at(smp, qmask, hit_r, plane_r, jac=True, cache=None):
         Pw, J = world_points(smp, motion, T0, st, jacobian=jac)
-        return find_pairs(Pw, J, smp, qmask, hit_radius_m=hit_r, plane_radius_m=plane_r,
-                          neighbours=o.plane_neighbours, plane_ratio=o.plane_ratio,
-                          normal_max_angle_deg=o.normal_max_angle_deg, cache=cache)
+        return find_pairs(
+            Pw,
+            J,
+            smp,
+            qmask,
+            hit_radius_m=hit_r,
+            plane_radius_m=plane_r,
+            neighbours=o.plane_neighbours,
+            plane_ratio=o.plane_ratio,
+            normal_max_angle_deg=o.normal_max_angle_deg,
+            cache=cache,
+        )
 
     def check(pairs, stage):
         if len(pairs.e_m) < MIN_PAIRS:
             raise CalibrationError(
                 f"too few surfaces seen at different times: {len(pairs.e_m)} of {pairs.n_queries} samples found a "
                 f"plane of another time block ({stage} stage); the calibration needs at least {MIN_PAIRS} (is the "
-                f"initial guess far off, or does the scene lack planar surfaces?)")
+                f"initial guess far off, or does the scene lack planar surfaces?)"
+            )
 
     def record(stage, pairs, step, extra=None):
-        it = {"stage": stage, "pairs": int(len(pairs.e_m)), "queries": int(pairs.n_queries),
-              "scale_m": float(step.scale_m), "step": [float(x) for x in step.x]}
+        it = {
+            "stage": stage,
+            "pairs": int(len(pairs.e_m)),
+            "queries": int(pairs.n_queries),
+            "scale_m": float(step.scale_m),
+            "step": [float(x) for x in step.x],
+        }
         it.update(extra or {})
         iters.append(it)
-        log.info("calibrate %s: %d pairs, scale %.2f mm, step %s", stage, len(pairs.e_m), step.scale_m * 1e3,
-                 np.array2string(step.x, precision=6))
+        log.info(
+            "calibrate %s: %d pairs, scale %.2f mm, step %s",
+            stage,
+            len(pairs.e_m),
+            step.scale_m * 1e3,
+            np.array2string(step.x, precision=6),
+        )
 
     # residuals at the initial guess (the report's "before"), with the coarse stage's samples and search
     res_before = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
@@ -340,14 +389,18 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
         sigma[i] = max(sigma[i], post[i])
     for i in undetermined:
         how = "the data and the prior" if i not in jk_undetermined else "the jackknife"
-        warnings.append(f"the motion does not determine {COMPONENTS[i]} (standard deviation "
-                        f"{_fmt(COMPONENTS[i], post[i])} from {how}, prior "
-                        f"{_fmt(COMPONENTS[i], prior_sigma[i])}): left at its initial value")
+        warnings.append(
+            f"the motion does not determine {COMPONENTS[i]} (standard deviation "
+            f"{_fmt(COMPONENTS[i], post[i])} from {how}, prior "
+            f"{_fmt(COMPONENTS[i], prior_sigma[i])}): left at its initial value"
+        )
     message = ""
     if not converged:
-        message = (f"did not converge in {len([i for i in iters if i['stage'] == 'fine'])} fine iterations: the last step was "
-                   + ", ".join(f"{COMPONENTS[i]} {_fmt(COMPONENTS[i], step.x[i])}" for i in np.nonzero(det)[0])
-                   + "; the initial guess may be too far off")
+        message = (
+            f"did not converge in {len([i for i in iters if i['stage'] == 'fine'])} fine iterations: the last step was "
+            + ", ".join(f"{COMPONENTS[i]} {_fmt(COMPONENTS[i], step.x[i])}" for i in np.nonzero(det)[0])
+            + "; the initial guess may be too far off"
+        )
         warnings.append(message)
 
     res_after = pairs_at(coarse, q_coarse, o.coarse_radius_m, o.coarse_radius_m, jac=False).e_m
@@ -355,21 +408,40 @@ def calibrate(recording: Recording, options: CalibrateOptions | None = None, *,
     T_est = T0 @ se3.make_T(st.R_D, st.t_D)
     # the mount components from the state itself (T_est = T0 D): a component left at its initial
     # value stays exactly 0 instead of the round-off of inv(T0) T_est
-    corr = np.concatenate([st.t_D, se3.euler_xyz_from_R(st.R_D), [st.time_s - time_offset_s, st.range_m - range_offset_m]])
+    corr = np.concatenate(
+        [st.t_D, se3.euler_xyz_from_R(st.R_D), [st.time_s - time_offset_s, st.range_m - range_offset_m]]
+    )
     est = tuple(c for c in COMPONENTS if c in o.estimate)
     return CalibrationResult(
-        robot=robot_name, T_flange_sensor_initial=T0, T_flange_sensor=T_est,
-        time_offset_initial_s=float(time_offset_s), time_offset_s=float(st.time_s),
-        range_offset_initial_m=float(range_offset_m), range_offset_m=float(st.range_m),
-        estimated=est, determined={c: bool(det[i]) for i, c in enumerate(COMPONENTS) if c in est},
-        correction=corr, sigma={c: float(sigma[i]) for i, c in enumerate(COMPONENTS) if c in est},
+        robot=robot_name,
+        T_flange_sensor_initial=T0,
+        T_flange_sensor=T_est,
+        time_offset_initial_s=float(time_offset_s),
+        time_offset_s=float(st.time_s),
+        range_offset_initial_m=float(range_offset_m),
+        range_offset_m=float(st.range_m),
+        estimated=est,
+        determined={c: bool(det[i]) for i, c in enumerate(COMPONENTS) if c in est},
+        correction=corr,
+        sigma={c: float(sigma[i]) for i, c in enumerate(COMPONENTS) if c in est},
         sigma_formal={c: float(sig_formal[i]) for i, c in enumerate(COMPONENTS) if c in est},
-        converged=converged, message=message, iterations=tuple(iters),
-        residuals_before_m=res_before, residuals_after_m=res_after,
-        counts={"profiles": len(P), "profiles_moving": len(rows), "samples": len(samples),
-                "samples_fine": len(fine), "samples_coarse": len(coarse), "blocks": n_blocks,
-                "pairs": len(pairs.e_m)},
-        warnings=tuple(warnings), timings_s=timings)
+        converged=converged,
+        message=message,
+        iterations=tuple(iters),
+        residuals_before_m=res_before,
+        residuals_after_m=res_after,
+        counts={
+            "profiles": len(P),
+            "profiles_moving": len(rows),
+            "samples": len(samples),
+            "samples_fine": len(fine),
+            "samples_coarse": len(coarse),
+            "blocks": n_blocks,
+            "pairs": len(pairs.e_m),
+        },
+        warnings=tuple(warnings),
+        timings_s=timings,
+    )
 
 
 def _fmt(c: str, v: float) -> str:

@@ -116,9 +116,19 @@ class Samples:
         return Samples(self.y_m[idx], self.u[idx], self.t_s[idx], self.profile[idx], self.block[idx], self.block_s)
 
 
-def build_samples(profiles: Profiles, rows: np.ndarray, *, group_beams: int, max_extent_m: float,
-                  max_line_rms_m: float, edge_m: float, min_range_m: float, t_start_s: float,
-                  block_s: float, edge_guard: bool = True) -> Samples:
+def build_samples(
+    profiles: Profiles,
+    rows: np.ndarray,
+    *,
+    group_beams: int,
+    max_extent_m: float,
+    max_line_rms_m: float,
+    edge_m: float,
+    min_range_m: float,
+    t_start_s: float,
+    block_s: float,
+    edge_guard: bool = True,
+) -> Samples:
     """Samples of the profiles at ``rows`` (see the module docstring).
 
     A group is kept when all its beams have a return within the scanner's range (and above

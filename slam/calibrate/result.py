@@ -79,6 +79,7 @@ class CalibrationResult:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (the content of calibration.json); angles also in degrees."""
+
         def unit(c: str, v: float) -> float:
             return math.degrees(v) if c in ("roll", "pitch", "yaw") else v
 

@@ -76,8 +76,9 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def world_points(samples: Samples, motion: FlangeMotion, T0: np.ndarray, st: State,
-                 jacobian: bool = True, chunk: int = 200_000) -> tuple[np.ndarray, np.ndarray | None]:
+def world_points(
+    samples: Samples, motion: FlangeMotion, T0: np.ndarray, st: State, jacobian: bool = True, chunk: int = 200_000
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Base-frame points (S, 3) of the samples at the state, and their derivatives (S, 3, 8)."""
     S = len(samples)
     P = np.empty((S, 3))
@@ -142,8 +143,17 @@ def _planes(pts: np.ndarray, nb: np.ndarray, ok: np.ndarray, plane_ratio: float)
     A = sparse.csr_matrix(((1.0 / np.maximum(cnt, 1)).repeat(cnt), nb[ok], indptr), shape=(len(nb), len(pts)))
     o = pts.mean(axis=0)
     x = pts - o
-    mom = A @ np.column_stack([x, x[:, 0] * x[:, 0], x[:, 0] * x[:, 1], x[:, 0] * x[:, 2], x[:, 1] * x[:, 1],
-                                  x[:, 1] * x[:, 2], x[:, 2] * x[:, 2]])
+    mom = A @ np.column_stack(
+        [
+            x,
+            x[:, 0] * x[:, 0],
+            x[:, 0] * x[:, 1],
+            x[:, 0] * x[:, 2],
+            x[:, 1] * x[:, 1],
+            x[:, 1] * x[:, 2],
+            x[:, 2] * x[:, 2],
+        ]
+    )
     m = mom[:, :3]
     C = np.empty((len(nb), 3, 3))
     for k, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
@@ -153,9 +163,19 @@ def _planes(pts: np.ndarray, nb: np.ndarray, ok: np.ndarray, plane_ratio: float)
     return m + o, evec[:, :, 0], planar, A
 
 
-def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask: np.ndarray, *,
-               hit_radius_m: float, plane_radius_m: float, neighbours: int, plane_ratio: float,
-               normal_max_angle_deg: float = 30.0, cache: dict | None = None) -> Pairs:
+def find_pairs(
+    P: np.ndarray,
+    J: np.ndarray | None,
+    samples: Samples,
+    query_mask: np.ndarray,
+    *,
+    hit_radius_m: float,
+    plane_radius_m: float,
+    neighbours: int,
+    plane_ratio: float,
+    normal_max_angle_deg: float = 30.0,
+    cache: dict | None = None,
+) -> Pairs:
     """Residuals of the queries (``query_mask``) against the planes of the references two
     classes away (see the module docstring).
 
@@ -177,8 +197,7 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
     """
     cls = samples.block % 4
     members = [np.nonzero(cls == c)[0] for c in range(4)]
-    trees = [cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None
-             for m in members]
+    trees = [cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None for m in members]
     k_own = max(6, neighbours // 2)  # the own surface only checks the query and moves it along its beam
 
     def hood(c: int, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -202,8 +221,9 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
             continue
         Pr = P[ref]
         # the query's own surface (its neighbours in its own class, from nearby times)
-        mq, nq_own, planar_q, _ = _planes(P[members[cq]], *hood(cq, np.searchsorted(members[cq], qry), k_own),
-                                          plane_ratio)
+        mq, nq_own, planar_q, _ = _planes(
+            P[members[cq]], *hood(cq, np.searchsorted(members[cq], qry), k_own), plane_ratio
+        )
         where = mq
         if J is not None:
             # back along the query's beam onto its own surface (see the docstring)
@@ -236,10 +256,18 @@ def find_pairs(P: np.ndarray, J: np.ndarray | None, samples: Samples, query_mask
             Js.append(np.einsum("qi,qij->qj", n[iu], J[qry] - Jm[iu]))
     if not es:
         z = np.zeros(0)
-        return Pairs(z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq,
-                     np.zeros((0, 3)))
-    return Pairs(np.concatenate(es), np.concatenate(Js) if J is not None else np.zeros((0, 8)),
-                 np.concatenate(bs), np.concatenate(rbs), np.concatenate(qs), nq, np.concatenate(ns))
+        return Pairs(
+            z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq, np.zeros((0, 3))
+        )
+    return Pairs(
+        np.concatenate(es),
+        np.concatenate(Js) if J is not None else np.zeros((0, 8)),
+        np.concatenate(bs),
+        np.concatenate(rbs),
+        np.concatenate(qs),
+        nq,
+        np.concatenate(ns),
+    )
 
 
 def robust_scale(e: np.ndarray) -> float:
@@ -263,8 +291,15 @@ class Step:
     c_m: float
 
 
-def gauss_newton(pairs: Pairs, active: np.ndarray, prior_info: np.ndarray | None, prior_offset: np.ndarray,
-                 cauchy_c: float, passes: int = 5, min_scale_m: float = 0.0) -> Step:
+def gauss_newton(
+    pairs: Pairs,
+    active: np.ndarray,
+    prior_info: np.ndarray | None,
+    prior_offset: np.ndarray,
+    cauchy_c: float,
+    passes: int = 5,
+    min_scale_m: float = 0.0,
+) -> Step:
     """Robust step on fixed pairs, ``active`` (8,) bool the components that move.
 
     prior_info : (8,) inverse prior variances, or None for no prior; prior_offset : (8,) the

@@ -168,8 +168,9 @@ def _motion_stats(delta: np.ndarray, T: np.ndarray) -> tuple[float, float, float
     return float(n.mean()), float(np.linalg.norm(delta[:, 3:], axis=1).mean()), float(n.max())
 
 
-def unconstrained_stretches(pairs_per_profile: np.ndarray, stamps_rel_s: np.ndarray, td: float,
-                            min_per_s: float) -> list[dict]:
+def unconstrained_stretches(
+    pairs_per_profile: np.ndarray, stamps_rel_s: np.ndarray, td: float, min_per_s: float
+) -> list[dict]:
     """Runs of profiles whose td-window (centred) holds fewer than ``min_per_s`` pairs per second."""
     if min_per_s <= 0:
         return []
@@ -180,9 +181,15 @@ def unconstrained_stretches(pairs_per_profile: np.ndarray, stamps_rel_s: np.ndar
     rate = (c[hi] - c[lo]) / span
     out = []
     for s, e in true_runs(rate < min_per_s):
-        out.append({"first_profile": int(s), "last_profile": int(e - 1),
-                    "t_start_s": float(stamps_rel_s[s]), "t_end_s": float(stamps_rel_s[e - 1]),
-                    "min_pairs_per_s": float(rate[s:e].min())})
+        out.append(
+            {
+                "first_profile": int(s),
+                "last_profile": int(e - 1),
+                "t_start_s": float(stamps_rel_s[s]),
+                "t_end_s": float(stamps_rel_s[e - 1]),
+                "min_pairs_per_s": float(rate[s:e].min()),
+            }
+        )
     return out
 
 
@@ -197,13 +204,25 @@ def turn_thresholds(turn_deg_s: np.ndarray, pairs) -> tuple[float, float]:
     (0: off)."""
     med = float(np.median(turn_deg_s))
     rel = med if med >= MIN_TURNING_DEG_S else 0.0
-    return (max(pairs.target_min_turn_deg_s, pairs.target_min_turn_rel * rel),
-            max(pairs.tangent_max_turn_deg_s, pairs.tangent_max_turn_rel * rel))
+    return (
+        max(pairs.target_min_turn_deg_s, pairs.target_min_turn_rel * rel),
+        max(pairs.tangent_max_turn_deg_s, pairs.tangent_max_turn_rel * rel),
+    )
 
 
-def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, members: np.ndarray,
-                    stamps_rel: np.ndarray, params: SlamParams, factors: tuple[float, ...], sequential: bool,
-                    report: SlamReport, progress: Progress | None, jumps: np.ndarray | None = None) -> np.ndarray:
+def _metascan_stage(
+    T: np.ndarray,
+    ps: PointSet,
+    n_sensor: np.ndarray | None,
+    members: np.ndarray,
+    stamps_rel: np.ndarray,
+    params: SlamParams,
+    factors: tuple[float, ...],
+    sequential: bool,
+    report: SlamReport,
+    progress: Progress | None,
+    jumps: np.ndarray | None = None,
+) -> np.ndarray:
     """Register the metascans at trajectory T; returns the corrected trajectory."""
     windows = metascan_windows(len(T), params.metascans.k, params.metascans.l)
     report.n_metascans = len(windows)
@@ -217,12 +236,15 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
         # a link between representatives crosses a jump if any profile link between them does
         cj = np.concatenate([[0], np.cumsum(jumps)])
         rep_cut = (cj[windows.rep[1:]] - cj[windows.rep[:-1]]) > 0
-    reg = register_metascans(scans, T[windows.rep], stamps_rel[windows.rep], params, factors, sequential, progress,
-                             rep_cut)
+    reg = register_metascans(
+        scans, T[windows.rep], stamps_rel[windows.rep], params, factors, sequential, progress, rep_cut
+    )
     report.metascan_stats += [s.as_dict() for s in reg.stats]
     if reg.unplaced:
-        msg = (f"{len(reg.unplaced)} of {len(windows)} metascans have no closest-point pairs linking them to "
-               f"the first (metascans {_ranges(reg.unplaced)}); they follow their neighbours")
+        msg = (
+            f"{len(reg.unplaced)} of {len(windows)} metascans have no closest-point pairs linking them to "
+            f"the first (metascans {_ranges(reg.unplaced)}); they follow their neighbours"
+        )
         if msg not in report.warnings:
             report.warnings.append(msg)
         report.metascans_unplaced = reg.unplaced
@@ -231,8 +253,9 @@ def _metascan_stage(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, me
     return np.einsum("nij,njk->nik", E, T)
 
 
-def _consistency(T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, tgt_idx: np.ndarray, q_idx: np.ndarray,
-                 params: SlamParams) -> float:
+def _consistency(
+    T: np.ndarray, ps: PointSet, n_sensor: np.ndarray | None, tgt_idx: np.ndarray, q_idx: np.ndarray, params: SlamParams
+) -> float:
     """How well the surfaces agree at trajectory T: the mean over the queries of the squared
     point-to-plane distance to their nearest allowed-past target within d_max whose normal agrees,
     capped at d_max^2 (also for queries without such a target), m^2. Lower is better."""
@@ -262,14 +285,21 @@ def _sensor_normals(X: np.ndarray, T: np.ndarray, ps: PointSet, params: SlamPara
     Returns (P, 3) unit normals, (P,) bool planar neighbourhood, and (P, 3) offsets of the means
     from the points (None unless ``params.pairs.means``).
     """
-    n_w, planar, cen_w = estimate_normals(X, ps.t_s, X, ps.t_s, params.normals.radius_m,
-                                          k=params.normals.neighbours, window_s=params.normals.window_s,
-                                          workers=params.workers, return_centroids=True)
+    n_w, planar, cen_w = estimate_normals(
+        X,
+        ps.t_s,
+        X,
+        ps.t_s,
+        params.normals.radius_m,
+        k=params.normals.neighbours,
+        window_s=params.normals.window_s,
+        workers=params.workers,
+        return_centroids=True,
+    )
     R = T[ps.profile, :3, :3]
     n_sensor = np.einsum("pji,pj->pi", R, n_w)
     cen_offset = np.einsum("pji,pj->pi", R, cen_w - X) if params.pairs.means else None
     return n_sensor, planar, cen_offset
-
 
 
 def _anchor_pairs(X: np.ndarray, q: np.ndarray, tgt: np.ndarray, d_max: float, workers: int):
@@ -282,6 +312,7 @@ def _anchor_pairs(X: np.ndarray, q: np.ndarray, tgt: np.ndarray, d_max: float, w
     de, je = tree.query(X[q], k=1, distance_upper_bound=d_max, workers=workers)
     found = np.isfinite(de)
     return q[found], tgt[je[found]], de[found]
+
 
 def _means(X: np.ndarray, T: np.ndarray, idx: np.ndarray, prof: np.ndarray, offset_sensor: np.ndarray) -> np.ndarray:
     """(len(idx), 3) world positions of the neighbourhood means of points idx (profiles prof)."""
@@ -351,13 +382,18 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
     turn_deg_s = np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
     target_turn, tangent_turn = turn_thresholds(turn_deg_s, params.pairs)
-    report.turn_thresholds_deg_s = {"median_turn": float(np.median(turn_deg_s)), "targets_min": target_turn,
-                                    "scan_line_max": tangent_turn}
+    report.turn_thresholds_deg_s = {
+        "median_turn": float(np.median(turn_deg_s)),
+        "targets_min": target_turn,
+        "scan_line_max": tangent_turn,
+    }
     if target_turn > 0:
         tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > target_turn]
         if len(tgt_idx) == 0:
-            raise SlamError(f"pairs.target_min_turn_deg_s={params.pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
-                            f"faster than that, so no point can be a pair target (lower it or set it to 0)")
+            raise SlamError(
+                f"pairs.target_min_turn_deg_s={params.pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
+                f"faster than that, so no point can be a pair target (lower it or set it to 0)"
+            )
         # (the points dropped as targets stay in the neighbourhoods of the normals)
     tangents = None
     if params.pairs.by_orientation and params.pairs.tangent_max_angle_deg > 0:
@@ -378,8 +414,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         q_idx = q_idx[planar[q_idx]]
         report.wall_s["normals"] = time.perf_counter() - t0
         if len(tgt_idx) == 0:
-            raise SlamError("no point has a planar neighbourhood: the point-to-plane metric cannot work "
-                            "(use pairs.metric='point')")
+            raise SlamError(
+                "no point has a planar neighbourhood: the point-to-plane metric cannot work (use pairs.metric='point')"
+            )
     is_tgt = np.zeros(len(ps), dtype=bool)
     is_tgt[tgt_idx] = True
     report.n_points, report.n_targets, report.n_queries = n_reduced, len(tgt_idx), len(q_idx)
@@ -387,14 +424,27 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     jumps = input_jumps(T_input, params.prior.jump_m, params.prior.jump_rad)
     report.input_jumps = [int(i) for i in np.nonzero(jumps)[0]]
     if report.input_jumps:
-        msg = (f"the input trajectory jumps between {len(report.input_jumps)} pair(s) of consecutive profiles "
-               f"(first after profile {report.input_jumps[0]}); the smoothness term does not hold those steps")
+        msg = (
+            f"the input trajectory jumps between {len(report.input_jumps)} pair(s) of consecutive profiles "
+            f"(first after profile {report.input_jumps[0]}); the smoothness term does not hold those steps"
+        )
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)
 
     t0 = time.perf_counter()
-    T_meta = _metascan_stage(T, ps, n_sensor, is_tgt, stamps_rel, params, params.metascans.d_max_factors,
-                             params.metascans.sequential, report, progress, jumps)
+    T_meta = _metascan_stage(
+        T,
+        ps,
+        n_sensor,
+        is_tgt,
+        stamps_rel,
+        params,
+        params.metascans.d_max_factors,
+        params.metascans.sequential,
+        report,
+        progress,
+        jumps,
+    )
     if params.metascans.check and T_meta is not T:
         # keep the metascan correction only if it makes the surfaces agree better at the fine scale:
         # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
@@ -419,12 +469,21 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     use_means = params.pairs.means and n_sensor is not None
     pairs_per_profile = np.zeros(N)
     # the sigmas of the pairs (one) and of the priors (one per world axis); the estimation changes them
-    sig = {"pair": params.pairs.sigma_m, "vel_m": np.full(3, params.prior.vel_sigma_m),
-           "vel_rad": np.full(3, params.prior.vel_sigma_rad), "acc_m": np.full(3, params.prior.acc_sigma_m),
-           "acc_rad": np.full(3, params.prior.acc_sigma_rad)}
+    sig = {
+        "pair": params.pairs.sigma_m,
+        "vel_m": np.full(3, params.prior.vel_sigma_m),
+        "vel_rad": np.full(3, params.prior.vel_sigma_rad),
+        "acc_m": np.full(3, params.prior.acc_sigma_m),
+        "acc_rad": np.full(3, params.prior.acc_sigma_rad),
+    }
     use_accel = params.prior.acc_sigma_m > 0 and params.prior.acc_sigma_rad > 0
-    floors = {"vel_m": params.prior.vel_min_m, "vel_rad": params.prior.vel_min_rad, "acc_m": params.prior.acc_min_m,
-              "acc_rad": params.prior.acc_min_rad, "pair": 1e-4}
+    floors = {
+        "vel_m": params.prior.vel_min_m,
+        "vel_rad": params.prior.vel_min_rad,
+        "acc_m": params.prior.acc_min_m,
+        "acc_rad": params.prior.acc_min_rad,
+        "pair": 1e-4,
+    }
     probe_rng = np.random.default_rng(params.seed + 7)
     knots = KnotMap.build(stamps_rel, params.solver.knot_s) if params.solver.knot_s > 0 else None
     cos_normal = float(np.cos(np.deg2rad(params.normals.max_angle_deg)))
@@ -434,8 +493,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
         X = world_points(T, ps)
         r0, r_every = params.normals.renew_iteration, params.normals.renew_every
-        renew = (r0 > 0 and n_sensor is not None
-                and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0)))
+        renew = r0 > 0 and n_sensor is not None and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0))
         if renew:
             # the first normals came from the input trajectory, whose errors tilt them (a floor seen
             # while the wave moves the scanner up and down); after the coarse iterations the
@@ -448,9 +506,21 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             R = T[ps.profile, :3, :3]
             n_world = np.einsum("pij,pj->pi", R, n_sensor)
             tan_w = None if tangents is None else np.einsum("pij,pj->pi", R, tangents)
-            d, j, agree = query_past_by_orientation(X, ps.t_s, n_world, tgt_idx, q_idx, block_s, params.pairs.td_s, d_max,
-                                                    cos_normal, params.workers, tan_w, sin_tangent,
-                                                    params.pairs.tangent_all_targets)
+            d, j, agree = query_past_by_orientation(
+                X,
+                ps.t_s,
+                n_world,
+                tgt_idx,
+                q_idx,
+                block_s,
+                params.pairs.td_s,
+                d_max,
+                cos_normal,
+                params.workers,
+                tan_w,
+                sin_tangent,
+                params.pairs.tangent_all_targets,
+            )
         else:
             agree = None
             forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
@@ -517,7 +587,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             pq = np.concatenate([qi, tj])
             Dr = X[pq] - world_points(T, origins.subset(pq))
             Dr /= np.linalg.norm(Dr, axis=1)[:, None]
-            C_b, h_b, e_b = range_offset_terms(Xq, Xt, Dr[:len(qi)], Dr[len(qi):], pi, pj, w, N, params.pairs.metric, nq)
+            C_b, h_b, e_b = range_offset_terms(
+                Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w, N, params.pairs.metric, nq
+            )
         diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, sig["vel_m"], sig["vel_rad"], jumps)
         diag = diag_d + diag_s
         sub2 = None
@@ -533,7 +605,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             J[:, :3, :3] = np.eye(3)
             J[:, :3, 3:] = -geo.skew(T[:, :3, 3])
             J[:, 3:, 3:] = np.eye(3)
-            lam = np.concatenate([np.full(3, 1 / params.solver.damping_m**2), np.full(3, 1 / params.solver.damping_rad**2)])
+            lam = np.concatenate(
+                [np.full(3, 1 / params.solver.damping_m**2), np.full(3, 1 / params.solver.damping_rad**2)]
+            )
             diag = diag + np.einsum("nki,k,nkj->nij", J, lam, J)
         parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
         A, b = assemble(parts)
@@ -543,7 +617,11 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         if knots is not None:
             # the unknowns are the knots' steps; every profile's step is interpolated between them
             A_s, b_s, parts_s = knots.reduce(A, b)
-            coarse_s = max(2, int(round(params.solver.coarse_profiles / knots.per_knot))) if params.solver.coarse_profiles else 0
+            coarse_s = (
+                max(2, int(round(params.solver.coarse_profiles / knots.per_knot)))
+                if params.solver.coarse_profiles
+                else 0
+            )
         else:
             A_s, b_s, parts_s, coarse_s = A, b, parts, params.solver.coarse_profiles
         probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
@@ -556,8 +634,16 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             Cf_s = Cf if knots is None else knots.P.T @ Cf
             rhs = np.column_stack([b_s, Cf_s, probes])
             tols = np.array([params.solver.cg_tol, params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
-            xy, sinfo = solve_system(A_s, rhs, parts_s, params.solver.method, params.solver.cg_tol,
-                                     params.solver.cg_maxiter, coarse_s, rhs_tol=tols)
+            xy, sinfo = solve_system(
+                A_s,
+                rhs,
+                parts_s,
+                params.solver.method,
+                params.solver.cg_tol,
+                params.solver.cg_maxiter,
+                coarse_s,
+                rhs_tol=tols,
+            )
             x1, y = xy[:, 0], xy[:, 1]
             Yp = xy[:, 2:]
             schur = h_b + prior + damp - Cf_s @ y
@@ -574,8 +660,16 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             beta = 0.0
             rhs = np.column_stack([b_s, probes])
             tols = np.array([params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
-            xs, sinfo = solve_system(A_s, rhs, parts_s, params.solver.method, params.solver.cg_tol, params.solver.cg_maxiter,
-                                     coarse_s, rhs_tol=tols)
+            xs, sinfo = solve_system(
+                A_s,
+                rhs,
+                parts_s,
+                params.solver.method,
+                params.solver.cg_tol,
+                params.solver.cg_maxiter,
+                coarse_s,
+                rhs_tol=tols,
+            )
             x, Yp = xs[:, 0], xs[:, 1:]
         if knots is not None:
             x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
@@ -608,27 +702,61 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         t_solve = sinfo["solve_s"] + time.perf_counter() - t1
         mdt, mdr, xdt = _motion_stats(delta, T)
         pairs_per_profile = (np.bincount(pi, minlength=N) + np.bincount(pj, minlength=N)).astype(float)
-        st = IterationStats(it, int(len(qi)), int(len(off_ij)), mdt, mdr, xdt, float(np.sqrt(np.mean(d[ok] ** 2))),
-                            sigma, t_pairs, t_asm, t_solve, sinfo, bias, renew,
-                            sig_used, vce_info)
+        st = IterationStats(
+            it,
+            int(len(qi)),
+            int(len(off_ij)),
+            mdt,
+            mdr,
+            xdt,
+            float(np.sqrt(np.mean(d[ok] ** 2))),
+            sigma,
+            t_pairs,
+            t_asm,
+            t_solve,
+            sinfo,
+            bias,
+            renew,
+            sig_used,
+            vce_info,
+        )
         report.iterations.append(st)
-        log.info("ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
-                 "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)", it, len(qi), mdt, mdr, st.rms_pair_m, sigma,
-                 t_pairs, t_asm, t_solve, sinfo.get("iterations"))
+        log.info(
+            "ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
+            "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)",
+            it,
+            len(qi),
+            mdt,
+            mdr,
+            st.rms_pair_m,
+            sigma,
+            t_pairs,
+            t_asm,
+            t_solve,
+            sinfo.get("iterations"),
+        )
         if progress is not None:
             progress(it + 1, params.solver.iterations, "semi-rigid")
-        if (mdt < params.solver.convergence_m and mdr < params.solver.convergence_rad and abs(beta) < params.solver.convergence_m
-                and it >= len(f) - 1):
+        if (
+            mdt < params.solver.convergence_m
+            and mdr < params.solver.convergence_rad
+            and abs(beta) < params.solver.convergence_m
+            and it >= len(f) - 1
+        ):
             report.converged = True
             break
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi
 
-    report.unconstrained = unconstrained_stretches(pairs_per_profile, stamps_rel, params.pairs.td_s, params.min_pairs_per_s)
+    report.unconstrained = unconstrained_stretches(
+        pairs_per_profile, stamps_rel, params.pairs.td_s, params.min_pairs_per_s
+    )
     if report.unconstrained and params.solver.iterations > 0:
         n_bad = sum(u["last_profile"] - u["first_profile"] + 1 for u in report.unconstrained)
-        msg = (f"{n_bad} of {N} profiles in {len(report.unconstrained)} stretch(es) have fewer than "
-               f"{params.min_pairs_per_s:g} point pairs per second: the data do not constrain them; there the "
-               f"correction keeps the input's relative motions")
+        msg = (
+            f"{n_bad} of {N} profiles in {len(report.unconstrained)} stretch(es) have fewer than "
+            f"{params.min_pairs_per_s:g} point pairs per second: the data do not constrain them; there the "
+            f"correction keeps the input's relative motions"
+        )
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)
 
@@ -641,15 +769,20 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     T_out[:, :3, :3] = U @ Vt
     out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
     if params.range_offset.estimate and abs(bias) >= bias_lim * (1 - 1e-9):
-        msg = (f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
-               f"determine it; the corrected cloud keeps the measured ranges")
+        msg = (
+            f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
+            f"determine it; the corrected cloud keeps the measured ranges"
+        )
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)
         bias = 0.0
     report.range_bias_m = bias
     if bias != 0.0:
         # the corrected cloud without the estimated range offset
-        out = Survey(replace(P, ranges_m=(P.ranges_m.astype(np.float64) - bias).astype(np.float32)), out.trajectory,
-                     out.per_beam_poses)
+        out = Survey(
+            replace(P, ranges_m=(P.ranges_m.astype(np.float64) - bias).astype(np.float32)),
+            out.trajectory,
+            out.per_beam_poses,
+        )
     report.wall_s["total"] = time.perf_counter() - t_start
     return SlamResult(out, report)

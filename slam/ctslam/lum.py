@@ -60,8 +60,9 @@ class EdgeSet:
     m: np.ndarray  # (E,) pair counts
 
 
-def edge_statistics(H: np.ndarray, g: np.ndarray, zz: np.ndarray, m: np.ndarray,
-                    metric: str = "point") -> tuple[np.ndarray, np.ndarray]:
+def edge_statistics(
+    H: np.ndarray, g: np.ndarray, zz: np.ndarray, m: np.ndarray, metric: str = "point"
+) -> tuple[np.ndarray, np.ndarray]:
     """Dbar (E, 6) and s^2 (E,) from summed H, g, squared residuals and pair counts (module doc)."""
     # a rank-deficient H (all pairs on one line) still has a least-squares Dbar
     Dbar = _batched_lstsq(H, g)
@@ -78,8 +79,12 @@ def _batched_lstsq(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     return np.einsum("eij,ej,ekj,ek->ei", V, winv, V, g)
 
 
-def solve_graph(n_nodes: int, edges: EdgeSet, prior: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                chain_sigma: tuple[float, float] = CHAIN_SIGMA) -> np.ndarray:
+def solve_graph(
+    n_nodes: int,
+    edges: EdgeSet,
+    prior: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    chain_sigma: tuple[float, float] = CHAIN_SIGMA,
+) -> np.ndarray:
     """The LUM update delta (n_nodes, 6) of every metascan, node 0 fixed (delta_0 = 0).
 
     ``prior``: optional (diag (n, 6, 6), sub (n-1, 6, 6) block (i+1, i), rhs (n, 6)) of a term
@@ -199,10 +204,23 @@ def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     return -_batched_lstsq(H[None], g[None])[0]
 
 
-def sequential_pass(scans: list[Metascan], E: np.ndarray, td: float, d_max: float, window_s: float,
-                    n_query: int, min_pairs: int, min_overlap: float, iterations: int, workers: int,
-                    stats: list[LumStats], conv_m: float, trim: float = 0.0, metric: str = "point",
-                    normal_cos: float = 0.0) -> None:
+def sequential_pass(
+    scans: list[Metascan],
+    E: np.ndarray,
+    td: float,
+    d_max: float,
+    window_s: float,
+    n_query: int,
+    min_pairs: int,
+    min_overlap: float,
+    iterations: int,
+    workers: int,
+    stats: list[LumStats],
+    conv_m: float,
+    trim: float = 0.0,
+    metric: str = "point",
+    normal_cos: float = 0.0,
+) -> None:
     """Register every metascan against the earlier ones (within ``window_s``), in time order,
     each starting from the previous metascan's correction (updates scans and E in place).
 
@@ -265,15 +283,35 @@ def sequential_pass(scans: list[Metascan], E: np.ndarray, td: float, d_max: floa
                     status = "moved more than d_max"
                 _move(scans[a], start_E @ np.linalg.inv(E[a]))
                 E[a] = start_E
-        stats.append(LumStats(f"sequential ({status})", a, d_max, len(parts), n_pairs,
-                              float(np.linalg.norm(E[a][:3, 3] - E[a - 1][:3, 3])), 0.0,
-                              time.perf_counter() - t0, 0.0))
+        stats.append(
+            LumStats(
+                f"sequential ({status})",
+                a,
+                d_max,
+                len(parts),
+                n_pairs,
+                float(np.linalg.norm(E[a][:3, 3] - E[a - 1][:3, 3])),
+                0.0,
+                time.perf_counter() - t0,
+                0.0,
+            )
+        )
 
 
-def lum_iteration(scans: list[Metascan], td: float, d_max: float, n_query: int, min_pairs: int,
-                  workers: int, d_graph: float | None = None, min_overlap: float = 0.0,
-                  trim: float = 0.0, metric: str = "point",
-                  candidates: np.ndarray | None = None, normal_cos: float = 0.0) -> tuple[EdgeSet, float]:
+def lum_iteration(
+    scans: list[Metascan],
+    td: float,
+    d_max: float,
+    n_query: int,
+    min_pairs: int,
+    workers: int,
+    d_graph: float | None = None,
+    min_overlap: float = 0.0,
+    trim: float = 0.0,
+    metric: str = "point",
+    candidates: np.ndarray | None = None,
+    normal_cos: float = 0.0,
+) -> tuple[EdgeSet, float]:
     """Pairs within ``d_max`` for every candidate edge at the current poses; returns the edges and
     the time taken.
 
@@ -295,8 +333,10 @@ def lum_iteration(scans: list[Metascan], td: float, d_max: float, n_query: int, 
     t0 = time.perf_counter()
     M = len(scans)
     tidx = [_targets(s, metric) for s in scans]
-    trees = [cKDTree(s.xyz[i], leafsize=16, balanced_tree=False, compact_nodes=False) if len(i) else None
-             for s, i in zip(scans, tidx)]
+    trees = [
+        cKDTree(s.xyz[i], leafsize=16, balanced_tree=False, compact_nodes=False) if len(i) else None
+        for s, i in zip(scans, tidx)
+    ]
     lo = np.array([s.lo for s in scans])
     hi = np.array([s.hi for s in scans])
     tmin = np.array([s.t_s.min() if len(s.t_s) else np.inf for s in scans])
@@ -316,7 +356,9 @@ def lum_iteration(scans: list[Metascan], td: float, d_max: float, n_query: int, 
         qidx = _query_indices(len(scans[b].xyz), n_query)
         qi, ti, dist = _pairs(trees[a], scans[b].xyz[qidx], d_max, workers)
         if metric == "plane" and normal_cos > 0 and len(qi):
-            keep = np.abs(np.einsum("pi,pi->p", scans[a].normals[tidx[a][ti]], scans[b].normals[qidx[qi]])) >= normal_cos
+            keep = (
+                np.abs(np.einsum("pi,pi->p", scans[a].normals[tidx[a][ti]], scans[b].normals[qidx[qi]])) >= normal_cos
+            )
             qi, ti, dist = qi[keep], ti[keep], dist[keep]
         if np.count_nonzero(dist <= d_graph) < max(min_pairs, min_overlap * len(qidx)):
             continue
@@ -330,7 +372,9 @@ def lum_iteration(scans: list[Metascan], td: float, d_max: float, n_query: int, 
         counts.append(len(qi))
     if not ab:
         empty = np.zeros((0, 6, 6))
-        return EdgeSet(np.zeros((0, 2), dtype=np.int64), empty, np.zeros((0, 6)), np.zeros(0), np.zeros(0)), time.perf_counter() - t0
+        return EdgeSet(
+            np.zeros((0, 2), dtype=np.int64), empty, np.zeros((0, 6)), np.zeros(0), np.zeros(0)
+        ), time.perf_counter() - t0
     S = np.array(moms)
     H, g, zz = geo.to_normal(metric, S)
     m = np.array(counts, dtype=float)
@@ -345,9 +389,16 @@ def connected_to_anchor(n: int, ab: np.ndarray) -> np.ndarray:
     return lab == lab[0]
 
 
-def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.ndarray, params: SlamParams,
-                       factors: tuple[float, ...], sequential: bool, progress=None,
-                       cut: np.ndarray | None = None) -> MetascanRegistration:
+def register_metascans(
+    scans: list[Metascan],
+    T_rep: np.ndarray,
+    t_rep_s: np.ndarray,
+    params: SlamParams,
+    factors: tuple[float, ...],
+    sequential: bool,
+    progress=None,
+    cut: np.ndarray | None = None,
+) -> MetascanRegistration:
     """Sequential pre-registration (optional), then LUM over the coarse-to-fine d_max schedule.
 
     T_rep (M, 4, 4) and t_rep_s (M,): the representatives' poses and times at the start of the
@@ -369,20 +420,43 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
     sig_m = params.metascans.smooth_sigma_m or params.prior.vel_sigma_m
     sig_rad = params.metascans.smooth_sigma_rad or params.prior.vel_sigma_rad
     if sequential:
-        sequential_pass(scans, E, td, d_max, params.metascans.sequential_window_s, params.metascans.queries,
-                        params.metascans.min_pairs, params.metascans.min_overlap, 10, params.workers, reg.stats,
-                        params.metascans.convergence_m, params.pairs.trim, params.pairs.metric,
-                        float(np.cos(np.deg2rad(params.normals.max_angle_deg))))
+        sequential_pass(
+            scans,
+            E,
+            td,
+            d_max,
+            params.metascans.sequential_window_s,
+            params.metascans.queries,
+            params.metascans.min_pairs,
+            params.metascans.min_overlap,
+            10,
+            params.workers,
+            reg.stats,
+            params.metascans.convergence_m,
+            params.pairs.trim,
+            params.pairs.metric,
+            float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
+        )
     total = max(1, len(factors) * params.metascans.iterations)
     done = 0
     edges = None
     for f in factors:
         graph = None  # the overlap heuristic at the first iteration of each stage fixes its graph
         for it in range(params.metascans.iterations):
-            edges, tpairs = lum_iteration(scans, td, d_max * f, params.metascans.queries, params.metascans.min_pairs,
-                                          params.workers, d_graph=d_max, min_overlap=params.metascans.min_overlap,
-                                          trim=params.pairs.trim, metric=params.pairs.metric, candidates=graph,
-                                          normal_cos=float(np.cos(np.deg2rad(params.normals.max_angle_deg))))
+            edges, tpairs = lum_iteration(
+                scans,
+                td,
+                d_max * f,
+                params.metascans.queries,
+                params.metascans.min_pairs,
+                params.workers,
+                d_graph=d_max,
+                min_overlap=params.metascans.min_overlap,
+                trim=params.pairs.trim,
+                metric=params.pairs.metric,
+                candidates=graph,
+                normal_cos=float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
+            )
             if graph is None:
                 graph = edges.ab
             t1 = time.perf_counter()
@@ -396,7 +470,9 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
             tsolve = time.perf_counter() - t1
             cent = np.array([s.xyz.mean(axis=0) if len(s.xyz) else np.zeros(3) for s in scans])
             dt_m, dr = _centroid_motion(delta, cent)
-            reg.stats.append(LumStats("lum", it, d_max * f, len(edges.ab), int(edges.m.sum()), dt_m, dr, tpairs, tsolve))
+            reg.stats.append(
+                LumStats("lum", it, d_max * f, len(edges.ab), int(edges.m.sum()), dt_m, dr, tpairs, tsolve)
+            )
             done += 1
             if progress is not None:
                 progress(done, total, "metascans")
@@ -407,9 +483,13 @@ def register_metascans(scans: list[Metascan], T_rep: np.ndarray, t_rep_s: np.nda
         reg.unplaced = [int(i) for i in np.nonzero(~ok)[0]]
         reg.edges_final = len(edges.ab)
         if reg.unplaced:
-            log.warning("ct-SLAM: %d of %d metascans have no closest-point pairs linking them to the first "
-                        "(metascans %s); they keep their neighbours' correction", len(reg.unplaced), M,
-                        _ranges(reg.unplaced))
+            log.warning(
+                "ct-SLAM: %d of %d metascans have no closest-point pairs linking them to the first "
+                "(metascans %s); they keep their neighbours' correction",
+                len(reg.unplaced),
+                M,
+                _ranges(reg.unplaced),
+            )
     return reg
 
 

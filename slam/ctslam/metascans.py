@@ -66,9 +66,15 @@ class Metascan:
         return self.xyz.max(axis=0) if len(self.xyz) else np.full(3, -np.inf)
 
 
-def build_metascans(world_xyz: np.ndarray, ps: PointSet, windows: Windows, stamps_rel_s: np.ndarray,
-                    voxel_m: float, world_normals: np.ndarray | None = None,
-                    members: np.ndarray | None = None) -> list[Metascan]:
+def build_metascans(
+    world_xyz: np.ndarray,
+    ps: PointSet,
+    windows: Windows,
+    stamps_rel_s: np.ndarray,
+    voxel_m: float,
+    world_normals: np.ndarray | None = None,
+    members: np.ndarray | None = None,
+) -> list[Metascan]:
     """The metascans at the current trajectory (world_xyz, world_normals: (P, 3) world points
     and normals of ``ps``; members (P,) bool: the points metascans may use, default all)."""
     out = []
@@ -82,11 +88,16 @@ def build_metascans(world_xyz: np.ndarray, ps: PointSet, windows: Windows, stamp
             keys = voxel_keys(np.zeros(len(idx), dtype=np.int64), world_xyz[idx], voxel_m)
             _, first = np.unique(keys, return_index=True)
             idx = idx[np.sort(first)]
-        out.append(Metascan(
-            idx, world_xyz[idx].copy(), ps.t_s[idx].copy(), float(stamps_rel_s[windows.rep[a]]),
-            None if world_normals is None else world_normals[idx].copy(),
-            None,
-        ))
+        out.append(
+            Metascan(
+                idx,
+                world_xyz[idx].copy(),
+                ps.t_s[idx].copy(),
+                float(stamps_rel_s[windows.rep[a]]),
+                None if world_normals is None else world_normals[idx].copy(),
+                None,
+            )
+        )
     return out
 
 

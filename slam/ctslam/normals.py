@@ -17,10 +17,20 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, q_t: np.ndarray, radius_m: float,
-                     k: int = 12, window_s: float = 1.0, max_curvature: float = 0.04, min_spread: float = 0.02,
-                     workers: int = -1, chunk: int = 200_000,
-                     return_centroids: bool = False) -> tuple[np.ndarray, ...]:
+def estimate_normals(
+    src_xyz: np.ndarray,
+    src_t: np.ndarray,
+    q_xyz: np.ndarray,
+    q_t: np.ndarray,
+    radius_m: float,
+    k: int = 12,
+    window_s: float = 1.0,
+    max_curvature: float = 0.04,
+    min_spread: float = 0.02,
+    workers: int = -1,
+    chunk: int = 200_000,
+    return_centroids: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Unit normals (Q, 3) at the query points and a (Q,) bool mask of the reliable ones
     (and, with ``return_centroids``, the (Q, 3) mean of each neighbourhood: a point on the local
     plane with the noise of its neighbours averaged).
@@ -53,12 +63,12 @@ def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, 
         qs, qe = q_start[b], q_start[b + 1]
         if qe == qs:
             continue
-        src = s_order[s_start[max(b - 1, 0)]:s_start[min(b + 2, nb)]]
+        src = s_order[s_start[max(b - 1, 0)] : s_start[min(b + 2, nb)]]
         if len(src) == 0:
             continue
         tree = cKDTree(src_xyz[src], leafsize=16, balanced_tree=False, compact_nodes=False)
         for c0 in range(qs, qe, chunk):
-            qi = q_order[c0:min(qe, c0 + chunk)]
+            qi = q_order[c0 : min(qe, c0 + chunk)]
             kk = min(k, len(src))
             d, i = tree.query(q_xyz[qi], k=kk, distance_upper_bound=radius_m, workers=1 if len(qi) < 4000 else workers)
             if kk == 1:
@@ -87,8 +97,9 @@ def estimate_normals(src_xyz: np.ndarray, src_t: np.ndarray, q_xyz: np.ndarray, 
     return (normals, ok, centroids) if return_centroids else (normals, ok)
 
 
-def symmetric3_smallest(cxx: np.ndarray, cyy: np.ndarray, czz: np.ndarray, cxy: np.ndarray, cxz: np.ndarray,
-                        cyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def symmetric3_smallest(
+    cxx: np.ndarray, cyy: np.ndarray, czz: np.ndarray, cxy: np.ndarray, cxz: np.ndarray, cyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues (P, 3), ascending, and the unit eigenvector of the smallest (P, 3) of the
     symmetric 3x3 matrices with the given entries (each (P,)), in closed form.
 

@@ -189,8 +189,17 @@ def _tree(xyz: np.ndarray) -> cKDTree:
     return cKDTree(xyz, leafsize=16, balanced_tree=False, compact_nodes=False)
 
 
-def nearest_with_time(tree: cKDTree, tree_t: np.ndarray, q: np.ndarray, qt: np.ndarray, td: float,
-                      d_max: float, workers: int, k: int = 8, past_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def nearest_with_time(
+    tree: cKDTree,
+    tree_t: np.ndarray,
+    q: np.ndarray,
+    qt: np.ndarray,
+    td: float,
+    d_max: float,
+    workers: int,
+    k: int = 8,
+    past_only: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """For each query the nearest tree point within ``d_max`` whose time differs by at least
     ``td`` (only earlier points with ``past_only``), searched among its ``k`` nearest.
 
@@ -276,8 +285,9 @@ class TimeForest:
             best_d[qi[better]] = d[better]
             best_i[qi[better]] = i[better] + base
 
-    def query_past(self, q: np.ndarray, qt: np.ndarray, td: float, d_max: float,
-                   workers: int = -1, k_partial: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    def query_past(
+        self, q: np.ndarray, qt: np.ndarray, td: float, d_max: float, workers: int = -1, k_partial: int = 8
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target within ``d_max`` with time ``<= qt - td`` for every query (Q, 3).
 
         Returns (distance (Q,), index into the targets as given (Q,)), inf / -1 where none.
@@ -315,8 +325,17 @@ class TimeForest:
                     continue
                 qi = sel[grp]
                 base = self.starts[bb]
-                d, i = nearest_with_time(tree, self.t[base:self.starts[bb + 1]], q[qi], qt[qi], td, d_max,
-                                         workers, k=k_partial, past_only=True)
+                d, i = nearest_with_time(
+                    tree,
+                    self.t[base : self.starts[bb + 1]],
+                    q[qi],
+                    qt[qi],
+                    td,
+                    d_max,
+                    workers,
+                    k=k_partial,
+                    past_only=True,
+                )
                 better = d < best_d[qi]
                 best_d[qi[better]] = d[better]
                 best_i[qi[better]] = i[better] + base
@@ -329,11 +348,21 @@ HORIZONTAL_NZ = float(np.sqrt(0.5))
 """A surface counts as horizontal (floor, table, ceiling) if its normal is within 45 deg of z."""
 
 
-def query_past_by_orientation(xyz: np.ndarray, t_s: np.ndarray, normals_w: np.ndarray, tgt_idx: np.ndarray,
-                              q_idx: np.ndarray, block_s: float, td: float, d_max: float, cos_max: float,
-                              workers: int = -1, tangents_w: np.ndarray | None = None,
-                              sin_tangent: float = 0.0,
-                              line_all: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def query_past_by_orientation(
+    xyz: np.ndarray,
+    t_s: np.ndarray,
+    normals_w: np.ndarray,
+    tgt_idx: np.ndarray,
+    q_idx: np.ndarray,
+    block_s: float,
+    td: float,
+    d_max: float,
+    cos_max: float,
+    workers: int = -1,
+    tangents_w: np.ndarray | None = None,
+    sin_tangent: float = 0.0,
+    line_all: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest allowed-past target of every query, searched among horizontal and among other
     surfaces separately; of the two candidates the nearer one whose normal agrees with the query's.
 
@@ -410,8 +439,14 @@ def profile_tangents(ps: PointSet, max_step_m: float = 0.25, max_bend_deg: float
     same = (prof[:-2] == prof[1:-1]) & (prof[2:] == prof[1:-1])
     with np.errstate(invalid="ignore", divide="ignore"):
         cos_bend = np.einsum("pi,pi->p", a, b) / (la * lb)
-        ok = same & (la <= max_step_m) & (lb <= max_step_m) & (la > 0) & (lb > 0) & (
-            cos_bend >= np.cos(np.deg2rad(max_bend_deg)))
+        ok = (
+            same
+            & (la <= max_step_m)
+            & (lb <= max_step_m)
+            & (la > 0)
+            & (lb > 0)
+            & (cos_bend >= np.cos(np.deg2rad(max_bend_deg)))
+        )
         chord = x[2:] - x[:-2]
         chord = chord / np.linalg.norm(chord, axis=1)[:, None]
     mid = np.full((P, 3), np.nan)

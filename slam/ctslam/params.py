@@ -42,10 +42,13 @@ class MetascanOptions(_Options):
         "correction forward (absorbs drifts far larger than d_max)",
     )
     sequential_window_s: float = Field(60.0, gt=0, description="earlier metascans used by the sequential pass, s")
-    convergence_m: float = Field(1e-4, ge=0, description="a LUM stage stops when the mean metascan motion is below this, m")
+    convergence_m: float = Field(
+        1e-4, ge=0, description="a LUM stage stops when the mean metascan motion is below this, m"
+    )
     convergence_rad: float = Field(1e-5, ge=0, description="... and the mean rotation below this, rad")
     smooth_sigma_m: float | None = Field(
-        None, gt=0,
+        None,
+        gt=0,
         description="smoothness between consecutive metascans in LUM, m/sqrt(s) (None: prior.vel_sigma_m); LUM "
         "has only this term to tie metascans with little overlap",
     )
@@ -67,7 +70,8 @@ class PointOptions(_Options):
 
     voxel_m: float = Field(0.05, gt=0, description="one point per voxel per profile and per metascan, m")
     edge_filter_m: float = Field(
-        0.05, ge=0,
+        0.05,
+        ge=0,
         description="leave out beams floating between two surfaces at a depth edge of their profile (mixed pixels: "
         "farther than this from both neighbours, m; pairs.depth_edges; 0: keep every beam)",
     )
@@ -86,7 +90,8 @@ class NormalOptions(_Options):
     )
     window_s: float = Field(1.0, gt=0, description="neighbours only among points measured within about this time, s")
     renew_iteration: int = Field(
-        4, ge=0,
+        4,
+        ge=0,
         description="estimate the normals (and neighbourhood means) again from the corrected trajectory before this "
         "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
@@ -115,12 +120,14 @@ class PairOptions(_Options):
     )
     sigma_m: float = Field(0.01, gt=0, description="standard deviation of a pair's residual, m (its weight)")
     trim: float = Field(
-        3.0, ge=0,
+        3.0,
+        ge=0,
         description="drop pairs farther apart than trim x the median pair distance (of the metascan edge, or of the "
         "semi-rigid iteration); 0 keeps all pairs within d_max",
     )
     anchor_s: float = Field(
-        8.0, ge=0,
+        8.0,
+        ge=0,
         description="queries of the first anchor_s seconds also pair with the future (from anchor_s + td on): they "
         "have no past, and without them the map is tied only weakly to the first profile, which fixes the frame",
     )
@@ -136,7 +143,9 @@ class PairOptions(_Options):
         "others apart and keep the nearer one whose normal agrees (point-to-plane only)",
     )
     tangent_max_angle_deg: float = Field(
-        10.0, ge=0, le=90,
+        10.0,
+        ge=0,
+        le=90,
         description="with by_orientation: also accept a pair whose normals disagree if the query's scan line lies "
         "within this angle of the target's plane (0: off; pairs.query_past_by_orientation), deg",
     )
@@ -144,21 +153,22 @@ class PairOptions(_Options):
         0.0, ge=0, description="... only where the input trajectory turns slower than this, deg/s (0: everywhere)"
     )
     tangent_max_turn_rel: float = Field(
-        0.5, ge=0,
+        0.5,
+        ge=0,
         description="... or slower than this fraction of the survey's median turn rate (0: off; off too if the "
         "survey hardly turns, correct.MIN_TURNING_DEG_S)",
     )
-    tangent_all_targets: bool = Field(
-        True, description="the scan-line test for every target, not only horizontal ones"
-    )
+    tangent_all_targets: bool = Field(True, description="the scan-line test for every target, not only horizontal ones")
     target_min_turn_deg_s: float = Field(
-        0.0, ge=0,
+        0.0,
+        ge=0,
         description="pair targets only among the points of profiles where the input trajectory turns faster than "
         "this, deg/s (0: all): where the scanner hardly turns, a target's neighbourhood is spread by the "
         "translation alone and its normal carries the trajectory's errors; the points there still pair as queries",
     )
     target_min_turn_rel: float = Field(
-        0.5, ge=0,
+        0.5,
+        ge=0,
         description="... or faster than this fraction of the survey's median turn rate (0: off; off too if the "
         "survey hardly turns, correct.MIN_TURNING_DEG_S)",
     )
@@ -178,7 +188,8 @@ class PriorOptions(_Options):
     acc_sigma_m: float = Field(0.003, ge=0, description="second order, translation, m/s^1.5 (0: off)")
     acc_sigma_rad: float = Field(0.001, ge=0, description="second order, rotation, rad/s^1.5 (0: off)")
     jump_m: float = Field(
-        0.005, ge=0,
+        0.005,
+        ge=0,
         description="a link between consecutive profiles whose input translation differs from its neighbours' by "
         "more than this (m) is a jump: the prior does not hold it (0: never)",
     )
@@ -198,8 +209,10 @@ class PriorOptions(_Options):
     @model_validator(mode="after")
     def _check(self) -> PriorOptions:
         if (self.acc_sigma_m > 0) != (self.acc_sigma_rad > 0):
-            raise ValueError("acc_sigma_m and acc_sigma_rad switch the second-order prior on together: give both > 0 "
-                             "(or both 0: off)")
+            raise ValueError(
+                "acc_sigma_m and acc_sigma_rad switch the second-order prior on together: give both > 0 "
+                "(or both 0: off)"
+            )
         return self
 
 
@@ -207,10 +220,13 @@ class SolverOptions(_Options):
     """The semi-rigid iterations and their linear solves."""
 
     iterations: int = Field(15, ge=0, description="semi-rigid iterations at most")
-    convergence_m: float = Field(1e-3, ge=0, description="stop when the mean position change of an iteration is below this, m")
+    convergence_m: float = Field(
+        1e-3, ge=0, description="stop when the mean position change of an iteration is below this, m"
+    )
     convergence_rad: float = Field(1e-4, ge=0, description="... and the mean rotation change below this, rad")
     damping_m: float = Field(
-        0.0, ge=0,
+        0.0,
+        ge=0,
         description="Levenberg-Marquardt damping: a profile's step is damped as if it had a prior of this standard "
         "deviation, m (0: none; no effect on the converged solution)",
     )
@@ -222,7 +238,8 @@ class SolverOptions(_Options):
         50, ge=0, description="CG preconditioner: a coarse knot every this many profiles (0: banded part only)"
     )
     knot_s: float = Field(
-        0.1, ge=0,
+        0.1,
+        ge=0,
         description="the unknowns are the steps of knots this far apart, every profile's step interpolated linearly "
         "in time between them (0: one unknown pose per profile), s",
     )
@@ -259,9 +276,14 @@ class SlamParams(_Options):
     def _check(self) -> SlamParams:
         m = self.metascans
         if m.l < m.k:
-            raise ValueError(f"metascans.l={m.l} < metascans.k={m.k}: metascans of l profiles every k profiles leave "
-                             f"gaps; use l >= k")
-        for name, f in (("metascans.d_max_factors", m.d_max_factors), ("pairs.d_max_factors", self.pairs.d_max_factors)):
+            raise ValueError(
+                f"metascans.l={m.l} < metascans.k={m.k}: metascans of l profiles every k profiles leave "
+                f"gaps; use l >= k"
+            )
+        for name, f in (
+            ("metascans.d_max_factors", m.d_max_factors),
+            ("pairs.d_max_factors", self.pairs.d_max_factors),
+        ):
             if not f or any(x <= 0 for x in f):
                 raise ValueError(f"{name} must be a non-empty list of positive factors")
         return self

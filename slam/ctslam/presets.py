@@ -60,8 +60,10 @@ def _resolve(name: str) -> tuple[Path, str]:
     if base.endswith(".toml"):
         return Path(base), variant
     if base not in preset_names():
-        raise SlamError(f"unknown preset {name!r}; choose one of {', '.join(preset_names())} (optionally NAME:paper) "
-                        f"or give a .toml file")
+        raise SlamError(
+            f"unknown preset {name!r}; choose one of {', '.join(preset_names())} (optionally NAME:paper) "
+            f"or give a .toml file"
+        )
     return PRESET_DIR / f"{base}.toml", variant
 
 
@@ -72,8 +74,9 @@ def load_preset(name: str) -> SlamParams:
     data = _read(path)
     unknown = sorted(set(data) - {"description", *VARIANTS}) if any(v in data for v in VARIANTS) else []
     if unknown:
-        raise InputError(f"{path}: unknown key(s) {', '.join(unknown)}; a preset holds description, "
-                         f"[recommended] and [paper]")
+        raise InputError(
+            f"{path}: unknown key(s) {', '.join(unknown)}; a preset holds description, [recommended] and [paper]"
+        )
     if any(v in data for v in VARIANTS):
         section = variant or "recommended"
         if section not in data:

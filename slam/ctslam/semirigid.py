@@ -98,8 +98,16 @@ class SystemParts:
     sub2: np.ndarray | None = None
 
 
-def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w: float | np.ndarray, N: int,
-               metric: str = "point", nq: np.ndarray | None = None):
+def data_terms(
+    xp: np.ndarray,
+    xq: np.ndarray,
+    pi: np.ndarray,
+    pj: np.ndarray,
+    w: float | np.ndarray,
+    N: int,
+    metric: str = "point",
+    nq: np.ndarray | None = None,
+):
     """Blocks of the point pairs (p of profile pi, q of profile pj), vectorised over pairs.
 
     ``metric`` "point": residual Z = p - q (3 components); "plane": nq.Z along the normal nq of the
@@ -126,9 +134,18 @@ def data_terms(xp: np.ndarray, xq: np.ndarray, pi: np.ndarray, pj: np.ndarray, w
     return diag, rhs, off_ij, Hg
 
 
-def range_offset_terms(xp: np.ndarray, xq: np.ndarray, dp: np.ndarray, dq: np.ndarray, pi: np.ndarray,
-                       pj: np.ndarray, w: float | np.ndarray, N: int, metric: str = "point",
-                       nq: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+def range_offset_terms(
+    xp: np.ndarray,
+    xq: np.ndarray,
+    dp: np.ndarray,
+    dq: np.ndarray,
+    pi: np.ndarray,
+    pj: np.ndarray,
+    w: float | np.ndarray,
+    N: int,
+    metric: str = "point",
+    nq: np.ndarray | None = None,
+) -> tuple[np.ndarray, float, float]:
     """How one more unknown, a constant offset beta of every measured range (m), enters the pairs.
 
     A range offset moves every point along its own ray: p(beta) = p - beta d_p with d_p the unit
@@ -199,8 +216,12 @@ def input_jumps(T0: np.ndarray, jump_m: float, jump_rad: float) -> np.ndarray:
 def axis_weights(sigma_m, sigma_rad) -> np.ndarray:
     """(6,) inverse variances of a prior's translation and rotation residual components (world x,
     y, z), from one sigma each or one per axis ((3,) arrays)."""
-    return np.concatenate([np.broadcast_to(1.0 / np.asarray(sigma_m, dtype=float) ** 2, (3,)),
-                           np.broadcast_to(1.0 / np.asarray(sigma_rad, dtype=float) ** 2, (3,))])
+    return np.concatenate(
+        [
+            np.broadcast_to(1.0 / np.asarray(sigma_m, dtype=float) ** 2, (3,)),
+            np.broadcast_to(1.0 / np.asarray(sigma_rad, dtype=float) ** 2, (3,)),
+        ]
+    )
 
 
 def _links(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray):
@@ -214,8 +235,9 @@ def _links(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray):
     R, R0 = T[:, :3, :3], T0[:, :3, :3]
     A = np.einsum("nij,nkj->nik", R[1:], R[:-1])  # R_{i+1} R_i^T
     A0 = np.einsum("nij,nkj->nik", R0[1:], R0[:-1])
-    r = np.concatenate([np.diff(t, axis=0) - np.diff(t0, axis=0),
-                        se3.rotvec_from_R(np.einsum("nij,nkj->nik", A, A0))], axis=1)
+    r = np.concatenate(
+        [np.diff(t, axis=0) - np.diff(t0, axis=0), se3.rotvec_from_R(np.einsum("nij,nkj->nik", A, A0))], axis=1
+    )
     Jn = np.zeros((N - 1, 6, 6))
     Jn[:, :3, :3] = np.eye(3)
     Jn[:, :3, 3:] = -geo.skew(t[1:])
@@ -227,8 +249,9 @@ def _links(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray):
     return r, Jn, Jp, dt
 
 
-def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float,
-                     cut: np.ndarray | None = None):
+def smoothness_terms(
+    T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float, cut: np.ndarray | None = None
+):
     """Blocks of the smoothness term (see the module doc).
 
     r_i = ((t_{i+1} - t_i) - (t0_{i+1} - t0_i),  log(R_{i+1} R_i^T (R0_{i+1} R0_i^T)^T)): the change of
@@ -259,8 +282,9 @@ def smoothness_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_
     return diag, sub, rhs, r
 
 
-def accel_terms(T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float,
-                cut: np.ndarray | None = None):
+def accel_terms(
+    T: np.ndarray, T0: np.ndarray, stamps_s: np.ndarray, sigma_m: float, sigma_rad: float, cut: np.ndarray | None = None
+):
     """Blocks of the second-order smoothness term: the correction's change of VELOCITY.
 
     With r_i the deviation of link i from the input (:func:`smoothness_terms`), the correction's
@@ -390,8 +414,9 @@ class TwoLevelPreconditioner:
     assembled from A's blocks (4 weighted contributions per block) and factored densely.
     """
 
-    def __init__(self, A: sp.bsr_matrix, diag: np.ndarray, sub: np.ndarray, spacing: int,
-                 sub2: np.ndarray | None = None) -> None:
+    def __init__(
+        self, A: sp.bsr_matrix, diag: np.ndarray, sub: np.ndarray, spacing: int, sub2: np.ndarray | None = None
+    ) -> None:
         self.band = BandPreconditioner(diag, sub, sub2)
         n = len(diag)
         self.n = n
@@ -424,8 +449,9 @@ class TwoLevelPreconditioner:
         r6 = r.reshape(self.n, 6 * m)
         out = np.zeros((self.K, 6 * m))
         for c in range(6 * m):  # a loop over the 6 (times m) components, not over profiles
-            out[:, c] = (np.bincount(self.k0, weights=(1 - self.a) * r6[:, c], minlength=self.K)
-                         + np.bincount(self.k0 + 1, weights=self.a * r6[:, c], minlength=self.K))
+            out[:, c] = np.bincount(self.k0, weights=(1 - self.a) * r6[:, c], minlength=self.K) + np.bincount(
+                self.k0 + 1, weights=self.a * r6[:, c], minlength=self.K
+            )
         return out.reshape((6 * self.K, m) if r.ndim == 2 else (6 * self.K,))
 
     def prolong(self, y: np.ndarray) -> np.ndarray:
@@ -491,8 +517,16 @@ def block_pcg(A, B: np.ndarray, precond, tol: np.ndarray, maxiter: int) -> tuple
     return X, its, conv
 
 
-def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: str, tol: float,
-                 maxiter: int, coarse_spacing: int = 0, rhs_tol: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+def solve_system(
+    A: sp.bsr_matrix,
+    b: np.ndarray,
+    parts: SystemParts,
+    method: str,
+    tol: float,
+    maxiter: int,
+    coarse_spacing: int = 0,
+    rhs_tol: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict]:
     """Solve A x = b (b (n,) or (n, m): several right-hand sides, one factorisation); returns x
     (shaped like b) and solver information (method, iterations, residual, times).
 
@@ -503,8 +537,7 @@ def solve_system(A: sp.bsr_matrix, b: np.ndarray, parts: SystemParts, method: st
     info: dict = {"method": method}
     t0 = time.perf_counter()
     if method == "splu":
-        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
+        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         info["factor_s"] = time.perf_counter() - t0
         x = lu.solve(b)
         info["fill_nnz"] = int(lu.L.nnz + lu.U.nnz)
@@ -562,8 +595,9 @@ class KnotMap:
             rows += [6 * (i[left] - 1) + c, 6 * (i - 1) + c]
             cols += [6 * (k0[i][left] - 1) + c, 6 * k0[i] + c]
             vals += [1.0 - a[i][left], a[i]]
-        P = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(6 * (N - 1), 6 * (K - 1)))
+        P = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(6 * (N - 1), 6 * (K - 1))
+        )
         return cls(P, K, (N - 1) / max(K - 1, 1))
 
     def reduce(self, A: sp.spmatrix, b: np.ndarray) -> tuple[sp.bsr_matrix, np.ndarray, SystemParts]:
@@ -581,8 +615,9 @@ class KnotMap:
             sel = np.nonzero(rows - cols == off)[0]
             # free knot f is entry f + 1; block (f, f - off) goes to out[f - off + 1] (sub: (i+1, i) at i)
             out[cols[sel] + 1] = Ak.data[sel]
-        parts = SystemParts(diag, sub, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 6, 6)), np.zeros((self.K, 6)),
-                            sub2)
+        parts = SystemParts(
+            diag, sub, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 6, 6)), np.zeros((self.K, 6)), sub2
+        )
         return Ak, self.P.T @ b, parts
 
     def expand(self, x: np.ndarray) -> np.ndarray:

@@ -117,14 +117,27 @@ class GroupEstimate:
     sigma_new: np.ndarray
 
     def as_dict(self) -> dict:
-        return {"omega": np.atleast_1d(self.omega).tolist(), "redundancy": np.atleast_1d(self.redundancy).tolist(),
-                "n": self.n, "sigma_used": np.atleast_1d(self.sigma_used).tolist(),
-                "sigma_new": np.atleast_1d(self.sigma_new).tolist()}
+        return {
+            "omega": np.atleast_1d(self.omega).tolist(),
+            "redundancy": np.atleast_1d(self.redundancy).tolist(),
+            "n": self.n,
+            "sigma_used": np.atleast_1d(self.sigma_used).tolist(),
+            "sigma_new": np.atleast_1d(self.sigma_new).tolist(),
+        }
 
 
-def estimate_components(pJ: np.ndarray, e: np.ndarray, pi: np.ndarray, pj: np.ndarray, x: np.ndarray,
-                        Z: np.ndarray, Y: np.ndarray, prior: PriorJacobians, sigmas: dict,
-                        use_accel: bool) -> dict[str, GroupEstimate]:
+def estimate_components(
+    pJ: np.ndarray,
+    e: np.ndarray,
+    pi: np.ndarray,
+    pj: np.ndarray,
+    x: np.ndarray,
+    Z: np.ndarray,
+    Y: np.ndarray,
+    prior: PriorJacobians,
+    sigmas: dict,
+    use_accel: bool,
+) -> dict[str, GroupEstimate]:
     """New variance components from one solve.
 
     Parameters

@@ -192,9 +192,16 @@ def read_calibration_file(path: Path | str) -> CalibrationFile:
     return parse_calibration_file(_load(p), str(p))
 
 
-def write_calibration(path: Path | str, robot: str, T_flange_sensor: np.ndarray, *,
-                      time_offset_s: float | None = None, range_offset_m: float | None = None,
-                      sigma: dict[str, float] | None = None, determined: dict[str, bool] | None = None) -> None:
+def write_calibration(
+    path: Path | str,
+    robot: str,
+    T_flange_sensor: np.ndarray,
+    *,
+    time_offset_s: float | None = None,
+    range_offset_m: float | None = None,
+    sigma: dict[str, float] | None = None,
+    determined: dict[str, bool] | None = None,
+) -> None:
     """Write a calibration file; YAML for ``.yaml`` / ``.yml``, JSON otherwise.
 
     The optional values are written only when given (``sigma`` / ``determined``: component ->

@@ -36,18 +36,34 @@ log = logging.getLogger(__name__)
 
 # PLY type name -> numpy base type (without byte order)
 _TYPES = {
-    "char": "i1", "int8": "i1",
-    "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2",
-    "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4",
-    "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4",
-    "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 # numpy base type -> the classic PLY name we write
-_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
-          "f4": "float", "f8": "double"}
+_NAMES = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 _MAX_HEADER = 1 << 16  # a header longer than 64 KiB is not a PLY header
 _BLOCK_BYTES = 4 << 20  # the writer interleaves and writes this much at a time (it stays in the cache)
 
@@ -96,7 +112,7 @@ def write_ply(path: Path | str, columns: dict[str, np.ndarray], comments: tuple[
         f.write(("\n".join(head) + "\n").encode("ascii"))
         for start in range(0, n, rows):
             stop = min(start + rows, n)
-            rec = block[:stop - start]
+            rec = block[: stop - start]
             for name, _ in fields:
                 rec[name] = columns[name][start:stop]
             f.write(memoryview(rec).cast("B"))
@@ -164,8 +180,7 @@ def _parse_header(p: Path, data: bytes) -> tuple[str, list[_Element], int]:
             elif len(parts) == 3:
                 if parts[1] not in _TYPES:
                     raise InputError(
-                        f"{p}: header line {k}: unknown PLY type {parts[1][:20]!r} "
-                        f"(known: {', '.join(sorted(_TYPES))})"
+                        f"{p}: header line {k}: unknown PLY type {parts[1][:20]!r} (known: {', '.join(sorted(_TYPES))})"
                     )
                 if parts[2] in [n for n, _ in el.props]:
                     raise InputError(f"{p}: header line {k}: property {parts[2]!r} appears twice")
@@ -220,8 +235,7 @@ def read_ply(path: Path | str) -> dict[str, np.ndarray]:
         for el in elements[:vi]:
             if el.has_list:
                 raise InputError(
-                    f"{p}: element {el.name!r} with list properties precedes 'vertex'; "
-                    "not supported in binary files"
+                    f"{p}: element {el.name!r} with list properties precedes 'vertex'; not supported in binary files"
                 )
             offset += el.count * int(np.dtype([(n, order + t) for n, t in el.props]).itemsize)
         dt = np.dtype([(n, order + t) for n, t in vertex.props])
@@ -229,8 +243,7 @@ def read_ply(path: Path | str) -> dict[str, np.ndarray]:
         have = size - offset
         if have < need:
             raise InputError(
-                f"{p}: truncated PLY: {vertex.count} vertices need {need} bytes of data, "
-                f"the file has {max(have, 0)}"
+                f"{p}: truncated PLY: {vertex.count} vertices need {need} bytes of data, the file has {max(have, 0)}"
             )
         if vertex.count == 0:
             return {n: np.zeros(0, np.dtype(t)) for n, t in vertex.props}
@@ -254,7 +267,7 @@ def _read_ascii(p: Path, body: bytes, elements: list[_Element], vi: int) -> dict
     skip = sum(el.count for el in elements[:vi])  # one line per element instance in ascii PLY
     vertex = elements[vi]
     n, ncol = vertex.count, len(vertex.props)
-    rows = lines[skip:skip + n]
+    rows = lines[skip : skip + n]
     if len(rows) < n:
         raise InputError(f"{p}: truncated PLY: {n} vertices expected, {len(rows)} data lines found")
     tokens = " ".join(rows).split()
@@ -280,16 +293,13 @@ def _read_ascii(p: Path, body: bytes, elements: list[_Element], vi: int) -> dict
     return out
 
 
-
 def _column(p: Path, cols: dict[str, np.ndarray], name: str, required: bool = True) -> np.ndarray | None:
     # CloudCompare exports scalar fields as "scalar_<name>"
     for key in (name, f"scalar_{name}"):
         if key in cols:
             return cols[key]
     if required:
-        raise InputError(
-            f"{p}: PLY vertex element has no property {name!r} (it has: {', '.join(cols) or 'none'})"
-        )
+        raise InputError(f"{p}: PLY vertex element has no property {name!r} (it has: {', '.join(cols) or 'none'})")
     return None
 
 
@@ -346,8 +356,9 @@ def read_cloud(path: Path | str) -> PointCloud:
         raise InputError(f"{p}: NaN or infinite coordinates")
     if not np.all(np.isfinite(t)):
         raise InputError(f"{p}: NaN or infinite 'time' values")
-    return PointCloud(xyz_m=xyz, intensity=inten.astype(np.float32), profile=profile, beam=beam,
-                      stamp_s=t.astype(np.float64))
+    return PointCloud(
+        xyz_m=xyz, intensity=inten.astype(np.float32), profile=profile, beam=beam, stamp_s=t.astype(np.float64)
+    )
 
 
 def write_truth_points(path: Path | str, xyz_m: np.ndarray, profile: np.ndarray, beam: np.ndarray) -> None:
@@ -355,8 +366,13 @@ def write_truth_points(path: Path | str, xyz_m: np.ndarray, profile: np.ndarray,
     xyz = np.asarray(xyz_m, dtype=np.float64).reshape(-1, 3)
     write_ply(
         path,
-        {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
-         "profile": np.asarray(profile).astype(np.int32), "beam": np.asarray(beam).astype(np.int32)},
+        {
+            "x": xyz[:, 0],
+            "y": xyz[:, 1],
+            "z": xyz[:, 2],
+            "profile": np.asarray(profile).astype(np.int32),
+            "beam": np.asarray(beam).astype(np.int32),
+        },
         comments=("ctbench truth points: noise-free hit of every valid beam, metres, robot base frame",),
     )
 
@@ -366,5 +382,8 @@ def read_truth_points(path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndar
     p = Path(path)
     cols = read_ply(p)
     xyz = _xyz(p, cols)
-    return (xyz, _integer_column(p, _column(p, cols, "profile"), "profile"),
-            _integer_column(p, _column(p, cols, "beam"), "beam"))
+    return (
+        xyz,
+        _integer_column(p, _column(p, cols, "profile"), "profile"),
+        _integer_column(p, _column(p, cols, "beam"), "beam"),
+    )

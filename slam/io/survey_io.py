@@ -62,8 +62,11 @@ def _runs(ids: np.ndarray) -> list[list[int]]:
 
 def _from_runs(runs: Any, where: str) -> np.ndarray:
     if not isinstance(runs, list) or not all(
-        isinstance(r, list) and len(r) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
-        and r[1] >= 0 for r in runs
+        isinstance(r, list)
+        and len(r) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
+        and r[1] >= 0
+        for r in runs
     ):
         raise InputError(f"{where}: 'profile_id_runs' must be a list of [first_id, count] integer pairs")
     if not runs:
@@ -157,8 +160,16 @@ def read_survey(in_dir: Path | str) -> Survey:
     inten = np.zeros((N, lay.B), dtype=np.float32)
     ranges[row, beam] = _ranges(cloud, traj, lay, row).astype(np.float32)
     inten[row, beam] = cloud.intensity
-    prof = Profiles(stamps_s=traj.stamps_s, ranges_m=ranges, intensities=inten, angles_rad=lay.angles,
-                    beam_dt_s=lay.dt, profile_id=lay.ids, range_min_m=lay.rmin, range_max_m=lay.rmax)
+    prof = Profiles(
+        stamps_s=traj.stamps_s,
+        ranges_m=ranges,
+        intensities=inten,
+        angles_rad=lay.angles,
+        beam_dt_s=lay.dt,
+        profile_id=lay.ids,
+        range_min_m=lay.rmin,
+        range_max_m=lay.rmax,
+    )
     return Survey(profiles=prof, trajectory=traj, per_beam_poses=lay.per_beam)
 
 
@@ -179,7 +190,7 @@ class _Layout:
 def _layout_from_meta(meta: Any, where: str, d: Path, N: int) -> _Layout:
     """The layout that survey.json states, checked against the trajectory's N poses."""
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise InputError(f"{where}: not a ctbench survey.json (no \"format\": \"{FORMAT}\")")
+        raise InputError(f'{where}: not a ctbench survey.json (no "format": "{FORMAT}")')
     n_prof = _get(meta, "n_profiles", int, where)
     B = _get(meta, "n_beams", int, where)
     a0 = _get(meta, "angle_min_rad", float, where)

@@ -93,9 +93,7 @@ def read_tum(path: Path | str, allow_empty: bool = False) -> Trajectory:
                 raise InputError(
                     f"{p}:{i + 1}: truncated last line ({len(parts)} of 8 columns and no newline at the end)"
                 )
-            raise InputError(
-                f"{p}:{i + 1}: expected 8 columns 't tx ty tz qx qy qz qw', found {len(parts)}"
-            )
+            raise InputError(f"{p}:{i + 1}: expected 8 columns 't tx ty tz qx qy qz qw', found {len(parts)}")
         try:
             vals = [float(v) for v in parts]
         except ValueError:

@@ -115,18 +115,19 @@ def write_uos(out_dir: Path | str, survey: Survey, reflectance: bool = False) ->
             fmt = "%.6f %.6f %.6f\n"
         (d / f"scan{n:03d}.3d").write_text((fmt * (b - a)) % tuple(vals.ravel().tolist()))
         x = poses[n]
-        (d / f"scan{n:03d}.pose").write_text(
-            f"{x[0]:.9f} {x[1]:.9f} {x[2]:.9f}\n{x[3]:.12f} {x[4]:.12f} {x[5]:.12f}\n"
-        )
+        (d / f"scan{n:03d}.pose").write_text(f"{x[0]:.9f} {x[1]:.9f} {x[2]:.9f}\n{x[3]:.12f} {x[4]:.12f} {x[5]:.12f}\n")
     from slam.io.survey_io import _runs
 
-    write_json(d / "uos.json", {
-        "format": "3DTK uos" + ("r" if reflectance else ""),
-        "units": "centimetres, degrees; left-handed x right, y up, z forward; R = Rx Ry Rz",
-        "n_scans": N,
-        "profile_id_runs": _runs(ids),
-        "stamps_s": [float(s) for s in survey.profiles.stamps_s],
-    })
+    write_json(
+        d / "uos.json",
+        {
+            "format": "3DTK uos" + ("r" if reflectance else ""),
+            "units": "centimetres, degrees; left-handed x right, y up, z forward; R = Rx Ry Rz",
+            "n_scans": N,
+            "profile_id_runs": _runs(ids),
+            "stamps_s": [float(s) for s in survey.profiles.stamps_s],
+        },
+    )
     return N
 
 
@@ -145,9 +146,7 @@ def read_uos(in_dir: Path | str) -> list[tuple[np.ndarray, np.ndarray]]:
     d = Path(in_dir)
     if not d.is_dir():
         raise InputError(f"{d}: not a folder")
-    scans = sorted(
-        ((int(m.group(1)), f) for f in d.iterdir() if (m := _SCAN_RE.match(f.name))), key=lambda x: x[0]
-    )
+    scans = sorted(((int(m.group(1)), f) for f in d.iterdir() if (m := _SCAN_RE.match(f.name))), key=lambda x: x[0])
     if not scans:
         raise InputError(f"{d}: no scanNNN.3d files")
     out = []

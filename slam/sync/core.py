@@ -21,9 +21,16 @@ from slam.types import Profiles
 log = logging.getLogger(__name__)
 
 
-def synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np.ndarray, *,
-                q_rad: np.ndarray | None = None, options: SyncOptions | None = None,
-                arm_label: str = "arm stream", laser_label: str = "laser stream") -> SyncResult:
+def synchronise(
+    profiles: Profiles,
+    arm_stamps_s: np.ndarray,
+    T_base_sensor: np.ndarray,
+    *,
+    q_rad: np.ndarray | None = None,
+    options: SyncOptions | None = None,
+    arm_label: str = "arm stream",
+    laser_label: str = "laser stream",
+) -> SyncResult:
     """Estimate the delay of the arm stream behind the laser stream.
 
     Parameters
@@ -48,16 +55,23 @@ def synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np.
     # they give (6.6 vs 15.6 ms per evaluation of an event fit), and the stages run their own tasks
     # in parallel (slam.parallel)
     with threadpool_limits(1, "blas"):
-        return _synchronise(profiles, arm_stamps_s, T_base_sensor, q_rad, options or SyncOptions(), arm_label,
-                            laser_label)
+        return _synchronise(
+            profiles, arm_stamps_s, T_base_sensor, q_rad, options or SyncOptions(), arm_label, laser_label
+        )
 
 
-def _synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np.ndarray, q_rad: np.ndarray | None,
-                 o: SyncOptions, arm_label: str, laser_label: str) -> SyncResult:
+def _synchronise(
+    profiles: Profiles,
+    arm_stamps_s: np.ndarray,
+    T_base_sensor: np.ndarray,
+    q_rad: np.ndarray | None,
+    o: SyncOptions,
+    arm_label: str,
+    laser_label: str,
+) -> SyncResult:
     streams = Streams(profiles, np.asarray(arm_stamps_s, dtype=float), np.asarray(T_base_sensor, dtype=float))
     record, clock = Record(), Stopwatch(digits=4)
-    ss = find_standstills(profiles, streams.arm_t, streams.T_bs, q_rad, o.standstills, record, arm_label,
-                          laser_label)
+    ss = find_standstills(profiles, streams.arm_t, streams.T_bs, q_rad, o.standstills, record, arm_label, laser_label)
     clock.lap("standstills")
     est = Estimate(ss.coarse_s, ss.coarse_sigma_s, o.method)
     if o.method == "fit":
@@ -66,8 +80,9 @@ def _synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np
         if ends:
             stops = []
             if events_enabled(o.events, ss):
-                stops = fit_events(streams, ss, combine_fits(ends, o.combine), displacement_m(o.ends, ss), o.ends,
-                                   o.events, record)
+                stops = fit_events(
+                    streams, ss, combine_fits(ends, o.combine), displacement_m(o.ends, ss), o.ends, o.events, record
+                )
                 clock.lap("events")
             est = combine_fits(ends + stops, o.combine)
         else:
@@ -78,7 +93,15 @@ def _synchronise(profiles: Profiles, arm_stamps_s: np.ndarray, T_base_sensor: np
             clock.lap("whole")
     moving = (ss.arm.moving_s[0] - est.delay_s, ss.arm.moving_s[1] - est.delay_s)
     log.info("sync: rsi_delay %.3f ms +- %.3f ms (%s)", est.delay_s * 1e3, est.uncertainty_s * 1e3, est.method)
-    return SyncResult(rsi_delay_s=float(est.delay_s), uncertainty_s=float(est.uncertainty_s), method=est.method,
-                      arm=ss.arm, laser=ss.laser, moving_interval_s=(float(moving[0]), float(moving[1])),
-                      estimates=record.estimates, counts=record.counts, timings_s=clock.timings_s,
-                      cpu_s=clock.cpu_s)
+    return SyncResult(
+        rsi_delay_s=float(est.delay_s),
+        uncertainty_s=float(est.uncertainty_s),
+        method=est.method,
+        arm=ss.arm,
+        laser=ss.laser,
+        moving_interval_s=(float(moving[0]), float(moving[1])),
+        estimates=record.estimates,
+        counts=record.counts,
+        timings_s=clock.timings_s,
+        cpu_s=clock.cpu_s,
+    )

@@ -48,8 +48,10 @@ def fit_ends(streams: Streams, ss: Standstills, options: EndFitOptions, record: 
     record.estimates["fit_displacement_m"] = D
     record.estimates["fit_degree"] = degree
     sizes = (D, 2 * D / 3, D / 3) if options.displacement_m is None else (D,)
-    firsts = thread_map(lambda side: fit_end(streams, ss.arm, side, ss.coarse_s, ss.bracket_s, options, D,
-                                             degree=1, liberal=True), SIDES)
+    firsts = thread_map(
+        lambda side: fit_end(streams, ss.arm, side, ss.coarse_s, ss.bracket_s, options, D, degree=1, liberal=True),
+        SIDES,
+    )
     tasks = [(i, Dk) for i in range(len(SIDES)) for Dk in sizes]
     refined = thread_map(lambda t: _refine(streams, ss.arm, SIDES[t[0]], firsts[t[0]], t[1], degree, options), tasks)
     fits = []
@@ -62,8 +64,15 @@ def fit_ends(streams: Streams, ss: Standstills, options: EndFitOptions, record: 
     return fits
 
 
-def _refine(streams: Streams, arm: StreamActivity, side: str, first: OffsetFit | None, disp_m: float, degree: int,
-            options: EndFitOptions) -> OffsetFit | None:
+def _refine(
+    streams: Streams,
+    arm: StreamActivity,
+    side: str,
+    first: OffsetFit | None,
+    disp_m: float,
+    degree: int,
+    options: EndFitOptions,
+) -> OffsetFit | None:
     """Tight-bracket fits from ``first`` (at most three, while the estimate moves); None if none worked."""
     f = first
     for _ in range(3 if f is not None else 0):
@@ -152,8 +161,9 @@ class _ArmWindow:
     hi_s: float
 
 
-def _arm_window(streams: Streams, end: _End, h: float, lever: float, disp_m: float,
-                options: EndFitOptions) -> _ArmWindow | None:
+def _arm_window(
+    streams: Streams, end: _End, h: float, lever: float, disp_m: float, options: EndFitOptions
+) -> _ArmWindow | None:
     """The arm window of the fit: from ``pre_s`` of standstill until the sensor moved ``disp_m``
     (at least ``min_profiles`` profiles of motion, at most ``max_window_s``)."""
     arm_t, o, sgn, onset = streams.arm_t, options, end.sgn, end.onset
@@ -215,8 +225,18 @@ def _laser_window(streams: Streams, aw: _ArmWindow, sgn: float, delta0: float, h
     return np.nonzero(win)[0]
 
 
-def fit_end(streams: Streams, arm: StreamActivity, side: str, delta0: float, h: float, options: EndFitOptions,
-            disp_m: float, degree: int = 1, liberal: bool = False, refine: bool = False) -> OffsetFit | None:
+def fit_end(
+    streams: Streams,
+    arm: StreamActivity,
+    side: str,
+    delta0: float,
+    h: float,
+    options: EndFitOptions,
+    disp_m: float,
+    degree: int = 1,
+    liberal: bool = False,
+    refine: bool = False,
+) -> OffsetFit | None:
     """Offset estimate from one end of the motion (``side`` = "start" or "end"); None if unusable.
 
     ``delta0`` +- ``h`` brackets the offset; the laser window covers the motion until the sensor

@@ -25,9 +25,17 @@ def events_enabled(options: EventOptions, ss: Standstills) -> bool:
     return bool(options.enabled or (options.enabled is None and ss.noisy))
 
 
-def arm_events(arm_t: np.ndarray, T_bs: np.ndarray, moving_s: tuple[float, float], *, lever_m: float = 2.0,
-               speed_frac: float = 0.2, margin_s: float = 0.3, min_gap_s: float = 0.6,
-               max_events: int = 12) -> np.ndarray:
+def arm_events(
+    arm_t: np.ndarray,
+    T_bs: np.ndarray,
+    moving_s: tuple[float, float],
+    *,
+    lever_m: float = 2.0,
+    speed_frac: float = 0.2,
+    margin_s: float = 0.3,
+    min_gap_s: float = 0.6,
+    max_events: int = 12,
+) -> np.ndarray:
     """Arm-clock times (E,) inside the motion where the sensor (nearly) stops: a segment ends and
     the next begins, or the wrist roll reverses.
 
@@ -65,16 +73,30 @@ def arm_events(arm_t: np.ndarray, T_bs: np.ndarray, moving_s: tuple[float, float
     return np.asarray(events)
 
 
-def fit_events(streams: Streams, ss: Standstills, start: Estimate, disp_m: float, options: EndFitOptions,
-               events: EventOptions, record: Record) -> list[OffsetFit]:
+def fit_events(
+    streams: Streams,
+    ss: Standstills,
+    start: Estimate,
+    disp_m: float,
+    options: EndFitOptions,
+    events: EventOptions,
+    record: Record,
+) -> list[OffsetFit]:
     """The offset estimates at the stops inside the motion (those that could be fitted).
 
     Each stop is fitted in a bracket of three times the uncertainty of ``start`` (the combined end
     estimates) around it, then again in the tight bracket ``refine_s`` around its own estimate.
     """
-    ev = arm_events(streams.arm_t, streams.T_bs, ss.arm.moving_s, lever_m=events.lever_m,
-                    speed_frac=events.speed_frac, margin_s=events.margin_s, min_gap_s=events.min_gap_s,
-                    max_events=events.max_events)
+    ev = arm_events(
+        streams.arm_t,
+        streams.T_bs,
+        ss.arm.moving_s,
+        lever_m=events.lever_m,
+        speed_frac=events.speed_frac,
+        margin_s=events.margin_s,
+        min_gap_s=events.min_gap_s,
+        max_events=events.max_events,
+    )
     sig_r = ss.laser.noise[0] / 1.128  # capped mean |r_n - r_(n-lag)| at standstill ~ 1.128 sigma
     D = disp_m if ss.noisy else min(disp_m, 0.01)
     h = float(np.clip(3 * start.uncertainty_s, options.refine_s, 0.05))
@@ -96,8 +118,16 @@ def fit_events(streams: Streams, ss: Standstills, start: Estimate, disp_m: float
     return fits
 
 
-def fit_event(streams: Streams, t_e: float, delta0: float, h: float, options: EndFitOptions, disp_m: float,
-              sig_r: float, refine: bool = False) -> OffsetFit | None:
+def fit_event(
+    streams: Streams,
+    t_e: float,
+    delta0: float,
+    h: float,
+    options: EndFitOptions,
+    disp_m: float,
+    sig_r: float,
+    refine: bool = False,
+) -> OffsetFit | None:
     """Offset estimate at an instant ``t_e`` (arm clock) where the sensor (nearly) stops inside the
     motion: the range of every beam around it, up to a constant, follows the sensor's displacement
     from its pose at ``t_e`` on both sides (conservative window for every offset of the bracket
@@ -127,8 +157,9 @@ def fit_event(streams: Streams, t_e: float, delta0: float, h: float, options: En
     return solve_offset(win, Model(1, disp_m, intercept=True), delta0, h, options, refine=refine)
 
 
-def _event_window(at: np.ndarray, xi: np.ndarray, t_e: float, h: float, disp_m: float, min_span: float,
-                  max_window_s: float) -> tuple[float, float]:
+def _event_window(
+    at: np.ndarray, xi: np.ndarray, t_e: float, h: float, disp_m: float, min_span: float, max_window_s: float
+) -> tuple[float, float]:
     """Arm-clock window around the stop: until the sensor is ``disp_m`` away on either side, at
     least ``min_span`` (plus the bracket) and at most ``max_window_s`` each way."""
     dist = np.linalg.norm(xi, axis=1)

@@ -28,7 +28,8 @@ class StandstillOptions(BaseModel):
     max_offset_s: float = Field(2.0, gt=0, description="largest |offset| between the streams' standstills")
     laser_lag_max: int = Field(25, ge=1, description="largest profile lag of the laser change signal")
     max_disagreement_s: float = Field(
-        2.5, gt=0, description="largest start/end disagreement of the coarse offsets before giving up")
+        2.5, gt=0, description="largest start/end disagreement of the coarse offsets before giving up"
+    )
 
 
 class EndFitOptions(BaseModel):
@@ -37,18 +38,27 @@ class EndFitOptions(BaseModel):
     model_config = _STRICT
 
     displacement_m: float | None = Field(
-        None, gt=0, description="fit window: until the sensor moved this far (rotation times the median range); "
-                                "default: 3 cm for noise-free ranges, growing with the range noise to 10 cm")
+        None,
+        gt=0,
+        description="fit window: until the sensor moved this far (rotation times the median range); "
+        "default: 3 cm for noise-free ranges, growing with the range noise to 10 cm",
+    )
     degree: int | None = Field(
-        None, ge=1, le=3, description="polynomial degree of a beam's response to the motion; default 1 with "
-                                     "range noise, 2 for noise-free ranges when the window has enough motion")
-    degree2_profiles: int = Field(10, ge=3, description="noise-free: a second-order fit needs this many "
-                                                        "profiles of motion in the window")
+        None,
+        ge=1,
+        le=3,
+        description="polynomial degree of a beam's response to the motion; default 1 with "
+        "range noise, 2 for noise-free ranges when the window has enough motion",
+    )
+    degree2_profiles: int = Field(
+        10, ge=3, description="noise-free: a second-order fit needs this many profiles of motion in the window"
+    )
     pre_s: float = Field(0.3, gt=0, description="standstill time included before the motion in the fit")
     max_window_s: float = Field(2.0, gt=0, description="longest motion part used by the fit at each end")
     refine_s: float = Field(0.01, gt=0, description="offset bracket of the second, tight-window fit")
-    rank_tol: float = Field(0.02, gt=0, lt=1, description="motion components below this fraction of the "
-                                                      "main one are left out of the fit")
+    rank_tol: float = Field(
+        0.02, gt=0, lt=1, description="motion components below this fraction of the main one are left out of the fit"
+    )
     min_profiles: int = Field(3, ge=1, description="the fit window covers at least this many profiles of motion")
     step_s: float = Field(0.002, gt=0, description="grid step of the offset search")
 
@@ -59,8 +69,10 @@ class EventOptions(BaseModel):
     model_config = _STRICT
 
     enabled: bool | None = Field(
-        None, description="fit at every stop inside the motion; default: with range noise (noise-free, the "
-                          "two ends alone are more accurate)")
+        None,
+        description="fit at every stop inside the motion; default: with range noise (noise-free, the "
+        "two ends alone are more accurate)",
+    )
     speed_frac: float = Field(0.2, gt=0, lt=1, description="a stop: spot speed below this fraction of its median")
     lever_m: float = Field(2.0, gt=0, description="spot speed = translation speed + this times the angular speed")
     margin_s: float = Field(0.3, ge=0, description="no stop this close to the start or end of the motion")
@@ -74,18 +86,25 @@ class WholeMotionOptions(BaseModel):
     model_config = _STRICT
 
     enabled: bool = Field(
-        True, description="refine the offset over the whole motion: the consistency (point-to-plane) of the "
-                          "points measured at different times, built with the trial offset")
-    max_shift_s: float = Field(0.03, gt=0, description="the refinement may move the estimate this far; farther "
-                                                       "only if the point-to-plane scale fell by 10 % (else it is "
-                                                       "discarded)")
+        True,
+        description="refine the offset over the whole motion: the consistency (point-to-plane) of the "
+        "points measured at different times, built with the trial offset",
+    )
+    max_shift_s: float = Field(
+        0.03,
+        gt=0,
+        description="the refinement may move the estimate this far; farther "
+        "only if the point-to-plane scale fell by 10 % (else it is "
+        "discarded)",
+    )
     ref_profiles: int = Field(2500, ge=50, description="profiles in the reference clouds")
     query_profiles: int = Field(1500, ge=20, description="query profiles (chosen where the sensor moves fastest)")
     query_beam_stride: int = Field(4, ge=1, description="every n-th beam of a query profile")
     voxel_m: float = Field(0.02, gt=0, description="voxel of the reference clouds")
     radius_m: float = Field(0.06, gt=0, description="neighbourhood radius of the local planes")
-    floor_s: float = Field(2e-4, ge=0, description="systematic floor added to the uncertainty with range noise "
-                                                   "(a tenth of it without)")
+    floor_s: float = Field(
+        2e-4, ge=0, description="systematic floor added to the uncertainty with range noise (a tenth of it without)"
+    )
     max_iterations: int = Field(8, ge=1, description="Gauss-Newton steps (each re-matches the points)")
 
 
@@ -94,8 +113,11 @@ class CombineOptions(BaseModel):
 
     model_config = _STRICT
 
-    outlier_mads: float = Field(4.0, gt=0, description="with three estimates or more, drop those farther from "
-                                                       "the median than this many robust sigmas ...")
+    outlier_mads: float = Field(
+        4.0,
+        gt=0,
+        description="with three estimates or more, drop those farther from the median than this many robust sigmas ...",
+    )
     outlier_sigmas: float = Field(3.0, gt=0, description="... and than this many of their own sigmas")
 
 
@@ -105,8 +127,10 @@ class SyncOptions(BaseModel):
     model_config = _STRICT
 
     method: Literal["fit", "onset"] = Field(
-        "fit", description="'fit': align the laser range changes with the arm motion (sub-sample); "
-                           "'onset': interpolated motion start/end crossings only")
+        "fit",
+        description="'fit': align the laser range changes with the arm motion (sub-sample); "
+        "'onset': interpolated motion start/end crossings only",
+    )
     standstills: StandstillOptions = Field(default_factory=StandstillOptions)
     ends: EndFitOptions = Field(default_factory=EndFitOptions)
     events: EventOptions = Field(default_factory=EventOptions)

@@ -115,7 +115,7 @@ def jump_mask(yr: np.ndarray, dx: np.ndarray, sig_r: float, anchor: int) -> np.n
     jump = np.nan_to_num(jump, nan=False).astype(bool)  # (Nw-1, B): between rows i and i+1
     off = np.zeros((Nw, B), bool)
     if anchor < Nw - 1:  # rows after the anchor: off from the first jump on
-        off[anchor + 1:] = np.maximum.accumulate(jump[anchor:], axis=0)
+        off[anchor + 1 :] = np.maximum.accumulate(jump[anchor:], axis=0)
     if anchor > 0:  # rows before the anchor, going backwards
         off[:anchor] = np.maximum.accumulate(jump[:anchor][::-1], axis=0)[::-1]
     return off
@@ -146,7 +146,7 @@ class _Objective:
         x1 = X[..., :1]
         out[..., :1] = x1
         for j in range(2, deg + 1):
-            out[..., j - 1:j] = x1 * (x1 / D) ** (j - 1)
+            out[..., j - 1 : j] = x1 * (x1 / D) ** (j - 1)
         out[..., deg:] = X[..., 1:]
         return out
 
@@ -207,7 +207,7 @@ class _Objective:
             lo = hi = int(np.argmin(np.abs(grid - center)))
             c[lo] = self.cost(grid[lo], masked)
             while True:  # widen the evaluated nodes [lo, hi] until their minimum is inside them
-                i = lo + int(np.argmin(c[lo:hi + 1]))
+                i = lo + int(np.argmin(c[lo : hi + 1]))
                 if i == lo and lo > 0:
                     lo -= 1
                     c[lo] = self.cost(grid[lo], masked)
@@ -222,8 +222,7 @@ class _Objective:
         a, b = grid[max(i - 1, 0)], grid[min(i + 1, len(grid) - 1)]
         if b - a <= 0:
             return float(grid[i])
-        r = minimize_scalar(lambda d: self.cost(d, masked), bounds=(a, b), method="bounded",
-                            options={"xatol": 1e-6})
+        r = minimize_scalar(lambda d: self.cost(d, masked), bounds=(a, b), method="bounded", options={"xatol": 1e-6})
         return float(r.x) if r.fun <= c[i] else float(grid[i])
 
 
@@ -257,8 +256,9 @@ def _robust_entries(obj: _Objective, delta: float, wm: np.ndarray) -> np.ndarray
     return keep
 
 
-def solve_offset(win: Window, model: Model, delta0: float, h: float, options: EndFitOptions,
-                 refine: bool = False) -> OffsetFit:
+def solve_offset(
+    win: Window, model: Model, delta0: float, h: float, options: EndFitOptions, refine: bool = False
+) -> OffsetFit:
     """The offset minimising the per-beam fit of the window's range changes to its motion.
 
     The offset is searched in ``delta0`` +- ``h`` (grid of ``options.step_s``, then bounded
@@ -284,12 +284,21 @@ def solve_offset(win: Window, model: Model, delta0: float, h: float, options: En
     dof = max(n_used - beams_used * obj.n_par - 1, 1)
     var_res = c0 / dof
     sigma = float(np.sqrt(2 * var_res / curv)) if curv > 0 else float("inf")
-    return OffsetFit(delta_s=d2, sigma_s=sigma, n_profiles=win.n_profiles, n_beams=beams_used,
-                     n_entries=n_used, rank=win.motion.k, rms_m=float(np.sqrt(var_res)), degree=model.degree)
+    return OffsetFit(
+        delta_s=d2,
+        sigma_s=sigma,
+        n_profiles=win.n_profiles,
+        n_beams=beams_used,
+        n_entries=n_used,
+        rank=win.motion.k,
+        rms_m=float(np.sqrt(var_res)),
+        degree=model.degree,
+    )
 
 
-def window(streams, n_idx: np.ndarray, r_ref: np.ndarray, mo: Motion, delta0: float, h: float, sig_r: float,
-           anchor: int) -> Window:
+def window(
+    streams, n_idx: np.ndarray, r_ref: np.ndarray, mo: Motion, delta0: float, h: float, sig_r: float, anchor: int
+) -> Window:
     """The fit window of the profiles ``n_idx``: their range changes against ``r_ref`` (B,), with the
     entries off their surface (a jump going out from row ``anchor``, :func:`jump_mask`) left out.
 

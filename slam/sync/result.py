@@ -77,10 +77,12 @@ class SyncResult:
             "moving_interval_s": None if self.moving_interval_s is None else [float(x) for x in self.moving_interval_s],
             "arm": None if self.arm is None else self.arm.to_dict(),
             "laser": None if self.laser is None else self.laser.to_dict(),
-            "standstills_arm_s": None if self.arm is None else
-            [list(map(float, self.arm.standstill_start_s)), list(map(float, self.arm.standstill_end_s))],
-            "standstills_laser_s": None if self.laser is None else
-            [list(map(float, self.laser.standstill_start_s)), list(map(float, self.laser.standstill_end_s))],
+            "standstills_arm_s": None
+            if self.arm is None
+            else [list(map(float, self.arm.standstill_start_s)), list(map(float, self.arm.standstill_end_s))],
+            "standstills_laser_s": None
+            if self.laser is None
+            else [list(map(float, self.laser.standstill_start_s)), list(map(float, self.laser.standstill_end_s))],
             "estimates": _plain(self.estimates),
             "counts": {k: int(v) for k, v in self.counts.items()},
         }

@@ -62,9 +62,16 @@ class Standstills:
         return self.laser.noise[0] > 1e-3
 
 
-def find_standstills(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, q_rad: np.ndarray | None,
-                     options: StandstillOptions, record: Record, arm_label: str = "arm stream",
-                     laser_label: str = "laser stream") -> Standstills:
+def find_standstills(
+    profiles: Profiles,
+    arm_t: np.ndarray,
+    T_bs: np.ndarray,
+    q_rad: np.ndarray | None,
+    options: StandstillOptions,
+    record: Record,
+    arm_label: str = "arm stream",
+    laser_label: str = "laser stream",
+) -> Standstills:
     """Standstills of the arm stream (on the joints if given, else the poses), then of the laser.
 
     Parameters
@@ -78,16 +85,23 @@ def find_standstills(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, q_
     disagree by more than ``max_disagreement_s``.
     """
     o = options
-    arm = detect_arm_activity(arm_t, q_rad=q_rad, T_base_flange=None if q_rad is not None else T_bs,
-                              options=o, label=arm_label)
+    arm = detect_arm_activity(
+        arm_t, q_rad=q_rad, T_base_flange=None if q_rad is not None else T_bs, options=o, label=arm_label
+    )
     dt_l = float(np.median(np.diff(profiles.stamps_s))) if len(profiles) > 1 else 0.02
-    shortest = min(arm.standstill_start_s[1] - arm.standstill_start_s[0],
-                   arm.standstill_end_s[1] - arm.standstill_end_s[0])
+    shortest = min(
+        arm.standstill_start_s[1] - arm.standstill_start_s[0], arm.standstill_end_s[1] - arm.standstill_end_s[0]
+    )
     # compare profiles up to a quarter standstill apart: slow motion rises above the range noise
     lag = int(np.clip(round(0.25 * shortest / max(dt_l, 1e-6)), 1, o.laser_lag_max))
-    laser = detect_laser_activity(profiles, options=o, lag=lag,
-                                  min_standstill_s=min(o.min_standstill_s, 0.5 * shortest), label=laser_label,
-                                  near=(arm.standstill_start_s, arm.standstill_end_s))
+    laser = detect_laser_activity(
+        profiles,
+        options=o,
+        lag=lag,
+        min_standstill_s=min(o.min_standstill_s, 0.5 * shortest),
+        label=laser_label,
+        near=(arm.standstill_start_s, arm.standstill_end_s),
+    )
     d_start = arm.moving_s[0] - laser.moving_s[0]
     d_end = arm.moving_s[1] - laser.moving_s[1]
     spread = abs(d_start - d_end)
@@ -95,11 +109,21 @@ def find_standstills(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, q_
         raise SyncError(
             f"the motion lasts {arm.moving_s[1] - arm.moving_s[0]:.3f} s in the {arm_label} but "
             f"{laser.moving_s[1] - laser.moving_s[0]:.3f} s in the {laser_label}: the standstills found do not "
-            f"correspond (something moved in front of the scanner?); {SUGGEST}")
-    st = Standstills(arm=arm, laser=laser, lag=lag, dt_laser_s=dt_l, shortest_s=shortest, coarse_start_s=d_start,
-                     coarse_end_s=d_end, bracket_s=float(min(0.5 * spread + 2 * dt_l + 0.02, o.max_disagreement_s)))
-    record.estimates.update({"coarse_start_s": st.coarse_start_s, "coarse_end_s": st.coarse_end_s,
-                             "coarse_s": st.coarse_s})
+            f"correspond (something moved in front of the scanner?); {SUGGEST}"
+        )
+    st = Standstills(
+        arm=arm,
+        laser=laser,
+        lag=lag,
+        dt_laser_s=dt_l,
+        shortest_s=shortest,
+        coarse_start_s=d_start,
+        coarse_end_s=d_end,
+        bracket_s=float(min(0.5 * spread + 2 * dt_l + 0.02, o.max_disagreement_s)),
+    )
+    record.estimates.update(
+        {"coarse_start_s": st.coarse_start_s, "coarse_end_s": st.coarse_end_s, "coarse_s": st.coarse_s}
+    )
     record.counts.update({"profiles": len(profiles), "arm_samples": len(arm_t), "laser_lag": lag})
     return st
 
@@ -175,12 +199,14 @@ def _candidates(sig: _Signal, min_standstill_s: float, n_blip: int, label: str) 
     if not cand:
         raise SyncError(
             f"no standstill of at least {min_standstill_s:g} s found in the {label}: the motion sync needs "
-            f"the arm to stand still before and after the motion; {SUGGEST}")
+            f"the arm to stand still before and after the motion; {SUGGEST}"
+        )
     return cand
 
 
-def _activity(sig: _Signal, min_standstill_s: float, n_blip: int, label: str, near: tuple | None = None,
-              max_offset_s: float = 0.0) -> StreamActivity:
+def _activity(
+    sig: _Signal, min_standstill_s: float, n_blip: int, label: str, near: tuple | None = None, max_offset_s: float = 0.0
+) -> StreamActivity:
     """Standstills and motion of a stream from its change signal.
 
     With ``near`` = (start, end) intervals of the other stream, only runs within ``max_offset_s``
@@ -199,7 +225,8 @@ def _activity(sig: _Signal, min_standstill_s: float, n_blip: int, label: str, ne
         a, b, i0, i1 = cand[0]
         raise SyncError(
             f"only one standstill found in the {label} ({stamps[i0]:.3f} .. {stamps[i1]:.3f} s); the sync needs "
-            f"one before and one after the motion; {SUGGEST}")
+            f"one before and one after the motion; {SUGGEST}"
+        )
     (_a0, b0, i00, i01), (a1, _b1, i10, i11) = cand[0], cand[-1]
     # first motion: between pair b0 (still, sample b0+lag) and pair b0+1 (moving)
     k0, k1 = b0, b0 + 1
@@ -244,23 +271,31 @@ class _ArmChange:
     drift_lim: float
 
 
-def _arm_change(q_rad: np.ndarray | None, T_base_flange: np.ndarray | None, options: StandstillOptions,
-                label: str) -> _ArmChange:
+def _arm_change(
+    q_rad: np.ndarray | None, T_base_flange: np.ndarray | None, options: StandstillOptions, label: str
+) -> _ArmChange:
     if q_rad is not None:
         X = np.asarray(q_rad, dtype=float)
-        return _ArmChange(d=np.abs(np.diff(X, axis=0)), groups=[np.arange(X.shape[1])],
-                          cum=np.concatenate([np.zeros((1, X.shape[1])), np.cumsum(np.diff(X, axis=0), axis=0)]),
-                          drift_lim=options.max_drift_rad_s)
+        return _ArmChange(
+            d=np.abs(np.diff(X, axis=0)),
+            groups=[np.arange(X.shape[1])],
+            cum=np.concatenate([np.zeros((1, X.shape[1])), np.cumsum(np.diff(X, axis=0), axis=0)]),
+            drift_lim=options.max_drift_rad_s,
+        )
     if T_base_flange is not None:
         dX = _pose_features(np.asarray(T_base_flange, dtype=float))
-        return _ArmChange(d=np.abs(dX), groups=[np.arange(3), np.arange(3, 6)],  # metres, radians
-                          cum=np.concatenate([np.zeros((1, 6)), np.cumsum(dX, axis=0)]),
-                          drift_lim=options.max_drift_m_s)
+        return _ArmChange(
+            d=np.abs(dX),
+            groups=[np.arange(3), np.arange(3, 6)],  # metres, radians
+            cum=np.concatenate([np.zeros((1, 6)), np.cumsum(dX, axis=0)]),
+            drift_lim=options.max_drift_m_s,
+        )
     raise SyncError(f"the {label} has neither joints nor poses")
 
 
-def _arm_threshold(t: np.ndarray, ch: _ArmChange, options: StandstillOptions,
-                   label: str) -> tuple[np.ndarray, np.ndarray]:
+def _arm_threshold(
+    t: np.ndarray, ch: _ArmChange, options: StandstillOptions, label: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Motion threshold (D,) per column and the noise (D,) of the quietest window.
 
     Raises SyncError when even the quietest window drifts (there is no standstill at all).
@@ -284,7 +319,7 @@ def _arm_threshold(t: np.ndarray, ch: _ArmChange, options: StandstillOptions,
     # quantisation: the smallest non-zero change inside the quiet window (0 if continuous / none)
     quantum = np.zeros(d.shape[1])
     for c in range(d.shape[1]):
-        seg = d[k_quiet[c]:k_quiet[c] + w, c]
+        seg = d[k_quiet[c] : k_quiet[c] + w, c]
         pos = seg[seg > 0]
         quantum[c] = pos.min() if pos.size else 0.0
     sigma = np.where(np.isfinite(sigma), sigma, np.inf)
@@ -299,13 +334,19 @@ def _arm_threshold(t: np.ndarray, ch: _ArmChange, options: StandstillOptions,
         raise SyncError(
             f"no standstill found in the {label}: even its quietest {w * np.median(np.diff(t)):.2f} s keep moving "
             f"(column {c}: {speed_q[c]:.3g} per s); the motion sync needs the arm to stand still before and after "
-            f"the motion; {SUGGEST}")
+            f"the motion; {SUGGEST}"
+        )
     return np.maximum.reduce([o.noise_sigmas * sigma, 1.5 * quantum, floors]), sigma
 
 
-def detect_arm_activity(stamps_s: np.ndarray, *, q_rad: np.ndarray | None = None,
-                        T_base_flange: np.ndarray | None = None, options: StandstillOptions | None = None,
-                        label: str = "arm stream") -> StreamActivity:
+def detect_arm_activity(
+    stamps_s: np.ndarray,
+    *,
+    q_rad: np.ndarray | None = None,
+    T_base_flange: np.ndarray | None = None,
+    options: StandstillOptions | None = None,
+    label: str = "arm stream",
+) -> StreamActivity:
     """Start and end standstill of the arm stream and the motion between them.
 
     Parameters
@@ -361,7 +402,7 @@ def laser_change(profiles: Profiles, lag: int = 1, min_common: int | None = None
     step = 2048  # chunks keep the temporary (chunk, B) arrays small on long recordings
     for a in range(0, len(r) - lag, step):
         b = min(a + step, len(r) - lag)
-        dr = np.abs(r[a + lag:b + lag] - r[a:b])
+        dr = np.abs(r[a + lag : b + lag] - r[a:b])
         ok = np.isfinite(dr)
         n_ok = ok.sum(axis=1)
         tot = np.sum(np.where(ok, np.minimum(dr, cap_m), 0.0), axis=1, dtype=np.float64)
@@ -386,9 +427,15 @@ def _laser_threshold(profiles: Profiles, m: np.ndarray, w: int, noise_sigmas: fl
     return level + noise_sigmas * spread + 1e-4, level  # +0.1 mm: noise-free data
 
 
-def detect_laser_activity(profiles: Profiles, *, options: StandstillOptions | None = None, lag: int = 1,
-                          min_standstill_s: float | None = None, label: str = "laser stream",
-                          near: tuple | None = None) -> StreamActivity:
+def detect_laser_activity(
+    profiles: Profiles,
+    *,
+    options: StandstillOptions | None = None,
+    lag: int = 1,
+    min_standstill_s: float | None = None,
+    label: str = "laser stream",
+    near: tuple | None = None,
+) -> StreamActivity:
     """Start and end standstill of the laser stream: profiles unchanged against ``lag`` profiles back.
 
     The change signal (:func:`laser_change`) is the capped mean over the beams valid in both

@@ -53,8 +53,9 @@ class WholeFit:
     steps_s: tuple[float, ...]
 
 
-def refine_whole_motion(streams: Streams, ss: Standstills, est: Estimate, options: WholeMotionOptions,
-                        record: Record) -> Estimate:
+def refine_whole_motion(
+    streams: Streams, ss: Standstills, est: Estimate, options: WholeMotionOptions, record: Record
+) -> Estimate:
     """Stage 4 from the estimate of the stages before: the refined estimate, or ``est`` unchanged.
 
     The span is the motion (on the laser clock through ``est``) plus up to a second of each
@@ -66,15 +67,22 @@ def refine_whole_motion(streams: Streams, ss: Standstills, est: Estimate, option
     pad = min(1.0, 0.5 * ss.shortest_s)
     span = (arm.moving_s[0] - pad - delay, arm.moving_s[1] + pad - delay)
     span = (max(span[0], arm_t[0] - delay + 0.1), min(span[1], arm_t[-1] - delay - 0.1))
-    wf = fit_whole_motion(streams.profiles, arm_t, streams.T_bs, delay, span, options,
-                          max_iter=options.max_iterations)
+    wf = fit_whole_motion(streams.profiles, arm_t, streams.T_bs, delay, span, options, max_iter=options.max_iterations)
     if wf is None:
         return est
-    record.estimates.update({"whole_s": wf.delta_s, "whole_sigma_s": wf.sigma_s, "whole_steps_s": list(wf.steps_s),
-                             "whole_scale_m": wf.scale_m, "whole_scale_start_m": wf.scale_start_m,
-                             "whole_range_bias_m": wf.range_bias_m})
-    record.counts.update({"whole_residuals": wf.n_residuals, "whole_blocks": wf.n_blocks,
-                          "whole_iterations": wf.n_iterations})
+    record.estimates.update(
+        {
+            "whole_s": wf.delta_s,
+            "whole_sigma_s": wf.sigma_s,
+            "whole_steps_s": list(wf.steps_s),
+            "whole_scale_m": wf.scale_m,
+            "whole_scale_start_m": wf.scale_start_m,
+            "whole_range_bias_m": wf.range_bias_m,
+        }
+    )
+    record.counts.update(
+        {"whole_residuals": wf.n_residuals, "whole_blocks": wf.n_blocks, "whole_iterations": wf.n_iterations}
+    )
     near = abs(wf.delta_s - delay) <= options.max_shift_s or wf.scale_m < 0.9 * wf.scale_start_m
     if wf.converged and np.isfinite(wf.sigma_s) and near:
         # the floor covers what the jackknife does not see (a bias of the matching with range noise,
@@ -85,9 +93,15 @@ def refine_whole_motion(streams: Streams, ss: Standstills, est: Estimate, option
     return est
 
 
-def fit_whole_motion(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, delta0: float,
-                     span_s: tuple[float, float], options: WholeMotionOptions | None = None,
-                     max_iter: int = 8) -> WholeFit | None:
+def fit_whole_motion(
+    profiles: Profiles,
+    arm_t: np.ndarray,
+    T_bs: np.ndarray,
+    delta0: float,
+    span_s: tuple[float, float],
+    options: WholeMotionOptions | None = None,
+    max_iter: int = 8,
+) -> WholeFit | None:
     """Offset (arm stamp - laser stamp) from the consistency of the points over the whole motion.
 
     Parameters
@@ -128,7 +142,7 @@ def fit_whole_motion(profiles: Profiles, arm_t: np.ndarray, T_bs: np.ndarray, de
         return None
     t0 = lt[sel[0]]
     block_s = float(np.clip((lt[sel[-1]] - t0) / N_BLOCKS, 0.1, 2.0))
-    ref_n = sel[::max(1, len(sel) // o.ref_profiles)]
+    ref_n = sel[:: max(1, len(sel) // o.ref_profiles)]
     q_n = _query_profiles(ip, lt[sel] + 0.5 * sweep + delta0, sel, o.query_profiles)
     ref = _Beams.of(profiles, ref_n, 2, 0, t0, block_s)
     query = _Beams.of(profiles, q_n, o.query_beam_stride, 1, t0, block_s)
@@ -142,7 +156,8 @@ def _query_profiles(ip: se3.SplinePoseInterpolator, tm: np.ndarray, sel: np.ndar
         return sel
     Ta, Tc = ip.poses(tm - 0.01), ip.poses(tm + 0.01)
     spd = np.linalg.norm(Tc[:, :3, 3] - Ta[:, :3, 3], axis=1) + 2.0 * se3.rotation_angle(
-        np.einsum("nji,njk->nik", Ta[:, :3, :3], Tc[:, :3, :3]))
+        np.einsum("nji,njk->nik", Ta[:, :3, :3], Tc[:, :3, :3])
+    )
     cw = np.cumsum(spd + 0.2 * np.median(spd) + 1e-12)
     cw /= cw[-1]
     q = (np.arange(n) + 0.5) / n
@@ -169,8 +184,12 @@ class _Beams:
         rr, n_, b_ = r[nn, bb], nidx[nn], b[bb]
         L = np.stack([rr * np.cos(P.angles_rad)[b_], rr * np.sin(P.angles_rad)[b_], np.zeros_like(rr)], 1)
         lt = P.stamps_s
-        return cls(L, L / np.linalg.norm(L, axis=1, keepdims=True), lt[n_] + b_ * P.beam_dt_s,
-                   np.floor((lt[n_] - t0) / block_s).astype(np.int64))
+        return cls(
+            L,
+            L / np.linalg.norm(L, axis=1, keepdims=True),
+            lt[n_] + b_ * P.beam_dt_s,
+            np.floor((lt[n_] - t0) / block_s).astype(np.int64),
+        )
 
 
 def _voxel_means(p: np.ndarray, F: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -178,16 +197,18 @@ def _voxel_means(p: np.ndarray, F: np.ndarray, voxel_m: float) -> tuple[np.ndarr
     key = np.floor(p / voxel_m).astype(np.int64)
     key -= key.min(axis=0)
     dims = key.max(axis=0) + 1
-    _, inv, cnt = np.unique((key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2], return_inverse=True,
-                            return_counts=True)
+    _, inv, cnt = np.unique(
+        (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2], return_inverse=True, return_counts=True
+    )
     inv = inv.ravel()
     P = np.stack([np.bincount(inv, p[:, i]) for i in range(3)], 1) / cnt[:, None]
     V = np.stack([np.bincount(inv, F[:, i]) for i in range(F.shape[1])], 1) / cnt[:, None]
     return P, V
 
 
-def _local_planes(tree: cKDTree, V: np.ndarray, VF: np.ndarray, centres: np.ndarray,
-                  radius_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _local_planes(
+    tree: cKDTree, V: np.ndarray, VF: np.ndarray, centres: np.ndarray, radius_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Planes of the voxel means V around the voxels ``centres`` that are planes (at least 6
     neighbours, not a corner or a line): which (C,) bool, and for those the mean point (G, 3), the
     mean features (G, 6) and the normal (G, 3)."""
@@ -256,8 +277,9 @@ class _Consistency:
         good = good_v[iu]
         iu, qg = row[iu[good]], qi[good]
         n_q = normal[iu]
-        jac = np.stack([np.einsum("qi,qi->q", n_q, Jq[qg] - mF[iu, :3]),
-                        np.einsum("qi,qi->q", n_q, Uq_w[qg] - mF[iu, 3:])], axis=1)
+        jac = np.stack(
+            [np.einsum("qi,qi->q", n_q, Jq[qg] - mF[iu, :3]), np.einsum("qi,qi->q", n_q, Uq_w[qg] - mF[iu, 3:])], axis=1
+        )
         return qg, np.einsum("qi,qi->q", n_q, Pq[qg] - m[iu]), jac
 
 
@@ -283,8 +305,9 @@ def _jackknife(r: np.ndarray, J: np.ndarray, x: np.ndarray, c: float, blk: np.nd
     nb = len(ub)
     if nb < 3:
         return None
-    Ab = np.stack([np.bincount(bi, wts * J[:, i] * J[:, j], minlength=nb) for i in range(2) for j in range(2)],
-                  1).reshape(nb, 2, 2)
+    Ab = np.stack(
+        [np.bincount(bi, wts * J[:, i] * J[:, j], minlength=nb) for i in range(2) for j in range(2)], 1
+    ).reshape(nb, 2, 2)
     gb = np.stack([np.bincount(bi, wts * J[:, i] * e, minlength=nb) for i in range(2)], 1)
     Aj = Ab.sum(axis=0)[None] - Ab + 1e-12 * np.eye(2)[None]
     dj = -np.linalg.solve(Aj, (gb.sum(axis=0)[None] - gb)[..., None])[:, 0, 0]
@@ -332,6 +355,15 @@ def _gauss_newton(cons: _Consistency, delta0: float, max_iter: int) -> WholeFit 
     if not converged and len(ends) >= 3 and np.ptp(ends[-3:]) <= 2 * se:
         # the re-matching makes the last steps wander within the noise: their mean
         est, converged = float(np.mean(ends[-3:])), True
-    return WholeFit(delta_s=float(est), sigma_s=se, converged=converged, n_iterations=len(hist),
-                    n_residuals=int(len(r)), n_blocks=int(nb), scale_m=scale, scale_start_m=scale0,
-                    range_bias_m=float(beta + x[1]), steps_s=tuple(float(h[1]) for h in hist))
+    return WholeFit(
+        delta_s=float(est),
+        sigma_s=se,
+        converged=converged,
+        n_iterations=len(hist),
+        n_residuals=int(len(r)),
+        n_blocks=int(nb),
+        scale_m=scale,
+        scale_start_m=scale0,
+        range_bias_m=float(beta + x[1]),
+        steps_s=tuple(float(h[1]) for h in hist),
+    )

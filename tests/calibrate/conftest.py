@@ -11,8 +11,9 @@ from _calib_data import INJECTED, make_dataset, truth
 @pytest.fixture(scope="session")
 def circle(tmp_path_factory):
     """Short Circle (a tenth of the duration, standstills 0.3 s), default noise: (folder, recording, truth)."""
-    d = make_dataset(tmp_path_factory.mktemp("calds") / "circle", "circle", calib_error=INJECTED, rsi_delay_ms=23.0,
-                     seed=4)
+    d = make_dataset(
+        tmp_path_factory.mktemp("calds") / "circle", "circle", calib_error=INJECTED, rsi_delay_ms=23.0, seed=4
+    )
     return d, read_recording(d), truth(d)
 
 
@@ -21,6 +22,19 @@ def calibrated(circle, tmp_path_factory):
     """``ctbench calibrate`` of the shared Circle from the nominal mount and zero offsets (half the
     samples of the default budget, for time): its folder."""
     out = tmp_path_factory.mktemp("calout") / "cal"
-    assert main(["calibrate", str(circle[0]), "--out", str(out), "--param", "max_samples=80000",
-                 "--param", "coarse_samples=40000"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                str(circle[0]),
+                "--out",
+                str(out),
+                "--param",
+                "max_samples=80000",
+                "--param",
+                "coarse_samples=40000",
+            ]
+        )
+        == 0
+    )
     return out

@@ -32,11 +32,17 @@ def test_outputs_and_the_calibration_file(circle, calibrated):
     t = truth(ds)
     assert cal.robot == "kr16"
     assert abs(cal.time_offset_s - t["time_s"]) < 1e-3 and abs(cal.range_offset_m - t["range_m"]) < 2e-3
-    assert set(cal.sigma) == set(cal.determined) == {"x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg",
-                                                      "time_offset_s", "range_offset_m"}
+    assert (
+        set(cal.sigma)
+        == set(cal.determined)
+        == {"x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "time_offset_s", "range_offset_m"}
+    )
     assert all(cal.determined.values()) and all(v > 0 for v in cal.sigma.values())
     whole = json.loads((out / "calibration.json").read_text())
-    assert whole["converged"] and whole["map_quality_after"]["mean_map_entropy"] < whole["map_quality_before"]["mean_map_entropy"]
+    assert (
+        whole["converged"]
+        and whole["map_quality_after"]["mean_map_entropy"] < whole["map_quality_before"]["mean_map_entropy"]
+    )
     report = (out / "report.md").read_text()
     assert "mean map entropy" in report and "![residuals](residuals.png)" in report and "| roll | deg |" in report
 
@@ -61,12 +67,23 @@ def test_bad_inputs_are_one_line_errors(circle, calibrated, tmp_path, capsys):
     ds, out = circle[0], calibrated
     cases = [
         (["calibrate", str(ds), "--out", str(out)], "exists; pass --force"),
-        (["calibrate", str(ds), "--out", str(tmp_path / "a"), "--estimate", "mount,clock"], "--estimate: estimate: unknown word 'clock'"),
-        (["calibrate", str(ds), "--out", str(tmp_path / "b"), "--param", "neighbours=3"], "--param neighbours: unknown calibration parameter"),
-        (["calibrate", str(ds), "--out", str(tmp_path / "c"), "--param", "plane_neighbours=2"], "--param plane_neighbours"),
+        (
+            ["calibrate", str(ds), "--out", str(tmp_path / "a"), "--estimate", "mount,clock"],
+            "--estimate: estimate: unknown word 'clock'",
+        ),
+        (
+            ["calibrate", str(ds), "--out", str(tmp_path / "b"), "--param", "neighbours=3"],
+            "--param neighbours: unknown calibration parameter",
+        ),
+        (
+            ["calibrate", str(ds), "--out", str(tmp_path / "c"), "--param", "plane_neighbours=2"],
+            "--param plane_neighbours",
+        ),
         (["calibrate", str(tmp_path / "none"), "--out", str(tmp_path / "d")], "none"),
-        (["calibrate", str(ds), "--out", str(tmp_path / "e"), "--calibration", str(tmp_path / "nope.yaml")],
-         "calibration file not found"),
+        (
+            ["calibrate", str(ds), "--out", str(tmp_path / "e"), "--calibration", str(tmp_path / "nope.yaml")],
+            "calibration file not found",
+        ),
     ]
     for argv, msg in cases:
         assert main(argv) == 2, argv
@@ -80,8 +97,19 @@ def test_run_with_calibrate_builds_the_cloud_again(tmp_path):
     from eval.run import run_pipeline
     from eval.runspec import RunSpec
 
-    spec = RunSpec(program="multiline", time_scale=0.1, seed=5, sync="none", rsi_delay_ms=31.0, calib_dyaw_deg=2.0,
-                   params={"standstill_s": 0.3}, calibrate=True, correct=False, rrd=False, evaluation="metrics")
+    spec = RunSpec(
+        program="multiline",
+        time_scale=0.1,
+        seed=5,
+        sync="none",
+        rsi_delay_ms=31.0,
+        calib_dyaw_deg=2.0,
+        params={"standstill_s": 0.3},
+        calibrate=True,
+        correct=False,
+        rrd=False,
+        evaluation="metrics",
+    )
     res = run_pipeline(spec, tmp_path / "run")
     assert res.stages_run == ("dataset", "cloud", "calibration", "calibrated", "eval")
     cal = read_calibration_file(tmp_path / "run" / "calibration" / "calibration.yaml")

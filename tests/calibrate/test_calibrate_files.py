@@ -17,8 +17,9 @@ DET = {"x_m": False, "roll_deg": True, "time_offset_s": True, "range_offset_m": 
 @pytest.mark.parametrize("name", ["c.yaml", "c.json"])
 def test_round_trip_with_every_optional_field(tmp_path, name):
     p = tmp_path / name
-    write_calibration(p, "kr16", T, time_offset_s=0.0371234567891234, range_offset_m=-0.0081339,
-                      sigma=SIGMA, determined=DET)
+    write_calibration(
+        p, "kr16", T, time_offset_s=0.0371234567891234, range_offset_m=-0.0081339, sigma=SIGMA, determined=DET
+    )
     f = read_calibration_file(p)
     assert f.robot == "kr16" and np.array_equal(f.T_flange_sensor, T)
     assert f.time_offset_s == 0.0371234567891234 and f.range_offset_m == -0.0081339
@@ -29,8 +30,9 @@ def test_round_trip_with_every_optional_field(tmp_path, name):
 
 def test_a_file_with_robot_and_mount_only_stays_valid(tmp_path):
     p = tmp_path / "c.yaml"
-    p.write_text("robot: kr16\nT_flange_sensor:\n  - [1, 0, 0, 0.09]\n  - [0, 1, 0, 0]\n  - [0, 0, 1, 0]\n"
-                 "  - [0, 0, 0, 1]\n")
+    p.write_text(
+        "robot: kr16\nT_flange_sensor:\n  - [1, 0, 0, 0.09]\n  - [0, 1, 0, 0]\n  - [0, 0, 1, 0]\n  - [0, 0, 0, 1]\n"
+    )
     f = read_calibration_file(p)
     assert f.time_offset_s is None and f.range_offset_m is None and f.sigma == {} and f.determined == {}
     assert f.T_flange_sensor[0, 3] == 0.09
@@ -39,14 +41,17 @@ def test_a_file_with_robot_and_mount_only_stays_valid(tmp_path):
 I4 = np.eye(4).tolist()
 
 
-@pytest.mark.parametrize("extra, match", [
-    ({"time_offset_s": "soon"}, r"time_offset_s = 'soon' is not a finite number"),
-    ({"range_offset_m": float("nan")}, r"range_offset_m = 'nan' is not a finite number"),
-    ({"sigma": {"x_m": -1.0}}, r"sigma.x_m = -1.0 must not be negative"),
-    ({"sigma": {"dx": 1.0}}, r"sigma: unknown component 'dx' \(allowed: x_m, y_m"),
-    ({"sigma": [1, 2]}, r"'sigma' must be a mapping of components"),
-    ({"determined": {"yaw_deg": "yes"}}, r"determined.yaw_deg = 'yes' must be true or false"),
-])
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        ({"time_offset_s": "soon"}, r"time_offset_s = 'soon' is not a finite number"),
+        ({"range_offset_m": float("nan")}, r"range_offset_m = 'nan' is not a finite number"),
+        ({"sigma": {"x_m": -1.0}}, r"sigma.x_m = -1.0 must not be negative"),
+        ({"sigma": {"dx": 1.0}}, r"sigma: unknown component 'dx' \(allowed: x_m, y_m"),
+        ({"sigma": [1, 2]}, r"'sigma' must be a mapping of components"),
+        ({"determined": {"yaw_deg": "yes"}}, r"determined.yaw_deg = 'yes' must be true or false"),
+    ],
+)
 def test_bad_optional_fields_are_named(tmp_path, extra, match):
     p = tmp_path / "c.json"
     p.write_text(json.dumps({"robot": "kr16", "T_flange_sensor": I4, **extra}))
@@ -75,16 +80,41 @@ def test_sweep_summary_has_the_after_calibration_column():
 
     base = {"status": "ok", "program": "multiline", "sync": "truth", "calib_dx_m": "0", "calib_dyaw_deg": "0"}
     rows = [
-        {**base, "correct": "True", "calibrate": "", "cloud.c2c_mean_m_before": "0.0115", "cloud.c2c_mean_m_after": "0.0102"},
-        {**base, "calib_dyaw_deg": "2", "correct": "True", "calibrate": "", "cloud.c2c_mean_m_before": "0.0438",
-         "cloud.c2c_mean_m_after": "0.0185"},
-        {**base, "calib_dyaw_deg": "2", "correct": "False", "calibrate": "True", "cloud.c2c_mean_m_before": "0.0112",
-         "cloud.c2c_mean_m_after": ""},
-        {**base, "correct": "False", "calibrate": "True", "cloud.c2c_mean_m_before": "0.0111",
-         "cloud.c2c_mean_m_after": ""},
+        {
+            **base,
+            "correct": "True",
+            "calibrate": "",
+            "cloud.c2c_mean_m_before": "0.0115",
+            "cloud.c2c_mean_m_after": "0.0102",
+        },
+        {
+            **base,
+            "calib_dyaw_deg": "2",
+            "correct": "True",
+            "calibrate": "",
+            "cloud.c2c_mean_m_before": "0.0438",
+            "cloud.c2c_mean_m_after": "0.0185",
+        },
+        {
+            **base,
+            "calib_dyaw_deg": "2",
+            "correct": "False",
+            "calibrate": "True",
+            "cloud.c2c_mean_m_before": "0.0112",
+            "cloud.c2c_mean_m_after": "",
+        },
+        {
+            **base,
+            "correct": "False",
+            "calibrate": "True",
+            "cloud.c2c_mean_m_before": "0.0111",
+            "cloud.c2c_mean_m_after": "",
+        },
     ]
     lines = summarise(rows)
     assert "no mount error: map error 0.0111 m after calibration" in lines
-    assert ("calib_dyaw_deg = 2: map error 0.0438 m before, 0.0185 m after correction (58 % absorbed), "
-            "0.0112 m after calibration") in lines
+    assert (
+        "calib_dyaw_deg = 2: map error 0.0438 m before, 0.0185 m after correction (58 % absorbed), "
+        "0.0112 m after calibration"
+    ) in lines
     assert not any(ln.startswith("calib_dx_m") for ln in lines)

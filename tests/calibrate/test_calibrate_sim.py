@@ -22,8 +22,16 @@ from slam.io.bag import read_recording
 from _calib_data import INJECTED, errors, make_dataset, truth
 
 #: the short programs' bounds (m, rad, s, m), see the module docstring
-BOUND = {"x": 2.0e-3, "y": 1.0e-3, "z": 1.0e-3, "roll": np.radians(0.03), "pitch": np.radians(0.03),
-         "yaw": np.radians(0.03), "time": 1.0e-3, "range": 1.2e-3}
+BOUND = {
+    "x": 2.0e-3,
+    "y": 1.0e-3,
+    "z": 1.0e-3,
+    "roll": np.radians(0.03),
+    "pitch": np.radians(0.03),
+    "yaw": np.radians(0.03),
+    "time": 1.0e-3,
+    "range": 1.2e-3,
+}
 #: smaller sample budget for the single-component runs (each takes a few seconds)
 FAST = {"max_samples": 60_000, "coarse_samples": 30_000, "coarse_iterations": 4}
 
@@ -35,8 +43,12 @@ def test_combined_error_with_delay_and_range_offset_is_recovered(circle, calibra
     res = json.loads((calibrated / "calibration.json").read_text())
     assert res["converged"] and not res["warnings"] and res["robot"] == "kr16"
     assert np.allclose(res["T_flange_sensor_initial"], t["T_nominal"])
-    est = np.concatenate([mount_components(t["T_nominal"], np.array(res["T_flange_sensor"])),
-                          [res["time_offset_s"], res["range_offset_m"]]])
+    est = np.concatenate(
+        [
+            mount_components(t["T_nominal"], np.array(res["T_flange_sensor"])),
+            [res["time_offset_s"], res["range_offset_m"]],
+        ]
+    )
     for i, c in enumerate(COMPONENTS):
         comp = res["components"][c]
         sigma = comp["sigma"] * (np.pi / 180 if comp["unit"] == "deg" else 1.0)
@@ -50,8 +62,16 @@ def test_combined_error_with_delay_and_range_offset_is_recovered(circle, calibra
 
 # each component alone: the initial guess is the truth but for that one component, off by 20 mm,
 # 2 deg, 30 ms or 10 mm (the mount in the frame of the true sensor, as calibrate estimates it)
-SINGLE = {"x": 0.02, "y": 0.02, "z": 0.02, "roll": np.radians(2), "pitch": np.radians(2), "yaw": np.radians(2),
-          "time": 0.03, "range": 0.01}
+SINGLE = {
+    "x": 0.02,
+    "y": 0.02,
+    "z": 0.02,
+    "roll": np.radians(2),
+    "pitch": np.radians(2),
+    "yaw": np.radians(2),
+    "time": 0.03,
+    "range": 0.01,
+}
 
 
 @pytest.mark.parametrize("comp", COMPONENTS)
@@ -61,16 +81,27 @@ def test_each_component_alone_is_recovered(circle, comp):
     off = np.zeros(8)
     off[i] = SINGLE[comp]
     T0 = t["T_true"] @ se3.inv_T(perturb_mount(np.eye(4), off[:6]))
-    res = calibrate(rec, CalibrateOptions(estimate=comp, **FAST), T_flange_sensor=T0,
-                    time_offset_s=t["time_s"] - off[6], range_offset_m=t["range_m"] - off[7])
+    res = calibrate(
+        rec,
+        CalibrateOptions(estimate=comp, **FAST),
+        T_flange_sensor=T0,
+        time_offset_s=t["time_s"] - off[6],
+        range_offset_m=t["range_m"] - off[7],
+    )
     assert res.converged and res.estimated == (comp,) and res.determined[comp]
     got = res.correction[i]
     assert abs(got - off[i]) <= BOUND[comp], (comp, got, off[i])
     assert abs(got - off[i]) <= 3.5 * res.sigma[comp]
     # nothing else moved
-    rest = np.delete(np.concatenate([mount_components(T0, res.T_flange_sensor),
-                                     [res.time_offset_s - t["time_s"] + off[6], res.range_offset_m - t["range_m"] + off[7]]]),
-                     i)
+    rest = np.delete(
+        np.concatenate(
+            [
+                mount_components(T0, res.T_flange_sensor),
+                [res.time_offset_s - t["time_s"] + off[6], res.range_offset_m - t["range_m"] + off[7]],
+            ]
+        ),
+        i,
+    )
     assert np.allclose(rest, 0.0, atol=1e-12)
 
 
@@ -95,8 +126,13 @@ def test_x_reports_what_it_cannot_determine(tmp_path):
     rec = read_recording(d)
     off = np.array([0.01, 0.01, -0.01, 0, 0, 0])  # the initial guess off in the translations only
     T0 = t["T_true"] @ se3.inv_T(perturb_mount(np.eye(4), off))
-    res = calibrate(rec, CalibrateOptions(estimate="x,y,z"), T_flange_sensor=T0, time_offset_s=t["time_s"],
-                    range_offset_m=t["range_m"])
+    res = calibrate(
+        rec,
+        CalibrateOptions(estimate="x,y,z"),
+        T_flange_sensor=T0,
+        time_offset_s=t["time_s"],
+        range_offset_m=t["range_m"],
+    )
     assert not res.determined["x"] and res.determined["y"] and res.determined["z"]
     assert res.correction[0] == 0.0  # left at the initial value
     assert any("does not determine x" in w for w in res.warnings)
@@ -104,8 +140,11 @@ def test_x_reports_what_it_cannot_determine(tmp_path):
     for k, c in ((1, "y"), (2, "z")):
         assert abs(res.correction[k] - off[k]) <= 3.5 * res.sigma[c], (c, res.correction[k], off[k], res.sigma[c])
     # everything asked of a motion that determines none of it: one error naming the components
-    with pytest.raises(CalibrationError, match=r"too little motion: it determines none of the components asked "
-                                               r"for \(x, y, z, roll, pitch, yaw, time, range\)"):
+    with pytest.raises(
+        CalibrationError,
+        match=r"too little motion: it determines none of the components asked "
+        r"for \(x, y, z, roll, pitch, yaw, time, range\)",
+    ):
         calibrate(rec, CalibrateOptions(**FAST))
 
 
@@ -139,9 +178,16 @@ def test_a_pose_stream_calibrates_like_the_joints(circle):
 
 def test_the_same_input_gives_the_same_numbers(circle):
     _, rec, t = circle
-    runs = [calibrate(rec, CalibrateOptions(estimate="time", **FAST), T_flange_sensor=t["T_true"],
-                      range_offset_m=t["range_m"]) for _ in range(2)]
+    runs = [
+        calibrate(
+            rec, CalibrateOptions(estimate="time", **FAST), T_flange_sensor=t["T_true"], range_offset_m=t["range_m"]
+        )
+        for _ in range(2)
+    ]
     a, b = runs
-    assert a.time_offset_s == b.time_offset_s and a.sigma == b.sigma and np.array_equal(a.residuals_after_m,
-                                                                                      b.residuals_after_m)
+    assert (
+        a.time_offset_s == b.time_offset_s
+        and a.sigma == b.sigma
+        and np.array_equal(a.residuals_after_m, b.residuals_after_m)
+    )
     assert abs(a.time_offset_s - t["time_s"]) <= BOUND["time"]

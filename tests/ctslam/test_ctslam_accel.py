@@ -80,8 +80,11 @@ def test_system_with_second_order_term_is_spd_and_solvers_agree():
     assert np.linalg.eigvalsh(Ad).min() > 0
     # the second sub-diagonal is in the matrix
     i = 10
-    np.testing.assert_allclose(Ad[6 * (i + 1):6 * (i + 2), 6 * (i - 1):6 * i],
-                               parts.sub2[i] + _off(parts.off_ij, parts.off_H, i + 2, i), atol=1e-9 * np.abs(Ad).max())
+    np.testing.assert_allclose(
+        Ad[6 * (i + 1) : 6 * (i + 2), 6 * (i - 1) : 6 * i],
+        parts.sub2[i] + _off(parts.off_ij, parts.off_H, i + 2, i),
+        atol=1e-9 * np.abs(Ad).max(),
+    )
     x_dense = np.linalg.solve(Ad, b)
     for method, coarse in (("splu", 0), ("cg", 0), ("cg", 10)):
         x, info = solve_system(A, b, parts, method, 1e-10, 3000, coarse)

@@ -124,8 +124,22 @@ def test_smoothness_rhs_is_the_negative_half_gradient():
     T, T0, stamps, *_ = _problem(rng, N, input_offset=1e-4)
     sm, sr = 0.05, 0.02
     _, _, rs, _ = smoothness_terms(T, T0, stamps, sm, sr)
-    f = lambda d: _energy(d, T, T0, stamps, None, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, int),
-                          np.zeros(0, int), 0.0, sm, sr, "point", None)
+    f = lambda d: _energy(
+        d,
+        T,
+        T0,
+        stamps,
+        None,
+        np.zeros((0, 3)),
+        np.zeros((0, 3)),
+        np.zeros(0, int),
+        np.zeros(0, int),
+        0.0,
+        sm,
+        sr,
+        "point",
+        None,
+    )
     # first order in the residual (log(E exp(x)) ~ r + x): relative error of the order of |r|
     np.testing.assert_allclose(rs, -0.5 * _fd_grad(f, N), rtol=2e-3, atol=2e-3 * np.abs(rs).max())
 

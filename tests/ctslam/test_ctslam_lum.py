@@ -65,8 +65,9 @@ def test_lum_uses_its_own_smoothness_sigma():
     soft = {"prior.vel_sigma_m": 1.0, "prior.vel_sigma_rad": 1.0}
     free = _register_pair(SlamParams().with_overrides({**base, **soft}))
     held = _register_pair(SlamParams().with_overrides({**base, **soft, **stiff}))
-    fallback = _register_pair(SlamParams().with_overrides({**base, "prior.vel_sigma_m": 1e-6,
-                                                           "prior.vel_sigma_rad": 1e-7}))
+    fallback = _register_pair(
+        SlamParams().with_overrides({**base, "prior.vel_sigma_m": 1e-6, "prior.vel_sigma_rad": 1e-7})
+    )
     # weak smoothness: LUM follows the data and undoes the motion (about 5 mm, 2 mrad)
     assert np.linalg.norm(free[:3, 3]) > 3e-3
     # a stiff LUM sigma holds the metascans together whatever the semi-rigid sigma is ...

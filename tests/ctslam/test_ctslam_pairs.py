@@ -92,8 +92,9 @@ def test_world_points_match_survey(per_beam, smooth):
     n, b = np.nonzero(np.isfinite(P.ranges_m))
     t = P.stamps_s[n] + (b * P.beam_dt_s if per_beam else 0.0)
     loc = np.stack([np.cos(P.angles_rad[b]), np.sin(P.angles_rad[b]), np.zeros(len(b))], 1) * P.ranges_m[n, b, None]
-    T_beam = se3.interpolate_poses(s.trajectory.stamps_s, s.trajectory.T_world_sensor,
-                                   np.minimum(t, s.trajectory.stamps_s[-1]))
+    T_beam = se3.interpolate_poses(
+        s.trajectory.stamps_s, s.trajectory.T_world_sensor, np.minimum(t, s.trajectory.stamps_s[-1])
+    )
     X = world_points(s.trajectory.T_world_sensor, ps)
     np.testing.assert_allclose(X, se3.transform_points(T_beam, loc), atol=1e-7)  # second-order rotation: |w|^3 |v| / 6
     np.testing.assert_allclose(ps.t_s + s.profiles.stamps_s[0], cloud.stamp_s, atol=1e-9)
@@ -150,8 +151,9 @@ def test_orientation_search_finds_the_floor_behind_a_nearer_wall():
     np.testing.assert_allclose(d[0], 0.25, atol=1e-9)
     assert xyz[j[0], 2] == 0.0 and agree[0] == 2  # A: the floor straight below, normals agree
     assert agree[1] == 0 and xyz[j[1], 0] == 0.0  # B without scan lines: nothing agrees, the nearest (wall)
-    d, j, agree = query_past_by_orientation(xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, cos30, 1,
-                                            tangents, np.sin(np.deg2rad(10)))
+    d, j, agree = query_past_by_orientation(
+        xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, cos30, 1, tangents, np.sin(np.deg2rad(10))
+    )
     assert agree[1] == 1 and xyz[j[1], 2] == 0.0 and np.isclose(d[1], 0.25)  # B: the floor, by its scan line
     # the time threshold still holds: with td beyond the queries' age nothing is found
     d, j, agree = query_past_by_orientation(xyz, t, normals, tgt_idx, q_idx, 0.5, 11.0, 0.3, cos30, 1)
@@ -171,8 +173,7 @@ def test_scan_line_test_for_every_target_class():
     tangents = np.full((len(xyz), 3), np.nan)
     tangents[-2:] = [[0.0, 0, 1], [0.0, 1, 0]]
     tgt_idx, q_idx = np.arange(len(tgt)), np.arange(len(tgt), len(xyz))
-    args = (xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, np.cos(np.deg2rad(30)), 1, tangents,
-            np.sin(np.deg2rad(10)))
+    args = (xyz, t, normals, tgt_idx, q_idx, 0.5, 1.0, 0.3, np.cos(np.deg2rad(30)), 1, tangents, np.sin(np.deg2rad(10)))
     d, j, agree = query_past_by_orientation(*args)
     assert agree[0] == 0 and xyz[j[0], 0] == 0.0  # C: nothing agrees, the nearest (the wall) unaccepted
     assert agree[1] == 1 and xyz[j[1], 2] == 0.0  # D: the floor, by its scan line, although the wall is nearer

@@ -16,8 +16,9 @@ from slam.types import Profiles, Survey, Trajectory
 
 def _survey(n=50, b=31):
     ang = np.linspace(-2.3, 2.3, b)
-    prof = Profiles(100.0 + 0.02 * np.arange(n), np.full((n, b), 2.0, np.float32), np.ones((n, b), np.float32),
-                    ang, 1 / 36000)
+    prof = Profiles(
+        100.0 + 0.02 * np.arange(n), np.full((n, b), 2.0, np.float32), np.ones((n, b), np.float32), ang, 1 / 36000
+    )
     T = np.repeat(np.eye(4)[None], n, axis=0)
     T[:, 1, 3] = np.linspace(0, 0.5, n)
     return Survey(prof, Trajectory(prof.stamps_s, T))
@@ -27,7 +28,13 @@ def test_presets_keep_the_paper_values():
     table1 = {"circle": (100, 200, 200), "multiline": (400, 400, 200), "x-a": (4200, 4200, 50), "x-b": (250, 500, 100)}
     for name, (k, l, it) in table1.items():
         p = load_preset(f"{name}:paper")
-        assert (p.metascans.k, p.metascans.l, p.solver.iterations, p.pairs.td_s, p.pairs.d_max_m) == (k, l, it, 4.0, 0.25)
+        assert (p.metascans.k, p.metascans.l, p.solver.iterations, p.pairs.td_s, p.pairs.d_max_m) == (
+            k,
+            l,
+            it,
+            4.0,
+            0.25,
+        )
         assert (p.solver.convergence_m, p.solver.convergence_rad) == (0.0, 0.0)  # the paper's iterations, all of them
     with pytest.raises(SlamError, match="unknown preset"):
         load_preset("spiral")
@@ -46,14 +53,17 @@ def test_every_preset_file_loads_and_validates():
     assert all(load_preset(n) != SlamParams() for n in names)
 
 
-@pytest.mark.parametrize("text, msg", [
-    ("[recommended]\npairs.td = 1.0\n", "[recommended]: pairs.td: Extra inputs are not permitted"),
-    ("[recommended]\nmetascans.k = 'many'\n", "[recommended]: metascans.k: Input should be a valid integer"),
-    ("[paper]\nsolver = 3\n", "[paper]: solver: Input should be a valid dictionary"),
-    ("description = 'x'\n[recommended]\n[tuned]\na = 1\n", "unknown key(s) tuned"),
-    ("pairs.td_s = 0.0\n", "pairs.td_s: Input should be greater than 0"),
-    ("pairs.td_s = \n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, msg",
+    [
+        ("[recommended]\npairs.td = 1.0\n", "[recommended]: pairs.td: Extra inputs are not permitted"),
+        ("[recommended]\nmetascans.k = 'many'\n", "[recommended]: metascans.k: Input should be a valid integer"),
+        ("[paper]\nsolver = 3\n", "[paper]: solver: Input should be a valid dictionary"),
+        ("description = 'x'\n[recommended]\n[tuned]\na = 1\n", "unknown key(s) tuned"),
+        ("pairs.td_s = 0.0\n", "pairs.td_s: Input should be greater than 0"),
+        ("pairs.td_s = \n", "not valid TOML"),
+    ],
+)
 def test_a_bad_preset_file_is_one_line_naming_the_file_and_key(tmp_path, text, msg):
     f = tmp_path / "mine.toml"
     f.write_text(text)
@@ -75,9 +85,16 @@ def test_a_preset_file_of_bare_overrides(tmp_path):
 def test_params_validation():
     with pytest.raises(ValidationError, match="l >= k"):
         SlamParams(metascans={"k": 400, "l": 200})
-    for bad in ({"pairs": {"d_max_m": 0.0}}, {"pairs": {"d_max_m": -1.0}}, {"pairs": {"td_s": 0.0}},
-                {"metascans": {"k": 0}}, {"points": {"voxel_m": 0.0}}, {"kk": 1}, {"pairs": {"kk": 1}},
-                {"prior": {"acc_sigma_m": 0.0}}):
+    for bad in (
+        {"pairs": {"d_max_m": 0.0}},
+        {"pairs": {"d_max_m": -1.0}},
+        {"pairs": {"td_s": 0.0}},
+        {"metascans": {"k": 0}},
+        {"points": {"voxel_m": 0.0}},
+        {"kk": 1},
+        {"pairs": {"kk": 1}},
+        {"prior": {"acc_sigma_m": 0.0}},
+    ):
         with pytest.raises(ValidationError):
             SlamParams(**bad)
     p = SlamParams()
@@ -89,16 +106,19 @@ def test_params_validation():
         p.with_overrides({"metascans.k.x": 1})
 
 
-@pytest.mark.parametrize("kw, msg", [
-    ({"k": 10, "l": 5}, "metascans.l=5 < metascans.k=10"),
-    ({"d_max": 0.0}, "--d-max"),
-    ({"d_max": -0.1}, "--d-max"),
-    ({"td": -1.0}, "--td"),
-    ({"params": ["nonsense=1"]}, "--param nonsense: Extra inputs are not permitted"),
-    ({"params": ["pairs.nonsense=1"]}, "--param pairs.nonsense"),
-    ({"params": ["pairs.td_s=-1"]}, "--td"),
-    ({"preset": "nope"}, "unknown preset"),
-])
+@pytest.mark.parametrize(
+    "kw, msg",
+    [
+        ({"k": 10, "l": 5}, "metascans.l=5 < metascans.k=10"),
+        ({"d_max": 0.0}, "--d-max"),
+        ({"d_max": -0.1}, "--d-max"),
+        ({"td": -1.0}, "--td"),
+        ({"params": ["nonsense=1"]}, "--param nonsense: Extra inputs are not permitted"),
+        ({"params": ["pairs.nonsense=1"]}, "--param pairs.nonsense"),
+        ({"params": ["pairs.td_s=-1"]}, "--td"),
+        ({"preset": "nope"}, "unknown preset"),
+    ],
+)
 def test_build_params_errors_name_the_option(kw, msg):
     with pytest.raises((InputError, SlamError), match=msg):
         build_params(**kw)

@@ -71,14 +71,16 @@ def test_several_right_hand_sides_solve_like_one_each():
 
 
 def test_depth_edges_flag_the_floating_beam_only():
-    r = np.array([
-        [2.0, 2.0, 2.0, 2.0, 2.6, 3.2, 3.2, 3.2, 3.2],  # a mixed pixel between 2.0 and 3.2 m (beam 4)
-        [2.0, 2.1, 2.2, 2.3, 2.4, 2.5, 2.6, 2.7, 2.8],  # a slanted plane: steps of 0.1 m everywhere
-        [2.0, 2.0, 2.0, 2.0, 3.2, 3.2, 3.2, 3.2, 3.2],  # a clean step edge: both sides are real surfaces
-        [2.0, 2.0, np.nan, 2.0, 2.6, 3.2, 3.2, 3.2, 3.2],  # as row 0 with a missing return two beams away
-        [2.0, 2.0, 2.0, np.nan, 2.6, 3.2, 3.2, 3.2, 3.2],  # a missing neighbour: not judged
-        [2.0, 2.0, 2.0, 2.0, 2.03, 2.06, 2.06, 2.06, 2.06],  # a step below the threshold
-    ])
+    r = np.array(
+        [
+            [2.0, 2.0, 2.0, 2.0, 2.6, 3.2, 3.2, 3.2, 3.2],  # a mixed pixel between 2.0 and 3.2 m (beam 4)
+            [2.0, 2.1, 2.2, 2.3, 2.4, 2.5, 2.6, 2.7, 2.8],  # a slanted plane: steps of 0.1 m everywhere
+            [2.0, 2.0, 2.0, 2.0, 3.2, 3.2, 3.2, 3.2, 3.2],  # a clean step edge: both sides are real surfaces
+            [2.0, 2.0, np.nan, 2.0, 2.6, 3.2, 3.2, 3.2, 3.2],  # as row 0 with a missing return two beams away
+            [2.0, 2.0, 2.0, np.nan, 2.6, 3.2, 3.2, 3.2, 3.2],  # a missing neighbour: not judged
+            [2.0, 2.0, 2.0, 2.0, 2.03, 2.06, 2.06, 2.06, 2.06],  # a step below the threshold
+        ]
+    )
     got = depth_edges(r, 0.05)
     expect = np.zeros_like(got)
     expect[0, 4] = True

@@ -32,16 +32,38 @@ SCALE = 0.1
 # the mechanism tests below: the paper's formulation (one pose per profile, a fixed first-order
 # prior, damped steps, the plain pair search), each test switching on what it checks
 CLASSIC = {
-    "metascans.check": False, "normals.renew_iteration": 0, "normals.renew_every": 0, "pairs.d_max_factors": (1.0,),
-    "pairs.by_orientation": False, "pairs.tangent_max_angle_deg": 0.0, "pairs.tangent_max_turn_rel": 0.0,
-    "pairs.tangent_all_targets": False, "pairs.target_min_turn_rel": 0.0, "prior.acc_sigma_m": 0.0,
-    "prior.acc_sigma_rad": 0.0, "prior.estimate": False, "solver.damping_m": 0.05, "solver.knot_s": 0.0,
-    "pairs.anchor_end": False}
-PARAMS = SlamParams().with_overrides({**CLASSIC,
-    "pairs.td_s": 4.0 * SCALE, "metascans.k": 40, "metascans.l": 40, "prior.vel_sigma_m": 0.001 / SCALE**0.5,
-    "prior.vel_sigma_rad": 0.0001 / SCALE**0.5, "normals.neighbours": 12, "metascans.queries": 300,
-    "metascans.d_max_factors": (1.0,), "solver.iterations": 10, "pairs.anchor_s": 8.0 * SCALE,
-    "normals.window_s": 1.0 * SCALE})
+    "metascans.check": False,
+    "normals.renew_iteration": 0,
+    "normals.renew_every": 0,
+    "pairs.d_max_factors": (1.0,),
+    "pairs.by_orientation": False,
+    "pairs.tangent_max_angle_deg": 0.0,
+    "pairs.tangent_max_turn_rel": 0.0,
+    "pairs.tangent_all_targets": False,
+    "pairs.target_min_turn_rel": 0.0,
+    "prior.acc_sigma_m": 0.0,
+    "prior.acc_sigma_rad": 0.0,
+    "prior.estimate": False,
+    "solver.damping_m": 0.05,
+    "solver.knot_s": 0.0,
+    "pairs.anchor_end": False,
+}
+PARAMS = SlamParams().with_overrides(
+    {
+        **CLASSIC,
+        "pairs.td_s": 4.0 * SCALE,
+        "metascans.k": 40,
+        "metascans.l": 40,
+        "prior.vel_sigma_m": 0.001 / SCALE**0.5,
+        "prior.vel_sigma_rad": 0.0001 / SCALE**0.5,
+        "normals.neighbours": 12,
+        "metascans.queries": 300,
+        "metascans.d_max_factors": (1.0,),
+        "solver.iterations": 10,
+        "pairs.anchor_s": 8.0 * SCALE,
+        "normals.window_s": 1.0 * SCALE,
+    }
+)
 
 
 @pytest.fixture(scope="module")
@@ -71,15 +93,20 @@ def test_undistorted_input_stays_within_5mm(sim):
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.005, pos.max()
     assert rot.max() < 0.05, rot.max()
-    np.testing.assert_allclose(res.survey.trajectory.T_world_sensor[0], survey.trajectory.T_world_sensor[0],
-                               atol=1e-12)  # the first profile fixes the frame
+    np.testing.assert_allclose(
+        res.survey.trajectory.T_world_sensor[0], survey.trajectory.T_world_sensor[0], atol=1e-12
+    )  # the first profile fixes the frame
 
 
-@pytest.mark.parametrize("spec", [
-    DistortionSpec(kind="linear", axis="x", amplitude=0.3),
-    DistortionSpec(kind="linear", axis="z", amplitude=0.3),
-    DistortionSpec(kind="linear", axis="yaw", amplitude=np.deg2rad(3.0)),
-], ids=lambda s: s.label())
+@pytest.mark.parametrize(
+    "spec",
+    [
+        DistortionSpec(kind="linear", axis="x", amplitude=0.3),
+        DistortionSpec(kind="linear", axis="z", amplitude=0.3),
+        DistortionSpec(kind="linear", axis="yaw", amplitude=np.deg2rad(3.0)),
+    ],
+    ids=lambda s: s.label(),
+)
 def test_linear_distortion_is_reduced(sim, spec):
     survey, truth = sim
     bad = distort(survey, [spec])
@@ -105,8 +132,14 @@ def test_pairs_by_orientation_reduce_a_z_drift(sim):
     survey, truth = sim
     bad = distort(survey, [DistortionSpec(kind="linear", axis="z", amplitude=0.3)])
     # the short program rolls 10x faster (about 80 deg/s along its lines, 0 in the raises)
-    opts = {"pairs.by_orientation": True, "pairs.tangent_max_angle_deg": 10.0, "pairs.tangent_max_turn_deg_s": 20.0,
-            "pairs.tangent_all_targets": True, "normals.renew_iteration": 3, "normals.renew_every": 2}
+    opts = {
+        "pairs.by_orientation": True,
+        "pairs.tangent_max_angle_deg": 10.0,
+        "pairs.tangent_max_turn_deg_s": 20.0,
+        "pairs.tangent_all_targets": True,
+        "normals.renew_iteration": 3,
+        "normals.renew_every": 2,
+    }
     res = correct(bad, PARAMS.with_overrides({**opts, "pairs.target_min_turn_deg_s": 20.0}))
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.01, pos.max()
@@ -143,14 +176,24 @@ def test_targets_only_where_the_scanner_turns_needs_a_turning_input(sim):
 # the second-order smoothness of the linear presets, at the test's time scale: its cost
 # int |c''|^2 / sigma^2 dt grows as SCALE^-3 for the same correction, and the data of the short
 # program, SCALE times fewer profiles, weigh SCALE times less: sigma x SCALE^-2
-ACCEL = PARAMS.with_overrides({"prior.vel_sigma_m": 0.01 / SCALE**0.5, "prior.vel_sigma_rad": 0.001 / SCALE**0.5,
-                                  "prior.acc_sigma_m": 2e-5 / SCALE**2, "prior.acc_sigma_rad": 2e-5 / SCALE**2})
+ACCEL = PARAMS.with_overrides(
+    {
+        "prior.vel_sigma_m": 0.01 / SCALE**0.5,
+        "prior.vel_sigma_rad": 0.001 / SCALE**0.5,
+        "prior.acc_sigma_m": 2e-5 / SCALE**2,
+        "prior.acc_sigma_rad": 2e-5 / SCALE**2,
+    }
+)
 
 
-@pytest.mark.parametrize("spec", [
-    DistortionSpec(kind="linear", axis="x", amplitude=0.3),
-    DistortionSpec(kind="linear", axis="yaw", amplitude=np.deg2rad(3.0)),
-], ids=lambda s: s.label())
+@pytest.mark.parametrize(
+    "spec",
+    [
+        DistortionSpec(kind="linear", axis="x", amplitude=0.3),
+        DistortionSpec(kind="linear", axis="yaw", amplitude=np.deg2rad(3.0)),
+    ],
+    ids=lambda s: s.label(),
+)
 def test_second_order_smoothness_corrects_a_linear_drift(sim, spec):
     """With the second-order term a constant drift costs nothing: the correction is at least as
     good as with the first-order term alone, and within 3 mm / 0.05 deg of the truth everywhere."""
@@ -169,8 +212,9 @@ def test_a_constant_range_offset_is_estimated_and_removed(sim):
     the corrected cloud is without it."""
     survey, truth = sim
     P = survey.profiles
-    biased = Survey(dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory,
-                    survey.per_beam_poses)
+    biased = Survey(
+        dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory, survey.per_beam_poses
+    )
     res = correct(biased, PARAMS)
     assert res.report.range_bias_m == pytest.approx(0.02, abs=0.002)
     pos, _ = _errors(res.survey.trajectory, truth)
@@ -188,8 +232,9 @@ def test_a_range_offset_beyond_its_limit_is_reported_and_not_applied(sim):
     """The offset is held within 3 prior sigmas; one that runs to the limit is not trusted."""
     survey, _ = sim
     P = survey.profiles
-    biased = Survey(dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory,
-                    survey.per_beam_poses)
+    biased = Survey(
+        dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory, survey.per_beam_poses
+    )
     res = correct(biased, PARAMS.with_overrides({"range_offset.prior_m": 0.005, "solver.iterations": 3}))
     assert max(abs(it.range_bias_m) for it in res.report.iterations) == pytest.approx(0.015)
     assert res.report.range_bias_m == 0.0
@@ -219,15 +264,37 @@ def test_correct_command_end_to_end(sim, tmp_path, capsys):
     inp = tmp_path / "in"
     write_survey(inp, distort(survey, [DistortionSpec(kind="linear", axis="x", amplitude=0.3)]))
     out = tmp_path / "out"
-    args = ["correct", str(inp), "--out", str(out), "--k", "40", "--l", "40", "--td", "0.4", "--iterations", "4",
-            "--param", f"prior.vel_sigma_m={PARAMS.prior.vel_sigma_m}",
-            "--param", f"prior.vel_sigma_rad={PARAMS.prior.vel_sigma_rad}",
-            "--param", "normals.neighbours=12", "--param", "metascans.queries=300", "--param", "pairs.anchor_s=0.8"]
+    args = [
+        "correct",
+        str(inp),
+        "--out",
+        str(out),
+        "--k",
+        "40",
+        "--l",
+        "40",
+        "--td",
+        "0.4",
+        "--iterations",
+        "4",
+        "--param",
+        f"prior.vel_sigma_m={PARAMS.prior.vel_sigma_m}",
+        "--param",
+        f"prior.vel_sigma_rad={PARAMS.prior.vel_sigma_rad}",
+        "--param",
+        "normals.neighbours=12",
+        "--param",
+        "metascans.queries=300",
+        "--param",
+        "pairs.anchor_s=0.8",
+    ]
     assert main(args) == 0, capsys.readouterr().err
     assert f"corrected {len(survey)} profiles" in capsys.readouterr().out
     rep = json.loads((out / "slam.json").read_text())
     assert rep["params"]["metascans"]["k"] == 40 and rep["params"]["pairs"]["td_s"] == 0.4
-    assert rep["iterations"] and {"pairs", "mean_dt_m", "t_pairs_s", "t_assembly_s", "t_solve_s"} <= set(rep["iterations"][0])
+    assert rep["iterations"] and {"pairs", "mean_dt_m", "t_pairs_s", "t_assembly_s", "t_solve_s"} <= set(
+        rep["iterations"][0]
+    )
     assert rep["wall_s"]["total"] > 0
     got = read_survey(out)
     assert len(got) == len(survey) and got.per_beam_poses
@@ -239,13 +306,23 @@ def test_correct_command_end_to_end(sim, tmp_path, capsys):
 # (benchmarks/bench_ctslam.py): the bounds are the full-size ones (linear 3 mm / 0.1 deg; sine 0.06 m
 # of 0.2 m, here 30 % of the amplitude; random walk 15 mm / 0.1 deg). The sine's period is 12 s, as
 # a wavenumber of 20 on the full Multiline; the random walk moves all six axes at once.
-@pytest.mark.parametrize("dists, pos_max_m, rot_max_deg", [
-    (["linear:x:0.3"], 0.003, 0.1),
-    (["linear:yaw:3"], 0.003, 0.1),
-    (["sine:x:0.05:2"], 0.015, 0.1),
-    ([f"random-walk:{a}:{0.1 if a in 'xyz' else 1.0}:{i}" for i, a in enumerate(("x", "y", "z", "roll", "pitch", "yaw"))],
-     0.015, 0.1),
-], ids=["linear-x", "linear-yaw", "sine-x", "random-walk"])
+@pytest.mark.parametrize(
+    "dists, pos_max_m, rot_max_deg",
+    [
+        (["linear:x:0.3"], 0.003, 0.1),
+        (["linear:yaw:3"], 0.003, 0.1),
+        (["sine:x:0.05:2"], 0.015, 0.1),
+        (
+            [
+                f"random-walk:{a}:{0.1 if a in 'xyz' else 1.0}:{i}"
+                for i, a in enumerate(("x", "y", "z", "roll", "pitch", "yaw"))
+            ],
+            0.015,
+            0.1,
+        ),
+    ],
+    ids=["linear-x", "linear-yaw", "sine-x", "random-walk"],
+)
 def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg):
     from eval.distort import parse_distortion
 

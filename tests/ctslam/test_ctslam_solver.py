@@ -24,11 +24,11 @@ def _banded_dense(diag, sub, sub2=None):
     n = len(diag)
     D = np.zeros((6 * n, 6 * n))
     for i in range(n):
-        D[6 * i:6 * i + 6, 6 * i:6 * i + 6] = diag[i]
+        D[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] = diag[i]
     for k, blocks in enumerate([sub] if sub2 is None else [sub, sub2], start=1):
         for i in range(n - k):
-            D[6 * (i + k):6 * (i + k + 1), 6 * i:6 * i + 6] = blocks[i]
-            D[6 * i:6 * i + 6, 6 * (i + k):6 * (i + k + 1)] = blocks[i].T
+            D[6 * (i + k) : 6 * (i + k + 1), 6 * i : 6 * i + 6] = blocks[i]
+            D[6 * i : 6 * i + 6, 6 * (i + k) : 6 * (i + k + 1)] = blocks[i].T
     return D
 
 
@@ -67,8 +67,8 @@ def test_assembled_matrix_matches_the_blocks():
     Ad = A.toarray()
     dense = _banded_dense(parts.diag, parts.sub)
     for (i, j), H in zip(parts.off_ij, parts.off_H):
-        dense[6 * i:6 * i + 6, 6 * j:6 * j + 6] -= H
-        dense[6 * j:6 * j + 6, 6 * i:6 * i + 6] -= H.T
+        dense[6 * i : 6 * i + 6, 6 * j : 6 * j + 6] -= H
+        dense[6 * j : 6 * j + 6, 6 * i : 6 * i + 6] -= H.T
     np.testing.assert_allclose(Ad, dense[6:, 6:], atol=1e-12 * np.abs(dense).max())
     np.testing.assert_allclose(b, parts.rhs[1:].ravel())
 

@@ -16,8 +16,9 @@ SIG = {"pair": 0.01, "vel_m": 0.003, "vel_rad": 0.0005, "acc_m": 0.01, "acc_rad"
 def _problem(N=90, P=2500, seed=0):
     rng = np.random.default_rng(seed)
     t = 0.02 * np.arange(N)
-    T0 = se3.make_T(se3.R_from_rotvec(np.stack([2 * t, 0 * t, 0.3 * t], axis=1)),
-                    np.stack([np.cos(t), np.sin(t), 0.1 * t], axis=1))
+    T0 = se3.make_T(
+        se3.R_from_rotvec(np.stack([2 * t, 0 * t, 0.3 * t], axis=1)), np.stack([np.cos(t), np.sin(t), 0.1 * t], axis=1)
+    )
     T = geo.apply_motion(rng.normal(0, [1e-3] * 3 + [1e-4] * 3, (N, 6)), T0)
     pi, pj = rng.integers(0, N, P), rng.integers(0, N, P)
     keep = np.abs(pi - pj) > 5
@@ -47,9 +48,11 @@ def _normal_matrix(t, T0, T, pi, pj, Xq, Xt, nq, sig):
 
 def _pad(N):
     """(6 (N-1)[, K]) free unknowns -> (N, 6[, K]) with profile 0's zeros."""
+
     def pad(v):
         r = v.reshape((N - 1, 6) + v.shape[1:])
         return np.concatenate([np.zeros((1,) + r.shape[1:]), r])
+
     return pad
 
 

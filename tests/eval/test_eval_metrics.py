@@ -93,7 +93,9 @@ def test_matching_by_stamp_subset_interpolation_and_ids():
         M.trajectory_errors(shifted, ref)
     e2 = M.trajectory_errors(shifted, ref, interpolate=True)
     assert e2.matched_by == "interpolated" and e2.position.max > 0
-    assert np.allclose(e2.position_error_m, np.linalg.norm(sub.positions_m - ref.at(shifted.stamps_s)[:, :3, 3], axis=1))
+    assert np.allclose(
+        e2.position_error_m, np.linalg.norm(sub.positions_m - ref.at(shifted.stamps_s)[:, :3, 3], axis=1)
+    )
     # by profile id: stamps may differ, ids are row numbers of the reference
     e3 = M.trajectory_errors(shifted, ref, estimate_ids=np.arange(10, 60, 3))
     assert e3.matched_by == "id" and np.allclose(e3.position_error_m, 0, atol=1e-12)
@@ -106,7 +108,9 @@ def _evo_traj(traj):
 
     q = se3.quat_xyzw_from_R(traj.T_world_sensor[:, :3, :3])
     return PoseTrajectory3D(
-        positions_xyz=traj.positions_m.copy(), orientations_quat_wxyz=q[:, [3, 0, 1, 2]], timestamps=traj.stamps_s.copy()
+        positions_xyz=traj.positions_m.copy(),
+        orientations_quat_wxyz=q[:, [3, 0, 1, 2]],
+        timestamps=traj.stamps_s.copy(),
     )
 
 
@@ -245,7 +249,10 @@ def test_c2c_far_points_exact_or_within_the_stated_tolerance():
     assert np.all(d[very_far] >= brute[very_far] - 1e-12) and np.all(d[very_far] <= brute[very_far] * (1 + tol))
     m = M.metrics_to_dict(cloud=approx)
     assert m["cloud.c2c_approximate_points"] == approx.n_approximate and m["cloud.c2c_approximate_tolerance"] == tol
-    assert m["cloud.c2c_exact_within_m"] == 0.5 and M.metrics_to_dict(cloud=dflt)["cloud.c2c_approximate_tolerance"] is None
+    assert (
+        m["cloud.c2c_exact_within_m"] == 0.5
+        and M.metrics_to_dict(cloud=dflt)["cloud.c2c_approximate_tolerance"] is None
+    )
     # any query order gives the same distances
     perm = rng.permutation(len(cmp_))
     assert np.array_equal(M.cloud_to_cloud(cmp_, ref, far_exact_m=0.5, order=perm).distances_m, dflt.distances_m)
@@ -306,9 +313,13 @@ def test_truth_point_errors_matching():
     assert r.n_unmatched == 1 and np.isnan(r.errors_m[-1])
     assert np.allclose(r.errors_m[:-1], np.linalg.norm(off, axis=1))
     assert np.array_equal(r.truth_index[:-1], idx)
-    assert M.metrics_to_dict(truth_points=r)["truth.point_error_mean_m"] == pytest.approx(np.linalg.norm(off, axis=1).mean())
+    assert M.metrics_to_dict(truth_points=r)["truth.point_error_mean_m"] == pytest.approx(
+        np.linalg.norm(off, axis=1).mean()
+    )
     with pytest.raises(InputError, match="twice"):
-        M.truth_point_errors(xyz, mp, mb, np.vstack([txyz, txyz[:1]]), np.append(prof, prof[0]), np.append(beam, beam[0]))
+        M.truth_point_errors(
+            xyz, mp, mb, np.vstack([txyz, txyz[:1]]), np.append(prof, prof[0]), np.append(beam, beam[0])
+        )
 
 
 def test_truth_point_errors_leave_the_flagged_beams_out_of_the_headline():
@@ -329,7 +340,9 @@ def test_truth_point_errors_leave_the_flagged_beams_out_of_the_headline():
     assert r.stats.median == pytest.approx(0.025) and r.stats.p95 == pytest.approx(0.0385)
     assert r.stats_all.n == 6 and r.stats_all.mean == pytest.approx(8.1 / 6)
     d = M.metrics_to_dict(truth_points=r)
-    assert d["truth.point_error_mean_m"] == pytest.approx(0.025) and d["truth.point_error_all_mean_m"] == pytest.approx(1.35)
+    assert d["truth.point_error_mean_m"] == pytest.approx(0.025) and d["truth.point_error_all_mean_m"] == pytest.approx(
+        1.35
+    )
     assert d["truth.mixed_pixel_points"] == 2 and d["truth.mixed_pixel_share"] == pytest.approx(2 / 6)
     assert d["truth.point_error_unmatched_points"] == 1 and d["truth.point_error_excludes"] == "mixed pixels"
     # without flags every matched point counts, and the dict says so

@@ -82,9 +82,13 @@ def test_recording_entities_and_times(tmp_path):
     assert expected <= entities, expected - entities
     assert {"/" + p for p in info.entity_paths} <= entities
     schema = str(store.schema())
-    for col in ("/world/scene:Mesh3D:vertex_positions", "/world/scanner:Transform3D:translation",
-                "/world/scanner/rays:LineStrips3D:strips", "/errors/position_m/corrected:Scalars:scalars",
-                "/world/cloud/corrected:Points3D:colors"):
+    for col in (
+        "/world/scene:Mesh3D:vertex_positions",
+        "/world/scanner:Transform3D:translation",
+        "/world/scanner/rays:LineStrips3D:strips",
+        "/errors/position_m/corrected:Scalars:scalars",
+        "/world/cloud/corrected:Points3D:colors",
+    ):
         assert col in schema, col
     assert "timeline:time" in schema
     # the time-varying entities carry the timeline, static ones do not

@@ -54,13 +54,20 @@ def test_rotation_about_sensor_axes():
         np.testing.assert_allclose(out.T_world_sensor[n, :3, :3], want, atol=1e-12)
     np.testing.assert_allclose(out.positions_m, tr.positions_m, atol=1e-12)  # about the sensor origin
     # pitch and yaw: the sensor's y and z axes, composed as Rz(yaw) Ry(pitch) Rx(roll)
-    specs = [DistortionSpec(kind="linear", axis="pitch", amplitude=0.1),
-             DistortionSpec(kind="sine", axis="yaw", amplitude=0.05, wavenumber=0.5),
-             DistortionSpec(kind="linear", axis="roll", amplitude=-0.2)]
+    specs = [
+        DistortionSpec(kind="linear", axis="pitch", amplitude=0.1),
+        DistortionSpec(kind="sine", axis="yaw", amplitude=0.05, wavenumber=0.5),
+        DistortionSpec(kind="linear", axis="roll", amplitude=-0.2),
+    ]
     out = distort_trajectory(tr, specs)
     off = offsets(tr.stamps_s, specs)
     for n in range(len(tr)):
-        want = tr.T_world_sensor[n, :3, :3] @ se3.rot_z(off["yaw"][n]) @ se3.rot_y(off["pitch"][n]) @ se3.rot_x(off["roll"][n])
+        want = (
+            tr.T_world_sensor[n, :3, :3]
+            @ se3.rot_z(off["yaw"][n])
+            @ se3.rot_y(off["pitch"][n])
+            @ se3.rot_x(off["roll"][n])
+        )
         np.testing.assert_allclose(out.T_world_sensor[n, :3, :3], want, atol=1e-12)
 
 
@@ -69,7 +76,9 @@ def test_combined_offsets_add():
     a = DistortionSpec(kind="linear", axis="x", amplitude=0.3)
     b = DistortionSpec(kind="sine", axis="x", amplitude=0.1, wavenumber=2.0)
     both = distort_trajectory(tr, [a, b]).positions_m - tr.positions_m
-    sep = (distort_trajectory(tr, [a]).positions_m - tr.positions_m) + (distort_trajectory(tr, [b]).positions_m - tr.positions_m)
+    sep = (distort_trajectory(tr, [a]).positions_m - tr.positions_m) + (
+        distort_trajectory(tr, [b]).positions_m - tr.positions_m
+    )
     np.testing.assert_allclose(both, sep, atol=1e-12)
 
 
@@ -88,9 +97,14 @@ def test_parse_spec():
     assert (s.kind, s.axis, s.amplitude) == ("linear", "x", 1.0)
     s = parse_spec("sine", "yaw:2:40")
     assert s.axis == "yaw" and s.wavenumber == 40 and s.amplitude == pytest.approx(np.deg2rad(2))
-    for kind, text, what in [("linear", "w:1", "unknown axis"), ("linear", "x", "AXIS:AMP"),
-                             ("sine", "x:0.2", "AXIS:AMP:WAVENUMBER"), ("sine", "x:0.2:0", "positive"),
-                             ("linear", "x:abc", "numbers"), ("linear", "x:nan", "finite")]:
+    for kind, text, what in [
+        ("linear", "w:1", "unknown axis"),
+        ("linear", "x", "AXIS:AMP"),
+        ("sine", "x:0.2", "AXIS:AMP:WAVENUMBER"),
+        ("sine", "x:0.2:0", "positive"),
+        ("linear", "x:abc", "numbers"),
+        ("linear", "x:nan", "finite"),
+    ]:
         with pytest.raises(InputError, match=what):
             parse_spec(kind, text)
 
@@ -142,9 +156,13 @@ def test_random_walk_parsing():
     assert (s.kind, s.axis, s.seed) == ("random-walk", "pitch", 0)
     assert s.amplitude == pytest.approx(np.deg2rad(2.0))
     assert parse_spec("random-walk", "z:0.5:7").seed == 7
-    for bad, msg in (("z", "expected AXIS:AMP or AXIS:AMP:SEED"), ("z:0.5:1.5", "the seed must be a whole number"),
-                     ("z:0.5:-1", "the seed must be a whole number"), ("w:0.5", "unknown axis 'w'"),
-                     ("z:0.5:1:2", "expected AXIS:AMP or AXIS:AMP:SEED")):
+    for bad, msg in (
+        ("z", "expected AXIS:AMP or AXIS:AMP:SEED"),
+        ("z:0.5:1.5", "the seed must be a whole number"),
+        ("z:0.5:-1", "the seed must be a whole number"),
+        ("w:0.5", "unknown axis 'w'"),
+        ("z:0.5:1:2", "expected AXIS:AMP or AXIS:AMP:SEED"),
+    ):
         with pytest.raises(InputError, match=msg):
             parse_spec("random-walk", bad)
     with pytest.raises(ValueError, match="has no seed"):

@@ -24,8 +24,14 @@ def quick_run(tmp_path_factory):
 def test_each_stage_writes_its_folder_and_the_report_holds_the_figures(quick_run):
     spec, out, res = quick_run
     assert res.stages_run == ("dataset", "cloud", "distorted", "eval")
-    for sub in ("dataset/recording.bag", "cloud/cloud.ply", "distorted/trajectory.tum", "eval/metrics.json",
-                "eval/report.md", "eval/recording.rrd"):
+    for sub in (
+        "dataset/recording.bag",
+        "cloud/cloud.ply",
+        "distorted/trajectory.tum",
+        "eval/metrics.json",
+        "eval/report.md",
+        "eval/recording.rrd",
+    ):
         assert (out / sub).exists(), sub
     report = (out / "eval" / "report.md").read_text()
     pngs = [p.name for p in (out / "eval").glob("*.png")]
@@ -66,7 +72,9 @@ def test_every_stage_after_a_rebuilt_one_is_rebuilt(quick_run):
     res = run_pipeline(spec, out)
     assert res.stages_run == ("cloud", "distorted", "eval")
     assert (out / "eval" / "metrics.json").stat().st_mtime_ns != before
-    assert res.metrics_input["trajectory.position_error_max_m"] == first.metrics_input["trajectory.position_error_max_m"]
+    assert (
+        res.metrics_input["trajectory.position_error_max_m"] == first.metrics_input["trajectory.position_error_max_m"]
+    )
 
 
 def test_the_rrd_holds_the_documented_entities(quick_run):
@@ -87,9 +95,29 @@ def test_run_specs_reject_unknown_keys_and_bad_distortions():
 
 def test_the_run_command_prints_the_key_numbers(tmp_path):
     out = tmp_path / "r"
-    r = subprocess.run([sys.executable, "-m", "eval", "run", "--program", "x", "--time-scale", "0.05",
-                        "--distortion", "linear:yaw:2", "--sync", "truth", "--no-correct", "--no-rrd", "--out", str(out)],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "eval",
+            "run",
+            "--program",
+            "x",
+            "--time-scale",
+            "0.05",
+            "--distortion",
+            "linear:yaw:2",
+            "--sync",
+            "truth",
+            "--no-correct",
+            "--no-rrd",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stderr
     assert "trajectory max orientation error" in r.stdout and "report:" in r.stdout
     m = json.loads((out / "eval" / "metrics.json").read_text())

@@ -80,8 +80,11 @@ def test_two_local_workers_and_a_dask_cluster_give_the_same_results(tiny_serial,
 
 def test_a_failed_cell_is_recorded_and_does_not_stop_the_others(tmp_path):
     f = tmp_path / "fail.toml"
-    f.write_text(TINY.replace("[grid]\nrsi_delay_ms = [0, 40]", "[[cells]]\nrsi_delay_ms = 0\n"
-                              "[[cells]]\nparams.length_m = 9.0\n"))
+    f.write_text(
+        TINY.replace(
+            "[grid]\nrsi_delay_ms = [0, 40]", "[[cells]]\nrsi_delay_ms = 0\n[[cells]]\nparams.length_m = 9.0\n"
+        )
+    )
     cells = run_sweep(load_sweep(f), tmp_path / "out", workers=1)
     assert [c.status for c in cells] == ["ok", "failed"]
     assert "not reachable" in cells[1].error or "unreachable" in cells[1].error
@@ -89,15 +92,18 @@ def test_a_failed_cell_is_recorded_and_does_not_stop_the_others(tmp_path):
     assert rows[1]["status"] == "failed" and rows[1]["error"]
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[grid]\nrsi_delay = [0, 1]\n", "unknown key(s) rsi_delay; valid keys:"),
-    ("[base]\nprogram = 'spiral'\n", "program"),
-    ("[grid]\nrsi_delay_ms = 5\n", "must be a non-empty list"),
-    ("[grid]\nrsi_delay_ms = ['fast']\n", "rsi_delay_ms"),
-    ("[gird]\nseed = [1]\n", "unknown top-level key(s) gird"),
-    ("[grid\n", "not valid TOML"),
-    ("[grid]\nfoo.bar = [1]\n", "dotted keys must start with slam. or params."),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[grid]\nrsi_delay = [0, 1]\n", "unknown key(s) rsi_delay; valid keys:"),
+        ("[base]\nprogram = 'spiral'\n", "program"),
+        ("[grid]\nrsi_delay_ms = 5\n", "must be a non-empty list"),
+        ("[grid]\nrsi_delay_ms = ['fast']\n", "rsi_delay_ms"),
+        ("[gird]\nseed = [1]\n", "unknown top-level key(s) gird"),
+        ("[grid\n", "not valid TOML"),
+        ("[grid]\nfoo.bar = [1]\n", "dotted keys must start with slam. or params."),
+    ],
+)
 def test_bad_sweep_files_are_rejected_with_the_valid_keys(tmp_path, text, message):
     f = tmp_path / "bad.toml"
     f.write_text(text)
@@ -144,7 +150,9 @@ def _kill_attempts(cells: Path, plan: dict, stop, killed: dict) -> None:
         time.sleep(0.01)
 
 
-def test_a_killed_dask_worker_loses_no_cell_duplicates_none_and_a_cell_that_always_dies_is_failed(tiny_serial, tmp_path):
+def test_a_killed_dask_worker_loses_no_cell_duplicates_none_and_a_cell_that_always_dies_is_failed(
+    tiny_serial, tmp_path
+):
     import threading
 
     import dask
@@ -159,10 +167,13 @@ def test_a_killed_dask_worker_loses_no_cell_duplicates_none_and_a_cell_that_alwa
     killed = {once: [], always: []}
     stop = threading.Event()
     # the scheduler's own retry limit set high: the cells' attempt count is what must stop it
-    with dask.config.set({"distributed.scheduler.allowed-failures": 20}), \
-            LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        watcher = threading.Thread(target=_kill_attempts, args=(out / "cells", {once: 1, always: 9}, stop, killed),
-                                   daemon=True)
+    with (
+        dask.config.set({"distributed.scheduler.allowed-failures": 20}),
+        LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+    ):
+        watcher = threading.Thread(
+            target=_kill_attempts, args=(out / "cells", {once: 1, always: 9}, stop, killed), daemon=True
+        )
         watcher.start()
         try:
             cells = run_sweep(sweep, out, dask_address=cluster.scheduler_address, max_attempts=2)

@@ -11,7 +11,11 @@ from slam.errors import InputError
 def test_table_rows_follow_the_papers_table_1():
     assert len(TABLE1) == 9
     by = {r.row_id: r for r in TABLE1}
-    assert (by["circle-linear"].paper_k, by["circle-linear"].paper_l, by["circle-linear"].paper_iterations) == (100, 200, 200)
+    assert (by["circle-linear"].paper_k, by["circle-linear"].paper_l, by["circle-linear"].paper_iterations) == (
+        100,
+        200,
+        200,
+    )
     assert (by["x-linear-b"].paper_k, by["x-linear-b"].paper_l) == (250, 500)
     assert by["multiline-sine40"].distortion == "sine:x:0.2:40"
     assert by["multiline-linear"].paper_traj_max_m == 0.045

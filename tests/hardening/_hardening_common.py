@@ -47,8 +47,13 @@ def cli(*args: str | Path) -> Res:
 
 def sub(*args: str | Path, cwd: Path | None = None, timeout: float = 300) -> Res:
     """``python -m eval ARGS`` as a subprocess."""
-    r = subprocess.run([sys.executable, "-m", "eval", *map(str, args)], capture_output=True, text=True,
-                       cwd=cwd or ROOT, timeout=timeout)
+    r = subprocess.run(
+        [sys.executable, "-m", "eval", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd or ROOT,
+        timeout=timeout,
+    )
     return Res(r.returncode, r.stdout, r.stderr)
 
 
@@ -60,8 +65,14 @@ def _default_sigint() -> None:
 
 
 def popen(*args: str | Path, cwd: Path | None = None) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "eval", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd or ROOT, preexec_fn=_default_sigint)
+    return subprocess.Popen(
+        [sys.executable, "-m", "eval", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=cwd or ROOT,
+        preexec_fn=_default_sigint,
+    )
 
 
 def one_line_error(res: Res, *fragments: str, rc: int = 2) -> str:
@@ -79,8 +90,11 @@ def one_line_error(res: Res, *fragments: str, rc: int = 2) -> str:
 
 def leftovers(parent: Path) -> list[str]:
     """Temporary folders / files (``.tmp-*``, ``*.tmp``) anywhere below ``parent``."""
-    return sorted(str(p.relative_to(parent)) for p in Path(parent).rglob("*")
-                  if p.name.startswith(".tmp-") or p.name.endswith(".tmp"))
+    return sorted(
+        str(p.relative_to(parent))
+        for p in Path(parent).rglob("*")
+        if p.name.startswith(".tmp-") or p.name.endswith(".tmp")
+    )
 
 
 def assert_nothing_written(out: Path) -> None:
@@ -92,9 +106,19 @@ def assert_nothing_written(out: Path) -> None:
 # bags
 
 
-def raw_bag(path: Path, *, scans=None, joints=None, poses=None, scan_topic="/scan",
-            joint_topic="/rsi/joint_states", pose_topic="/rsi/tool_pose", scan_type="sensor_msgs/msg/LaserScan",
-            scan_stamps_s=None, joint_stamps_s=None) -> Path:
+def raw_bag(
+    path: Path,
+    *,
+    scans=None,
+    joints=None,
+    poses=None,
+    scan_topic="/scan",
+    joint_topic="/rsi/joint_states",
+    pose_topic="/rsi/tool_pose",
+    scan_type="sensor_msgs/msg/LaserScan",
+    scan_stamps_s=None,
+    joint_stamps_s=None,
+) -> Path:
     """A ROS1 bag written the way ``rosbag record`` does: record time = arrival (increasing), header
     stamps as given (they may go backwards or repeat, unlike :func:`slam.io.bag.write_ros1_bag`).
 
@@ -122,8 +146,9 @@ def raw_bag(path: Path, *, scans=None, joints=None, poses=None, scan_topic="/sca
 
     def header(i, t, frame):
         s, n = stamps_to_sec_nsec(t)
-        return T["std_msgs/msg/Header"](seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=int(s[0]), nanosec=int(n[0])),
-                                        frame_id=frame)
+        return T["std_msgs/msg/Header"](
+            seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=int(s[0]), nanosec=int(n[0])), frame_id=frame
+        )
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with Writer(path) as w:
@@ -141,15 +166,26 @@ def raw_bag(path: Path, *, scans=None, joints=None, poses=None, scan_topic="/sca
                 r = np.asarray(scans.ranges_m[i], np.float32)
                 inten = np.asarray(scans.intensities[i], np.float32)[: len(r)]
                 m = T["sensor_msgs/msg/LaserScan"](
-                    header=header(i, st[i], "laser"), angle_min=float(a[0]), angle_max=float(a[-1]),
-                    angle_increment=float(a[1] - a[0]), time_increment=float(scans.beam_dt_s), scan_time=0.02,
-                    range_min=float(scans.range_min_m), range_max=float(scans.range_max_m), ranges=r,
-                    intensities=inten)
+                    header=header(i, st[i], "laser"),
+                    angle_min=float(a[0]),
+                    angle_max=float(a[-1]),
+                    angle_increment=float(a[1] - a[0]),
+                    time_increment=float(scans.beam_dt_s),
+                    scan_time=0.02,
+                    range_min=float(scans.range_min_m),
+                    range_max=float(scans.range_max_m),
+                    ranges=r,
+                    intensities=inten,
+                )
                 w.write(conns[0], rec_ns, ts.serialize_ros1(m, "sensor_msgs/msg/LaserScan"))
             elif rank == 1:
-                m = T["sensor_msgs/msg/JointState"](header=header(i, sj[i], ""), name=list(joints.names),
-                                                     position=np.asarray(joints.q_rad[i], float),
-                                                     velocity=np.zeros(0), effort=np.zeros(0))
+                m = T["sensor_msgs/msg/JointState"](
+                    header=header(i, sj[i], ""),
+                    name=list(joints.names),
+                    position=np.asarray(joints.q_rad[i], float),
+                    velocity=np.zeros(0),
+                    effort=np.zeros(0),
+                )
                 w.write(conns[1], rec_ns, ts.serialize_ros1(m, "sensor_msgs/msg/JointState"))
             else:
                 Tp = poses.T_base_flange[i]
@@ -158,8 +194,11 @@ def raw_bag(path: Path, *, scans=None, joints=None, poses=None, scan_topic="/sca
                     header=header(i, poses.stamps_s[i], "base_link"),
                     pose=T["geometry_msgs/msg/Pose"](
                         position=T["geometry_msgs/msg/Point"](x=float(Tp[0, 3]), y=float(Tp[1, 3]), z=float(Tp[2, 3])),
-                        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                                     w=float(q[3]))))
+                        orientation=T["geometry_msgs/msg/Quaternion"](
+                            x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])
+                        ),
+                    ),
+                )
                 w.write(conns[2], rec_ns, ts.serialize_ros1(m, "geometry_msgs/msg/PoseStamped"))
     return path
 
@@ -170,8 +209,6 @@ def dataset_with_bag(folder: Path, dataset_json: Path, bag_writer) -> Path:
     (folder / "dataset.json").write_bytes(Path(dataset_json).read_bytes())
     bag_writer(folder / "recording.bag")
     return folder
-
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -191,8 +228,9 @@ def synthetic_survey(n: int = 60, B: int = 541, seed: int = 0):
     inten = np.where(np.isnan(r), 0, 100).astype(np.float32)
     P = Profiles(t, r, inten, a, 1 / 36000)
     s = np.linspace(0, 1, n)
-    T = se3.make_T(se3.R_from_rotvec(np.column_stack([0.5 * s, 0.1 * s, 0 * s])),
-                   np.column_stack([1 + s, 0.2 * s, 1.0 + 0 * s]))
+    T = se3.make_T(
+        se3.R_from_rotvec(np.column_stack([0.5 * s, 0.1 * s, 0 * s])), np.column_stack([1 + s, 0.2 * s, 1.0 + 0 * s])
+    )
     return Survey(P, Trajectory(t, T))
 
 
@@ -241,8 +279,10 @@ def break_survey(good: Path, bad: Path, how: str) -> str:
         lines = tum.read_text().splitlines()
         tum.write_text("\n".join(lines[:-5]) + "\n")
         (bad / "survey.json").unlink()
-        return (f"{bad}: trajectory.tum has {n - 5} poses but cloud.ply has {n} profile ids (range 0..{n - 1}); "
-                "cannot match them without survey.json")
+        return (
+            f"{bad}: trajectory.tum has {n - 5} poses but cloud.ply has {n} profile ids (range 0..{n - 1}); "
+            "cannot match them without survey.json"
+        )
     raise ValueError(how)
 
 
@@ -250,5 +290,12 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in text)
 
 
-SURVEY_BREAKS = ("truncated ply", "ply without profile/beam", "ply that is a TUM file", "truncated tum",
-                 "tum with 7 columns", "fewer poses than profiles", "fewer poses, no survey.json")
+SURVEY_BREAKS = (
+    "truncated ply",
+    "ply without profile/beam",
+    "ply that is a TUM file",
+    "truncated tum",
+    "tum with 7 columns",
+    "fewer poses than profiles",
+    "fewer poses, no survey.json",
+)

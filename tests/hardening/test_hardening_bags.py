@@ -19,8 +19,10 @@ from slam.types import JointStream, Profiles
 
 from _hardening_common import ROOT, assert_nothing_written, cli, dataset_with_bag, one_line_error, raw_bag
 
-SCAN_TYPES = ("/rsi/joint_states (sensor_msgs/msg/JointState), /rsi/tool_pose (geometry_msgs/msg/PoseStamped), "
-              "/scan (sensor_msgs/msg/LaserScan)")
+SCAN_TYPES = (
+    "/rsi/joint_states (sensor_msgs/msg/JointState), /rsi/tool_pose (geometry_msgs/msg/PoseStamped), "
+    "/scan (sensor_msgs/msg/LaserScan)"
+)
 
 
 @pytest.fixture(scope="module")
@@ -50,8 +52,11 @@ def test_a_truncated_bag_is_named_with_the_likely_repair(sim, tmp_path):
     data = (sim[0] / "recording.bag").read_bytes()
     bad = _bad_dataset(sim, tmp_path, lambda p: p.write_bytes(data[: int(0.6 * len(data))]))
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), f"{bad}/recording.bag: cannot open the bag: truncated or not closed properly",
-                   "rosbag reindex")
+    one_line_error(
+        _cloud(bad, out),
+        f"{bad}/recording.bag: cannot open the bag: truncated or not closed properly",
+        "rosbag reindex",
+    )
     assert_nothing_written(out)
 
 
@@ -66,13 +71,23 @@ def test_a_file_that_is_not_a_bag(sim, tmp_path):
 def test_not_a_bag_as_a_subprocess_is_one_line_and_debug_shows_the_traceback(tmp_path):
     p = tmp_path / "notes.bag"
     p.write_bytes(b"\x00\x01garbage" * 10)
-    r = subprocess.run([sys.executable, "-m", "eval", "cloud", str(p), "--out", str(tmp_path / "c")],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-m", "eval", "cloud", str(p), "--out", str(tmp_path / "c")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines()[-1] == f"ctbench: error: {p}: not a bag (expected a ROS1 .bag, a ROS2 " \
+    assert (
+        r.stderr.strip().splitlines()[-1] == f"ctbench: error: {p}: not a bag (expected a ROS1 .bag, a ROS2 "
         ".db3 or .mcap file, a ROS2 bag folder or a dataset folder)"
-    r = subprocess.run([sys.executable, "-m", "eval", "--debug", "cloud", str(p), "--out", str(tmp_path / "c")],
-                       capture_output=True, text=True, cwd=ROOT)
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "eval", "--debug", "cloud", str(p), "--out", str(tmp_path / "c")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert r.returncode != 0
     assert "Traceback (most recent call last)" in r.stderr and "slam.errors.InputError" in r.stderr
     assert not (tmp_path / "c").exists()
@@ -95,17 +110,22 @@ def test_a_bag_without_the_laser_topic_lists_the_topics_it_has(sim, tmp_path):
     rec = sim[1]
     bad = _bad_dataset(sim, tmp_path, lambda p: write_ros1_bag(p, rec.profiles, rec.joints, None, scan_topic="/lms"))
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "recording.bag: no topic '/scan' (laser); the bag has: "
-                   "/lms (sensor_msgs/msg/LaserScan), /rsi/joint_states (sensor_msgs/msg/JointState)")
+    one_line_error(
+        _cloud(bad, out),
+        "recording.bag: no topic '/scan' (laser); the bag has: "
+        "/lms (sensor_msgs/msg/LaserScan), /rsi/joint_states (sensor_msgs/msg/JointState)",
+    )
     assert_nothing_written(out)
 
 
 def test_a_bag_without_the_arm_topic_lists_the_topics_and_suggests_the_pose_topic(sim, tmp_path):
     ds, rec = sim
     out = tmp_path / "c"
-    one_line_error(_cloud(ds, out, "--joint-topic", "/joint_states"),
-                   f"{ds}/recording.bag: no topic '/joint_states' (arm); the bag has: {SCAN_TYPES}; "
-                   "for poses use the pose topic option (e.g. /rsi/tool_pose)")
+    one_line_error(
+        _cloud(ds, out, "--joint-topic", "/joint_states"),
+        f"{ds}/recording.bag: no topic '/joint_states' (arm); the bag has: {SCAN_TYPES}; "
+        "for poses use the pose topic option (e.g. /rsi/tool_pose)",
+    )
     assert_nothing_written(out)
 
 
@@ -115,14 +135,19 @@ def test_wrong_message_types(sim, tmp_path):
     from slam.types import PoseStream
 
     poses = PoseStream(rec.joints.stamps_s, np.broadcast_to(np.eye(4), (len(rec.joints), 4, 4)).copy())
-    bad = _bad_dataset(sim, tmp_path, lambda p: write_ros1_bag(p, rec.profiles, None, poses,
-                                                              pose_topic="/rsi/joint_states"))
+    bad = _bad_dataset(
+        sim, tmp_path, lambda p: write_ros1_bag(p, rec.profiles, None, poses, pose_topic="/rsi/joint_states")
+    )
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "topic '/rsi/joint_states' has type geometry_msgs/msg/PoseStamped, "
-                   "expected sensor_msgs/msg/JointState")
+    one_line_error(
+        _cloud(bad, out),
+        "topic '/rsi/joint_states' has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/JointState",
+    )
     # and the laser topic pointed at a pose stream
-    one_line_error(_cloud(ds, out, "--scan-topic", "/rsi/tool_pose"),
-                   "topic '/rsi/tool_pose' has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/LaserScan")
+    one_line_error(
+        _cloud(ds, out, "--scan-topic", "/rsi/tool_pose"),
+        "topic '/rsi/tool_pose' has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/LaserScan",
+    )
     assert_nothing_written(out)
 
 
@@ -131,9 +156,12 @@ def test_joint_names_that_do_not_match_the_arm(sim, tmp_path):
     J = JointStream(rec.joints.stamps_s, rec.joints.q_rad, tuple(f"axis_{i}" for i in range(1, 7)))
     bad = _bad_dataset(sim, tmp_path, lambda p: write_ros1_bag(p, rec.profiles, J, None))
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "topic '/rsi/joint_states': JointState names ['axis_1', 'axis_2', 'axis_3', "
-                   "'axis_4', 'axis_5', 'axis_6'] do not match the joints of arm 'kr16' ['joint_a1', 'joint_a2', "
-                   "'joint_a3', 'joint_a4', 'joint_a5', 'joint_a6']")
+    one_line_error(
+        _cloud(bad, out),
+        "topic '/rsi/joint_states': JointState names ['axis_1', 'axis_2', 'axis_3', "
+        "'axis_4', 'axis_5', 'axis_6'] do not match the joints of arm 'kr16' ['joint_a1', 'joint_a2', "
+        "'joint_a3', 'joint_a4', 'joint_a5', 'joint_a6']",
+    )
     assert_nothing_written(out)
 
 
@@ -144,31 +172,48 @@ def test_a_joint_position_that_is_not_a_number_is_named_with_its_message(sim, tm
     J = JointStream(rec.joints.stamps_s, q, rec.joints.names)
     bad = _bad_dataset(sim, tmp_path, lambda p: write_ros1_bag(p, rec.profiles, J, None))
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "recording.bag: topic '/rsi/joint_states' message 50: NaN or infinite joint position")
+    one_line_error(
+        _cloud(bad, out), "recording.bag: topic '/rsi/joint_states' message 50: NaN or infinite joint position"
+    )
     assert_nothing_written(out)
+
 
 def test_profiles_of_varying_length(sim, tmp_path):
     P = sim[1].profiles
     rows = [P.ranges_m[i] for i in range(len(P))]
     rows[37] = rows[37][:540]
-    scans = SimpleNamespace(stamps_s=P.stamps_s, ranges_m=rows, intensities=P.intensities, angles_rad=P.angles_rad,
-                            beam_dt_s=P.beam_dt_s, range_min_m=0.5, range_max_m=40.0)
+    scans = SimpleNamespace(
+        stamps_s=P.stamps_s,
+        ranges_m=rows,
+        intensities=P.intensities,
+        angles_rad=P.angles_rad,
+        beam_dt_s=P.beam_dt_s,
+        range_min_m=0.5,
+        range_max_m=40.0,
+    )
     bad = _bad_dataset(sim, tmp_path, lambda p: raw_bag(p, scans=scans, joints=sim[1].joints))
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "recording.bag: topic '/scan' message 37: 540 ranges but the earlier profiles "
-                   "have 541 (profiles of varying length)")
+    one_line_error(
+        _cloud(bad, out),
+        "recording.bag: topic '/scan' message 37: 540 ranges but the earlier profiles "
+        "have 541 (profiles of varying length)",
+    )
     assert_nothing_written(out)
 
 
 def test_stamps_going_backwards_everywhere_are_refused(sim, tmp_path):
     rec = sim[1]
-    bad = _bad_dataset(sim, tmp_path, lambda p: raw_bag(p, scans=rec.profiles, joints=rec.joints,
-                                                        scan_stamps_s=rec.profiles.stamps_s[::-1]))
+    bad = _bad_dataset(
+        sim,
+        tmp_path,
+        lambda p: raw_bag(p, scans=rec.profiles, joints=rec.joints, scan_stamps_s=rec.profiles.stamps_s[::-1]),
+    )
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), "topic '/scan': header stamps are not increasing (453 of 454 messages out of "
-                   "order); the stamps look unusable")
+    one_line_error(
+        _cloud(bad, out),
+        "topic '/scan': header stamps are not increasing (453 of 454 messages out of order); the stamps look unusable",
+    )
     assert_nothing_written(out)
-
 
 
 def test_a_damaged_message_is_named_with_its_topic_and_index(sim, tmp_path):
@@ -189,19 +234,29 @@ def test_a_damaged_message_is_named_with_its_topic_and_index(sim, tmp_path):
 
     bad = _bad_dataset(sim, tmp_path, damaged)
     out = tmp_path / "c"
-    one_line_error(_cloud(bad, out), f"{bad}/recording.bag: topic '/scan' message 100: cannot decode "
-                   "sensor_msgs/msg/LaserScan: Invalid sequence length 541")
+    one_line_error(
+        _cloud(bad, out),
+        f"{bad}/recording.bag: topic '/scan' message 100: cannot decode "
+        "sensor_msgs/msg/LaserScan: Invalid sequence length 541",
+    )
     assert_nothing_written(out)
+
 
 # ---------------------------------------------------------------------------------------------
 # repaired with a warning and a count: one dirty bag, one cloud
 
 
-DUP_SCANS = (150, 151, 300)      # these scan messages are recorded twice
-DUP_JOINTS = (400, 401)          # and these joint messages
-BACK, JUMP = 250, 270            # scan 250's stamp goes 0.5 s back, scan 270's jumps 0.3 s ahead
-BAD_BEAMS = {(220, 10): np.inf, (220, 11): -np.inf, (220, 12): -1.0, (220, 13): 0.0, (220, 14): 45.0,
-             **{(230, b): 41.0 for b in range(100, 105)}}
+DUP_SCANS = (150, 151, 300)  # these scan messages are recorded twice
+DUP_JOINTS = (400, 401)  # and these joint messages
+BACK, JUMP = 250, 270  # scan 250's stamp goes 0.5 s back, scan 270's jumps 0.3 s ahead
+BAD_BEAMS = {
+    (220, 10): np.inf,
+    (220, 11): -np.inf,
+    (220, 12): -1.0,
+    (220, 13): 0.0,
+    (220, 14): 45.0,
+    **{(230, b): 41.0 for b in range(100, 105)},
+}
 NAN_BEAMS = ((240, 50), (240, 51), (240, 52))  # no return: silently no point, not a repair
 
 
@@ -240,8 +295,10 @@ def _warnings(dirty):
 def test_duplicated_messages_are_dropped_with_a_count_and_the_cloud_is_written(dirty):
     warnings, stdout = _warnings(dirty)
     bag = f"{dirty[2]}/recording.bag"
-    for w in (f"{bag}: topic '/scan': dropped 3 duplicated message(s) (same stamp and content as an earlier one)",
-              f"{bag}: topic '/rsi/joint_states': dropped 2 duplicated message(s)"):
+    for w in (
+        f"{bag}: topic '/scan': dropped 3 duplicated message(s) (same stamp and content as an earlier one)",
+        f"{bag}: topic '/rsi/joint_states': dropped 2 duplicated message(s)",
+    ):
         assert any(x.startswith(w) for x in warnings), warnings
         assert f"warning: {w}" in stdout
     out = dirty[1]
@@ -251,8 +308,10 @@ def test_duplicated_messages_are_dropped_with_a_count_and_the_cloud_is_written(d
 def test_stamps_going_backwards_drop_the_fewest_messages_with_a_count(dirty):
     warnings, stdout = _warnings(dirty)
     _, out, bag, msg_index = dirty
-    w = (f"{bag}/recording.bag: topic '/scan': dropped 2 message(s) whose stamps go backwards or repeat "
-         f"(first at message {msg_index[BACK]})")
+    w = (
+        f"{bag}/recording.bag: topic '/scan': dropped 2 message(s) whose stamps go backwards or repeat "
+        f"(first at message {msg_index[BACK]})"
+    )
     assert w in warnings and f"warning: {w}" in stdout
     ids = set(np.unique(read_cloud(out / "cloud.ply").profile).tolist())
     assert msg_index[BACK] not in ids and msg_index[JUMP] not in ids
@@ -262,8 +321,10 @@ def test_stamps_going_backwards_drop_the_fewest_messages_with_a_count(dirty):
 def test_invalid_ranges_become_no_return_with_counts(dirty):
     warnings, stdout = _warnings(dirty)
     _, out, bag, msg_index = dirty
-    w = (f"{bag}/recording.bag: topic '/scan': 2 infinite, 2 below range_min 0.5 m (incl. zero/negative), "
-         "6 beyond range_max 40 m ranges set to NaN (no return)")
+    w = (
+        f"{bag}/recording.bag: topic '/scan': 2 infinite, 2 below range_min 0.5 m (incl. zero/negative), "
+        "6 beyond range_max 40 m ranges set to NaN (no return)"
+    )
     assert w in warnings and f"warning: {w}" in stdout
     c = read_cloud(out / "cloud.ply")
     have = set(zip(c.profile.tolist(), c.beam.tolist()))
@@ -274,4 +335,3 @@ def test_invalid_ranges_become_no_return_with_counts(dirty):
     assert not {(msg_index[n], b) for n, b in NAN_BEAMS} & have
     assert (msg_index[240], 53) in have
     assert not any("NaN" in x and "infinite" not in x for x in warnings)
-

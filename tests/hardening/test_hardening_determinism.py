@@ -13,9 +13,27 @@ import pytest
 from _hardening_common import cli
 
 CHAIN = (  # a short X program (one pass, 0.6 m: 149 profiles) with noise, clock errors and jitter
-    ("simulate", "--program", "x", "--time-scale", "0.05", "--seed", "11", "--rsi-delay-ms", "8",
-     "--laser-offset-ms", "-3", "--rsi-jitter-ms", "0.5", "--param", "n_passes=1", "--param", "length_m=0.6",
-     "--out", "ds"),
+    (
+        "simulate",
+        "--program",
+        "x",
+        "--time-scale",
+        "0.05",
+        "--seed",
+        "11",
+        "--rsi-delay-ms",
+        "8",
+        "--laser-offset-ms",
+        "-3",
+        "--rsi-jitter-ms",
+        "0.5",
+        "--param",
+        "n_passes=1",
+        "--param",
+        "length_m=0.6",
+        "--out",
+        "ds",
+    ),
     ("cloud", "ds", "--out", "cloud", "--per-beam-poses"),
     ("distort", "cloud", "--out", "distorted", "--linear", "x:0.3", "--sine", "z:0.05:3"),
     ("correct", "distorted", "--out", "corrected", "--k", "20", "--l", "40", "--iterations", "2", "--td", "0.5"),
@@ -55,8 +73,9 @@ def chains(tmp_path_factory):
             assert r.rc == 0, (args, r.err)
     finally:
         mp.undo()
-    r = subprocess.run([sys.executable, "-c", SECOND, json.dumps(CHAIN)], cwd=b, capture_output=True, text=True,
-                       timeout=600)
+    r = subprocess.run(
+        [sys.executable, "-c", SECOND, json.dumps(CHAIN)], cwd=b, capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, r.stderr
     return a, b
 
@@ -65,9 +84,17 @@ def test_the_two_chains_wrote_the_same_files(chains):
     a, b = chains
     fa, fb = _files(a), _files(b)
     assert sorted(fa) == sorted(fb)
-    for must in ("ds/recording.bag", "ds/truth/points.ply", "ds/truth/trajectory.tum", "cloud/cloud.ply",
-                 "cloud/trajectory.tum", "distorted/cloud.ply", "corrected/cloud.ply", "corrected/trajectory.tum",
-                 "eval/metrics.json"):
+    for must in (
+        "ds/recording.bag",
+        "ds/truth/points.ply",
+        "ds/truth/trajectory.tum",
+        "cloud/cloud.ply",
+        "cloud/trajectory.tum",
+        "distorted/cloud.ply",
+        "corrected/cloud.ply",
+        "corrected/trajectory.tum",
+        "eval/metrics.json",
+    ):
         assert must in fa, must
     # the correction did work (semi-rigid iterations with pairs), so its output is worth comparing
     its = json.loads((a / "corrected" / "slam.json").read_text())["iterations"]

@@ -21,17 +21,40 @@ from robots.errors import CtbenchError
 
 def FUZZ(test):
     """A property test of a parser: the loaded profile's number of examples, marked ``fuzz``."""
-    return pytest.mark.fuzz(settings(deadline=None, derandomize=True,
-                                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])(test))
+    return pytest.mark.fuzz(
+        settings(
+            deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
+        )(test)
+    )
 
 
 _TMP = Path(tempfile.mkdtemp(prefix="ctbench-hfuzz-"))
 
-scalars = (st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True, allow_infinity=True)
-           | st.text(max_size=12) | st.sampled_from(["circle", "x", "multiline", "linear:x:1", "sine:y:0.2:20",
-                                                     "standstill", "none", "truth", "default", "metrics", "1e-3"]))
-json_values = st.recursive(scalars, lambda ch: st.lists(ch, max_size=4) | st.dictionaries(st.text(max_size=8), ch,
-                                                                                          max_size=4), max_leaves=8)
+scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(10**6), 10**6)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=12)
+    | st.sampled_from(
+        [
+            "circle",
+            "x",
+            "multiline",
+            "linear:x:1",
+            "sine:y:0.2:20",
+            "standstill",
+            "none",
+            "truth",
+            "default",
+            "metrics",
+            "1e-3",
+        ]
+    )
+)
+json_values = st.recursive(
+    scalars, lambda ch: st.lists(ch, max_size=4) | st.dictionaries(st.text(max_size=8), ch, max_size=4), max_leaves=8
+)
 
 
 def _keys():
@@ -67,9 +90,22 @@ def test_fuzz_run_spec(data):
 
 # --------------------------------------------------------------------------------------------- sweeps
 
-SWEEP_KEYS = _keys() + ["slam.metascans.k", "slam.solver.iterations", "params.radius_m", "foo.bar", "bogus", "slam", "params"]
-sweep_scalars = (st.booleans() | st.integers(-5, 5000) | st.floats(allow_nan=True, allow_infinity=True)
-                 | st.text(max_size=8) | st.sampled_from(["x", "circle", "none", "linear:x:0.5", "sine:z:0.1:0"]))
+SWEEP_KEYS = _keys() + [
+    "slam.metascans.k",
+    "slam.solver.iterations",
+    "params.radius_m",
+    "foo.bar",
+    "bogus",
+    "slam",
+    "params",
+]
+sweep_scalars = (
+    st.booleans()
+    | st.integers(-5, 5000)
+    | st.floats(allow_nan=True, allow_infinity=True)
+    | st.text(max_size=8)
+    | st.sampled_from(["x", "circle", "none", "linear:x:0.5", "sine:z:0.1:0"])
+)
 
 
 def _toml_value(v) -> str:
@@ -145,7 +181,7 @@ def mutated_sweep(draw):
         elif op == "insert":
             b[i:i] = draw(st.sampled_from([b"[", b"]", b"=", b'"', b"\n", b".", b"-", b"1e9", b"[grid]\n", b"\xff"]))
         else:
-            del b[i:i + draw(st.integers(1, 12))]
+            del b[i : i + draw(st.integers(1, 12))]
     return bytes(b)
 
 
@@ -181,8 +217,21 @@ def test_the_fuzz_seeds_are_valid():
 
 # --------------------------------------------------------------------------------------------- CLI option parsers
 
-option_text = st.text(max_size=30) | st.sampled_from(["0,0,0,0,0,0", "1,2,3", "nan,0,0,0,0,0", "1e400,0,0,0,0,0",
-                                                      "a=b", "k=1", "x=1e3", "flag=true", "=", "base:flange", ":"])
+option_text = st.text(max_size=30) | st.sampled_from(
+    [
+        "0,0,0,0,0,0",
+        "1,2,3",
+        "nan,0,0,0,0,0",
+        "1e400,0,0,0,0,0",
+        "a=b",
+        "k=1",
+        "x=1e3",
+        "flag=true",
+        "=",
+        "base:flange",
+        ":",
+    ]
+)
 
 
 @FUZZ
@@ -199,33 +248,51 @@ def test_fuzz_float_and_key_value_options(text, n, items):
 
 
 @FUZZ
-@given(st.sampled_from(["circle", "multiline", "x", "X", "spiral", ""]), st.integers(-3, 2**40),
-       st.floats(allow_nan=True, allow_infinity=True), st.floats(-1e4, 1e4) | st.just(float("nan")),
-       st.floats(allow_nan=True, allow_infinity=True), option_text, st.sampled_from(["default", "none", "loud"]),
-       st.lists(option_text, max_size=3))
+@given(
+    st.sampled_from(["circle", "multiline", "x", "X", "spiral", ""]),
+    st.integers(-3, 2**40),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1e4, 1e4) | st.just(float("nan")),
+    st.floats(allow_nan=True, allow_infinity=True),
+    option_text,
+    st.sampled_from(["default", "none", "loud"]),
+    st.lists(option_text, max_size=3),
+)
 def test_fuzz_simulation_options(program, seed, time_scale, delay, offset, calib, noise, params):
     from eval.stages.simulate import build_sim_config
 
-    _only_ours(build_sim_config, program, seed, time_scale, "lab", "kr16", delay, offset, 0.0, 0.0, calib, noise,
-               params)
+    _only_ours(
+        build_sim_config, program, seed, time_scale, "lab", "kr16", delay, offset, 0.0, 0.0, calib, noise, params
+    )
 
 
 @FUZZ
-@given(st.none() | st.floats(allow_nan=True, allow_infinity=True), st.booleans(), st.booleans(), st.booleans(),
-       st.none() | option_text, st.none() | st.sampled_from(["kr16", "ur10"]) | st.text(max_size=6))
+@given(
+    st.none() | st.floats(allow_nan=True, allow_infinity=True),
+    st.booleans(),
+    st.booleans(),
+    st.booleans(),
+    st.none() | option_text,
+    st.none() | st.sampled_from(["kr16", "ur10"]) | st.text(max_size=6),
+)
 def test_fuzz_cloud_options(offset_ms, no_sync, per_beam, keep_all, tf_frames, robot):
     from eval.stages.cloud import build_options, parse_tf_frames
 
-    _only_ours(build_options, robot=robot, offset_ms=offset_ms, no_sync=no_sync, per_beam_poses=per_beam,
-               keep_all=keep_all)
+    _only_ours(
+        build_options, robot=robot, offset_ms=offset_ms, no_sync=no_sync, per_beam_poses=per_beam, keep_all=keep_all
+    )
     frames = _only_ours(parse_tf_frames, tf_frames)
     if frames is not None:
         assert len(frames) == 2 and all(frames)
 
 
 @FUZZ
-@given(st.sampled_from(["linear", "sine"]), option_text | st.sampled_from(
-    ["x:1", "roll:5", "z:0.2:12.5", "yaw:1:-1", "q:1", "x:1:2:3", "x:nan", "y:1e308:1e-308"]), option_text)
+@given(
+    st.sampled_from(["linear", "sine"]),
+    option_text
+    | st.sampled_from(["x:1", "roll:5", "z:0.2:12.5", "yaw:1:-1", "q:1", "x:1:2:3", "x:nan", "y:1e308:1e-308"]),
+    option_text,
+)
 def test_fuzz_distortions_and_table_rows(kind, text, rows):
     from eval.distort import parse_spec
     from eval.table import select_rows
@@ -245,13 +312,34 @@ def test_a_distortion_of_unknown_kind_is_an_input_error():
 
 
 @FUZZ
-@given(st.none() | st.sampled_from(["circle", "multiline", "multiline-sine", "multiline-sine40", "x-a", "x-b", "circle:paper", "x:paper",
-                                    "nope", ":paper"]) | st.text(max_size=8),
-       st.none() | st.integers(-5, 10**6), st.none() | st.integers(-5, 10**6),
-       st.none() | st.floats(allow_nan=True, allow_infinity=True), st.none() | st.floats(allow_nan=True),
-       st.none() | st.integers(-3, 10**4), st.none() | st.floats(allow_nan=True, allow_infinity=True),
-       st.lists(option_text | st.sampled_from(["pairs.metric=point", "pairs.metric=plane", "metascans.k=3.5",
-                                                             "pairs.td_s=-1"]), max_size=3))
+@given(
+    st.none()
+    | st.sampled_from(
+        [
+            "circle",
+            "multiline",
+            "multiline-sine",
+            "multiline-sine40",
+            "x-a",
+            "x-b",
+            "circle:paper",
+            "x:paper",
+            "nope",
+            ":paper",
+        ]
+    )
+    | st.text(max_size=8),
+    st.none() | st.integers(-5, 10**6),
+    st.none() | st.integers(-5, 10**6),
+    st.none() | st.floats(allow_nan=True, allow_infinity=True),
+    st.none() | st.floats(allow_nan=True),
+    st.none() | st.integers(-3, 10**4),
+    st.none() | st.floats(allow_nan=True, allow_infinity=True),
+    st.lists(
+        option_text | st.sampled_from(["pairs.metric=point", "pairs.metric=plane", "metascans.k=3.5", "pairs.td_s=-1"]),
+        max_size=3,
+    ),
+)
 def test_fuzz_slam_options(preset, k, l, td, d_max, iterations, voxel, params):
     from eval.stages.correct import build_params
 

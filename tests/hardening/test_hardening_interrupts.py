@@ -87,7 +87,8 @@ def test_an_exception_while_writing_a_cloud_leaves_nothing(tmp_path, monkeypatch
     monkeypatch.setattr(survey_io, "write_cloud", half_then_fail)
     r = cli("cloud", ds, "--out", tmp_path / "c")
     assert r.rc == 3 and r.err_lines == [
-        "ctbench: internal error: OSError: [Errno 28] No space left on device (run with --debug for the traceback)"]
+        "ctbench: internal error: OSError: [Errno 28] No space left on device (run with --debug for the traceback)"
+    ]
     assert not (tmp_path / "c").exists() and leftovers(tmp_path) == []
 
 
@@ -96,8 +97,18 @@ def test_an_exception_in_a_run_stage_keeps_the_finished_stages_and_a_rerun_resum
     from eval.run import run_pipeline
     from eval.runspec import parse_spec
 
-    spec = parse_spec({"program": "x", "time_scale": 0.05, "noise": "none", "distortions": ["linear:x:0.5"],
-                       "correct": False, "rrd": False, "evaluation": "metrics"}, "test")
+    spec = parse_spec(
+        {
+            "program": "x",
+            "time_scale": 0.05,
+            "noise": "none",
+            "distortions": ["linear:x:0.5"],
+            "correct": False,
+            "rrd": False,
+            "evaluation": "metrics",
+        },
+        "test",
+    )
     real = survey_io.write_survey
 
     def fail_in_distorted(folder, survey, extra=None):

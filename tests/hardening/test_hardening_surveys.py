@@ -56,7 +56,9 @@ def test_evaluate_names_a_missing_cloud(good, tmp_path):
     shutil.copytree(good, bad)
     (bad / "cloud.ply").unlink()
     out = tmp_path / "ev"
-    one_line_error(cli("evaluate", "--estimate", bad, "--reference", good, "--out", out), f"{bad}/cloud.ply: file not found")
+    one_line_error(
+        cli("evaluate", "--estimate", bad, "--reference", good, "--out", out), f"{bad}/cloud.ply: file not found"
+    )
     assert_nothing_written(out)
 
 
@@ -68,8 +70,9 @@ def test_the_good_files_do_evaluate(good, truth, tmp_path):
     assert (out / "metrics.json").exists()
 
 
-@pytest.mark.parametrize("how", ["truncated points", "points without beam", "truth tum with 9 columns",
-                                 "missing dataset.json"])
+@pytest.mark.parametrize(
+    "how", ["truncated points", "points without beam", "truth tum with 9 columns", "missing dataset.json"]
+)
 def test_evaluate_names_the_broken_truth_file(good, truth, tmp_path, how):
     import shutil
 
@@ -112,6 +115,8 @@ def test_a_cloud_point_of_a_profile_the_trajectory_does_not_have(good, tmp_path)
     cols["profile"][k] = 999
     write_ply(bad / "cloud.ply", cols)
     out = tmp_path / "ev"
-    one_line_error(cli("evaluate", "--estimate", bad, "--reference", good, "--out", out),
-                   f"{bad}: cloud.ply point {k} has profile id 999, which is not in trajectory.tum (60 profiles)")
+    one_line_error(
+        cli("evaluate", "--estimate", bad, "--reference", good, "--out", out),
+        f"{bad}: cloud.ply point {k} has profile id 999, which is not in trajectory.tum (60 profiles)",
+    )
     assert_nothing_written(out)

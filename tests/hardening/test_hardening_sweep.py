@@ -56,10 +56,17 @@ def interrupted(tmp_path_factory):
     _, err = p.communicate(timeout=120)
     stopped_after_s = time.monotonic() - t_sig
     finished = {c.parent.name: c.stat().st_mtime_ns for c in (out / "cells").glob("*/cell.json")}
-    state = {"rc": p.returncode, "err": err, "stopped_after_s": stopped_after_s, "finished": finished,
-             "leftovers": leftovers(out), "cells": sorted(c.name for c in (out / "cells").iterdir())}
-    state["unmarked"] = [str(s.relative_to(out)) for s in out.glob("cells/*/run/*") if s.is_dir()
-                         and not (s / "stage.json").exists()]
+    state = {
+        "rc": p.returncode,
+        "err": err,
+        "stopped_after_s": stopped_after_s,
+        "finished": finished,
+        "leftovers": leftovers(out),
+        "cells": sorted(c.name for c in (out / "cells").iterdir()),
+    }
+    state["unmarked"] = [
+        str(s.relative_to(out)) for s in out.glob("cells/*/run/*") if s.is_dir() and not (s / "stage.json").exists()
+    ]
     resumed = cli("sweep", f, "--out", out, "--workers", "2", "--no-plots")
     # the first finished cell once more, serially (the same spec gives the same cell id)
     sw = load_sweep(f)
@@ -73,8 +80,10 @@ def interrupted(tmp_path_factory):
 def test_an_interrupted_sweep_stops_at_once_and_keeps_its_finished_cells(interrupted):
     state, _, _, _ = interrupted
     assert state["rc"] == 130, state["err"]
-    assert state["err"].strip().splitlines()[-1] == \
-        "ctbench: interrupted (SIGINT); partial outputs were removed, finished ones kept"
+    assert (
+        state["err"].strip().splitlines()[-1]
+        == "ctbench: interrupted (SIGINT); partial outputs were removed, finished ones kept"
+    )
     # the queued third cell was not run first (it had just started when the first cell finished)
     assert 1 <= len(state["finished"]) < 3, state
     assert state["stopped_after_s"] < 15, state["stopped_after_s"]
@@ -96,8 +105,13 @@ def test_one_and_two_workers_give_the_same_cell_byte_for_byte(interrupted):
     ids = [c.name for c in (ser / "cells").iterdir()]
     assert len(ids) == 1
     a, b = par / "cells" / ids[0], ser / "cells" / ids[0]
-    for rel in ("run/dataset/recording.bag", "run/dataset/truth/points.ply", "run/cloud/cloud.ply",
-                "run/cloud/trajectory.tum", "run/cloud/sync.json"):
+    for rel in (
+        "run/dataset/recording.bag",
+        "run/dataset/truth/points.ply",
+        "run/cloud/cloud.ply",
+        "run/cloud/trajectory.tum",
+        "run/cloud/sync.json",
+    ):
         assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
 
     def load(x, rel):  # the JSON with the sweep folder's own path taken out

@@ -22,10 +22,13 @@ def _Ry(a):
     return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])
 
 
-@pytest.mark.parametrize("q_deg, xyz", [
-    ((0, 0, 0, 0, 0, 0), (1.768, 0.0, 0.640)),
-    ((0, -90, 90, 0, 90, 0), (0.930, 0.0, 1.162)),
-])
+@pytest.mark.parametrize(
+    "q_deg, xyz",
+    [
+        ((0, 0, 0, 0, 0, 0), (1.768, 0.0, 0.640)),
+        ((0, -90, 90, 0, 90, 0), (0.930, 0.0, 1.162)),
+    ],
+)
 def test_design_reference_configurations(kr16, q_deg, xyz):
     np.testing.assert_allclose(_tool0(kr16, q_deg)[:3, 3], xyz, atol=1e-4)
 
@@ -35,8 +38,7 @@ def test_flange_convention_at_zero(kr16):
     np.testing.assert_allclose(kr16.fk(np.zeros(6))[:3, :3], np.eye(3), atol=1e-12)
     # tool0 z is the flange x (out of the wrist)
     T = _tool0(kr16, (10, -40, 60, 20, 30, 40))
-    np.testing.assert_allclose(T[:3, 2], kr16.fk(np.radians((10, -40, 60, 20, 30, 40)))[:3, 0],
-                               atol=1e-12)
+    np.testing.assert_allclose(T[:3, 2], kr16.fk(np.radians((10, -40, 60, 20, 30, 40)))[:3, 0], atol=1e-12)
 
 
 def _dh(theta, d, a, alpha):
@@ -85,8 +87,7 @@ def test_fk_matches_independent_dh_model(kr16):
 def test_vectorised_fk_and_links_match_pinocchio(name):
     arm = load_arm(name)
     rng = np.random.default_rng(3)
-    q = rng.uniform(np.maximum(arm.lower_rad, -4), np.minimum(arm.upper_rad, 4),
-                    size=(60, arm.n_joints))
+    q = rng.uniform(np.maximum(arm.lower_rad, -4), np.minimum(arm.upper_rad, 4), size=(60, arm.n_joints))
     T = arm.fk(q)
     L = arm.fk_links(q)
     assert T.shape == (60, 4, 4) and L.shape == (60, len(arm.link_names), 4, 4)

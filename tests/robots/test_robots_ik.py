@@ -9,14 +9,12 @@ from robots.ik import check_joint_trajectory, ik_pose, pose_error, solve_path
 
 def _rz(a):
     c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1),
-                     np.stack([z, z, o], -1)], -2)
+    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
 def _rx(a):
     c, s, z, o = np.cos(a), np.sin(a), np.zeros_like(a), np.ones_like(a)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1),
-                     np.stack([z, s, c], -1)], -2)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
 
 
 def _ry(a):
@@ -24,8 +22,7 @@ def _ry(a):
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def circle_path(M, radius=1.2, height=1.0, heading_deg=(-60, 60), roll_deg=(-240, 240),
-                pitch_deg=0.0):
+def circle_path(M, radius=1.2, height=1.0, heading_deg=(-60, 60), roll_deg=(-240, 240), pitch_deg=0.0):
     """Circle-like path: horizontal arc around the base, roll axis radially outward (pitched
     by pitch_deg, negative = down), the wrist rolling from roll_deg[0] to roll_deg[1] and back
     (a 480 deg roll by default)."""
@@ -84,16 +81,18 @@ def test_seed_at_home_selects_the_turn_of_a6(kr16):
     q = solve_path(kr16, T, kr16.home_q_rad)
     assert np.all(q[:, 4] > 0)
     _check_round_trip(kr16, T, q)
-    np.testing.assert_allclose(np.degrees([q[:, 5].min(), q[:, 5].max()]), (-240, 240),
-                               atol=0.5)
+    np.testing.assert_allclose(np.degrees([q[:, 5].min(), q[:, 5].max()]), (-240, 240), atol=0.5)
 
 
 def test_roll_beyond_a6_range_is_reported(kr16):
     T = circle_path(3000, roll_deg=(-400, 400))
     seed = kr16.home_q_rad.copy()
     seed[0], seed[5] = np.radians(60.0), np.radians(400.0)
-    with pytest.raises(RobotError, match=r"program unreachable: joint_a6 reaches -?4\d\d\.\d deg "
-                                         r"at t=\d+\.\d+ s \(sample \d+\), limit ±350 deg"):
+    with pytest.raises(
+        RobotError,
+        match=r"program unreachable: joint_a6 reaches -?4\d\d\.\d deg "
+        r"at t=\d+\.\d+ s \(sample \d+\), limit ±350 deg",
+    ):
         solve_path(kr16, T, seed, np.arange(3000) * 0.004)
 
 
@@ -102,8 +101,11 @@ def test_too_fast_program_is_reported(kr16):
     T = circle_path(M)  # 960 deg of roll ...
     seed = kr16.home_q_rad.copy()
     seed[0], seed[5] = np.radians(60.0), np.radians(240.0)
-    with pytest.raises(RobotError, match=r"program too fast: joint_a6 needs \d+\.\d deg/s at "
-                                         r"t=.* \(sample \d+\), limit 615 deg/s"):
+    with pytest.raises(
+        RobotError,
+        match=r"program too fast: joint_a6 needs \d+\.\d deg/s at "
+        r"t=.* \(sample \d+\), limit 615 deg/s",
+    ):
         solve_path(kr16, T, seed, np.linspace(0.0, 1.0, M))  # ... in 1 s
     q = solve_path(kr16, T, seed, np.linspace(0.0, 4.0, M))  # 240 deg/s is fine
     assert q.shape == (M, 6)
@@ -111,8 +113,11 @@ def test_too_fast_program_is_reported(kr16):
 
 def test_unreachable_pose_is_reported(kr16):
     T = circle_path(500, radius=3.0)
-    with pytest.raises(RobotError, match=r"pose at sample 0 \(t=0\.000 s\) not reachable by arm "
-                                         r"kr16: residual \d.* m"):
+    with pytest.raises(
+        RobotError,
+        match=r"pose at sample 0 \(t=0\.000 s\) not reachable by arm "
+        r"kr16: residual \d.* m",
+    ):
         solve_path(kr16, T, kr16.home_q_rad, np.arange(500) * 0.004)
     # reachable start, then the arc leaves the workspace
     T = np.concatenate([circle_path(200, radius=1.2), circle_path(200, radius=2.5)])
@@ -128,13 +133,19 @@ def test_check_joint_trajectory_messages(kr16):
     q = np.tile(kr16.home_q_rad, (M, 1))
     assert check_joint_trajectory(kr16, stamps, q) == pytest.approx(np.zeros(6))
     q[40:, 1] = np.radians(36.0)  # a2 upper limit 35 deg; and a 36+90 deg jump -> speed
-    with pytest.raises(RobotError, match=r"joint_a2 reaches 36\.0 deg at t=10\.480 s "
-                                         r"\(sample 40\), limit -155\.\.35 deg"):
+    with pytest.raises(
+        RobotError,
+        match=r"joint_a2 reaches 36\.0 deg at t=10\.480 s "
+        r"\(sample 40\), limit -155\.\.35 deg",
+    ):
         check_joint_trajectory(kr16, stamps, q)
     q = np.tile(kr16.home_q_rad, (M, 1))
     q[70:, 0] = np.radians(2.0)  # 2 deg in 12 ms = 167 deg/s > 156
-    with pytest.raises(RobotError, match=r"joint_a1 needs 166\.7 deg/s at t=10\.840 s "
-                                         r"\(sample 70\), limit 156 deg/s"):
+    with pytest.raises(
+        RobotError,
+        match=r"joint_a1 needs 166\.7 deg/s at t=10\.840 s "
+        r"\(sample 70\), limit 156 deg/s",
+    ):
         check_joint_trajectory(kr16, stamps, q)
     assert check_joint_trajectory(kr16, None, q) is None
     with pytest.raises(RobotError, match="not strictly increasing"):

@@ -75,9 +75,13 @@ def test_masses_and_inertias_are_those_of_the_primitives(root):
         m = float(inert.find("mass").get("value"))
         total += m
         i = inert.find("inertia")
-        I = np.array([[float(i.get("ixx")), float(i.get("ixy")), float(i.get("ixz"))],
-                      [float(i.get("ixy")), float(i.get("iyy")), float(i.get("iyz"))],
-                      [float(i.get("ixz")), float(i.get("iyz")), float(i.get("izz"))]])
+        I = np.array(
+            [
+                [float(i.get("ixx")), float(i.get("ixy")), float(i.get("ixz"))],
+                [float(i.get("ixy")), float(i.get("iyy")), float(i.get("iyz"))],
+                [float(i.get("ixz")), float(i.get("iyz")), float(i.get("izz"))],
+            ]
+        )
         assert np.all(np.linalg.eigvalsh(I) > 0)
         col = link.find("collision")
         if col is None:  # flange, tool0: token frames
@@ -88,8 +92,9 @@ def test_masses_and_inertias_are_those_of_the_primitives(root):
         assert (vg.tag, vg.attrib) == (cg.tag, cg.attrib)
         assert vis.find("origin").attrib == col.find("origin").attrib
         # the inertial sits at the primitive's centre, tensor in link axes = R I_prim R^T
-        np.testing.assert_allclose(_vec(inert.find("origin").get("xyz")),
-                                   _vec(col.find("origin").get("xyz")), atol=1e-12)
+        np.testing.assert_allclose(
+            _vec(inert.find("origin").get("xyz")), _vec(col.find("origin").get("xyz")), atol=1e-12
+        )
         R = _rpy(*_vec(col.find("origin").get("rpy")))
         expected = R @ _primitive_inertia(col.find("geometry"), m) @ R.T
         np.testing.assert_allclose(I, expected, rtol=1e-4, atol=1e-9)

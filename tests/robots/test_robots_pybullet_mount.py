@@ -13,10 +13,12 @@ def test_pybullet_flange_link_matches_fk(name):
     arm = load_arm(name)
     cid = pb.connect(pb.DIRECT)
     try:
-        body = pb.loadURDF(str(arm.pybullet_urdf()), useFixedBase=True,
-                           flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
-        info = [pb.getJointInfo(body, j, physicsClientId=cid)
-                for j in range(pb.getNumJoints(body, physicsClientId=cid))]
+        body = pb.loadURDF(
+            str(arm.pybullet_urdf()), useFixedBase=True, flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid
+        )
+        info = [
+            pb.getJointInfo(body, j, physicsClientId=cid) for j in range(pb.getNumJoints(body, physicsClientId=cid))
+        ]
         joint_idx = {i[1].decode(): i[0] for i in info}
         link_idx = {i[12].decode(): i[0] for i in info}
         idx = [joint_idx[n] for n in arm.joint_names]
@@ -29,8 +31,7 @@ def test_pybullet_flange_link_matches_fk(name):
             q = rng.uniform(np.maximum(arm.lower_rad, -3), np.minimum(arm.upper_rad, 3))
             for j, v in zip(idx, q):
                 pb.resetJointState(body, j, float(v), physicsClientId=cid)
-            st = pb.getLinkState(body, flange, computeForwardKinematics=True,
-                                 physicsClientId=cid)
+            st = pb.getLinkState(body, flange, computeForwardKinematics=True, physicsClientId=cid)
             R = np.array(pb.getMatrixFromQuaternion(st[5])).reshape(3, 3)
             T = arm.fk(q)
             np.testing.assert_allclose(st[4], T[:3, 3], atol=1e-5)  # pybullet reports floats

@@ -19,8 +19,12 @@ def lab(request) -> Scene:
 
 
 def _bytes(s: Scene) -> bytes:
-    return (np.ascontiguousarray(s.mesh.vertices).tobytes() + np.ascontiguousarray(s.mesh.faces).tobytes()
-            + s.reflectance.tobytes() + s.labels.tobytes())
+    return (
+        np.ascontiguousarray(s.mesh.vertices).tobytes()
+        + np.ascontiguousarray(s.mesh.faces).tobytes()
+        + s.reflectance.tobytes()
+        + s.labels.tobytes()
+    )
 
 
 def test_same_seed_same_bytes_other_seed_other_room():

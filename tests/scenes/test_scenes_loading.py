@@ -11,7 +11,9 @@ from scenes import SceneError, laboratory, load_mesh, load_scene
 
 def _two_boxes() -> trimesh.Trimesh:
     a = trimesh.creation.box(extents=(1.0, 2.0, 0.5))
-    b = trimesh.creation.box(extents=(0.3, 0.3, 3.0), transform=trimesh.transformations.translation_matrix([4.0, -1.0, 1.5]))
+    b = trimesh.creation.box(
+        extents=(0.3, 0.3, 3.0), transform=trimesh.transformations.translation_matrix([4.0, -1.0, 1.5])
+    )
     return trimesh.util.concatenate([a, b])
 
 

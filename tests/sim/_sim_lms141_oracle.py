@@ -48,10 +48,10 @@ def distance_to_mesh(p: np.ndarray, triangles: np.ndarray, chunk: int = 64) -> n
     out = np.empty(len(p))
     F = len(triangles)
     for s in range(0, len(p), chunk):
-        pp = p[s:s + chunk]
+        pp = p[s : s + chunk]
         k = len(pp)
         d = point_triangle_distance(np.repeat(pp, F, axis=0), np.tile(triangles, (k, 1, 1)))
-        out[s:s + chunk] = d.reshape(k, F).min(axis=1)
+        out[s : s + chunk] = d.reshape(k, F).min(axis=1)
     return out
 
 
@@ -63,7 +63,7 @@ def first_hit_bruteforce(o: np.ndarray, d: np.ndarray, triangles: np.ndarray, ma
     e1, e2 = triangles[:, 1] - v0, triangles[:, 2] - v0
     out = np.full(len(o), np.inf)
     for i in range(0, len(o), 32):
-        oo, dd = o[i:i + 32, None, :], d[i:i + 32, None, :]
+        oo, dd = o[i : i + 32, None, :], d[i : i + 32, None, :]
         pvec = np.cross(dd, e2[None])
         det = np.einsum("rfj,fj->rf", pvec, e1)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -74,5 +74,5 @@ def first_hit_bruteforce(o: np.ndarray, d: np.ndarray, triangles: np.ndarray, ma
             v = np.einsum("rfj,rfj->rf", np.broadcast_to(dd, qvec.shape), qvec) * inv
             t = np.einsum("rfj,fj->rf", qvec, e2) * inv
         ok = (np.abs(det) > 1e-15) & (u >= margin) & (v >= margin) & (u + v <= 1 - margin) & (t > 0)
-        out[i:i + 32] = np.where(ok, t, np.inf).min(axis=1)
+        out[i : i + 32] = np.where(ok, t, np.inf).min(axis=1)
     return out

@@ -287,11 +287,13 @@ def test_intensity_from_reflectance_incidence_and_range():
 
 def _edge_scene(back_m: float) -> Scene:
     """A 0.6 m wide plate at 3 m in front of a wider plate at ``back_m``, inside a closed box."""
-    return _scene([
-        (_box([3.0, -0.3, -1], [3.05, 0.3, 1]), 1.0),
-        (_box([back_m, -2.0, -1], [back_m + 0.05, 2.0, 1]), 0.4),
-        (_box([-8, -8, -8], [8, 8, 8]), 1.0),
-    ])
+    return _scene(
+        [
+            (_box([3.0, -0.3, -1], [3.05, 0.3, 1]), 1.0),
+            (_box([back_m, -2.0, -1], [back_m + 0.05, 2.0, 1]), 0.4),
+            (_box([-8, -8, -8], [8, 8, 8]), 1.0),
+        ]
+    )
 
 
 def _neighbour_ranges(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

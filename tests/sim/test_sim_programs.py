@@ -39,7 +39,8 @@ def test_standstills_do_not_move_and_the_motion_does(name):
     assert np.allclose(T[end], T[end][-1], atol=1e-12)
     mid = ~still
     step = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1) + se3.rotation_angle(
-        np.einsum("kji,kjl->kil", T[:-1, :3, :3], T[1:, :3, :3]))
+        np.einsum("kji,kjl->kil", T[:-1, :3, :3], T[1:, :3, :3])
+    )
     # inside the motion, something moves at every sample except at instantaneous reversals
     assert np.mean(step[mid[1:]] > 1e-9) > 0.99
 
@@ -64,6 +65,7 @@ def test_circle_geometry_rolls_four_times_480_deg_on_a_horizontal_arc():
     x = R[:, :, 0]
     heading = np.arctan2(x[:, 1], x[:, 0])
     from sim.programs import flange_rotation
+
     R0 = flange_rotation(heading, np.radians(prog.tool_pitch_deg), np.zeros(len(R)))
     rel = np.einsum("kji,kjl->kil", R0, R)
     roll = np.unwrap(np.arctan2(rel[:, 2, 1], rel[:, 1, 1]))
@@ -80,6 +82,7 @@ def test_multiline_raises_20_cm_per_line_and_x_turns_90_deg():
     z = xp.T_base_flange[:, 2, 3]
     assert np.ptp(z) < 1e-12  # no height change
     from sim.programs import flange_rotation
+
     prog = program_from_name("x")
     R0 = flange_rotation(np.zeros(len(z)), np.radians(prog.tool_pitch_deg), np.zeros(len(z)))
     rel = np.einsum("kji,kjl->kil", R0, xp.T_base_flange[:, :3, :3])
@@ -87,6 +90,7 @@ def test_multiline_raises_20_cm_per_line_and_x_turns_90_deg():
     # segments alternate between 90 + 45 and 90 - 45 deg: a 90 deg turn before each next one
     assert roll[0] == pytest.approx(135.0) and roll[-1] == pytest.approx(45.0)
     assert set(np.round(roll).astype(int)) >= {45, 135}
+
 
 def test_smooth_progress_is_monotone_and_hits_the_ends():
     t = np.linspace(-1, 11, 5001)

@@ -64,7 +64,7 @@ def test_each_beam_is_cast_from_the_pose_at_its_own_time(noise_free):
     assert np.max(np.linalg.norm(v - d_own, axis=1)) < 1e-9
     # ... and not the first beam's pose: the wrist rolled in between (fast at time scale 0.05)
     ang = np.degrees(np.arccos(np.clip(np.einsum("pi,pi->p", d_own, d_first), -1, 1)))
-    assert np.median(ang[len(ang) // 4: 3 * len(ang) // 4]) > 0.5
+    assert np.median(ang[len(ang) // 4 : 3 * len(ang) // 4]) > 0.5
     # the truth trajectory holds the pose of the first beam
     assert np.allclose(data.truth_trajectory.T_world_sensor, data.track.poses(data.t_first_s), atol=1e-12)
 
@@ -89,7 +89,9 @@ def test_the_truth_flags_every_beam_a_mixed_pixel_moved_beyond_the_noise_and_cou
     write_dataset(data, tmp_path / "ds")
     cols = read_ply(tmp_path / "ds" / "truth" / "points.ply")
     assert cols["mixed"].dtype == np.uint8 and np.array_equal(cols["mixed"].astype(bool), flagged)
-    xyz, prof, beam = read_truth_points(tmp_path / "ds" / "truth" / "points.ply")  # the xyz/profile/beam reader reads it too
+    xyz, prof, beam = read_truth_points(
+        tmp_path / "ds" / "truth" / "points.ply"
+    )  # the xyz/profile/beam reader reads it too
     assert np.array_equal(xyz, data.truth_points_m) and np.array_equal(prof, n) and np.array_equal(beam, b)
     # without noise nothing is mixed or dropped
     clean = run_simulation(build_sim_config("x", time_scale=0.05, noise="none"))
@@ -175,29 +177,45 @@ def test_calibration_error_moves_the_true_mount_but_the_recording_keeps_the_nomi
     nominal = np.asarray(data.meta["T_flange_sensor"])
     true = np.asarray(data.meta["truth"]["T_flange_sensor"])
     assert np.allclose(nominal, default_T_flange_sensor())
-    assert np.allclose(np.linalg.inv(nominal) @ true,
-                       [[np.cos(np.radians(2)), -np.sin(np.radians(2)), 0, 0.01],
-                        [np.sin(np.radians(2)), np.cos(np.radians(2)), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], atol=1e-12)
+    assert np.allclose(
+        np.linalg.inv(nominal) @ true,
+        [
+            [np.cos(np.radians(2)), -np.sin(np.radians(2)), 0, 0.01],
+            [np.sin(np.radians(2)), np.cos(np.radians(2)), 0, 0],
+            [0, 0, 1, 0],
+            [0, 0, 0, 1],
+        ],
+        atol=1e-12,
+    )
 
 
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "eval", *args], capture_output=True, text=True, cwd=cwd or ROOT)
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--program", "spiral"], "unknown program 'spiral'"),
-    (["--program", "x", "--scene", "/nonexistent/room.obj"], "room.obj"),
-    (["--program", "circle", "--param", "radius_m=2.6"], "not reachable"),
-    (["--program", "x", "--time-scale", "0"], "time-scale"),
-    (["--program", "x", "--time-scale", "-1"], "time-scale"),
-    (["--program", "x", "--calib-error", "1,2,3"], "--calib-error"),
-    (["--program", "x", "--calib-error", "a,b,c,d,e,f"], "--calib-error"),
-    (["--program", "x", "--param", "radius_m=1.0"], "radius_m"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--program", "spiral"], "unknown program 'spiral'"),
+        (["--program", "x", "--scene", "/nonexistent/room.obj"], "room.obj"),
+        (["--program", "circle", "--param", "radius_m=2.6"], "not reachable"),
+        (["--program", "x", "--time-scale", "0"], "time-scale"),
+        (["--program", "x", "--time-scale", "-1"], "time-scale"),
+        (["--program", "x", "--calib-error", "1,2,3"], "--calib-error"),
+        (["--program", "x", "--calib-error", "a,b,c,d,e,f"], "--calib-error"),
+        (["--program", "x", "--param", "radius_m=1.0"], "radius_m"),
+    ],
+)
 def test_bad_input_is_one_clear_line_and_nothing_is_left_behind(tmp_path, args, message):
     out = tmp_path / "ds"
-    r = _cli("simulate", *args, "--out", str(out), "--time-scale" if "--time-scale" not in args else "--seed", "0.05"
-             if "--time-scale" not in args else "0")
+    r = _cli(
+        "simulate",
+        *args,
+        "--out",
+        str(out),
+        "--time-scale" if "--time-scale" not in args else "--seed",
+        "0.05" if "--time-scale" not in args else "0",
+    )
     assert r.returncode != 0
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "pybullet build time" not in ln]
     assert len(lines) == 1 and message in lines[0], r.stderr

@@ -255,22 +255,42 @@ def _header(seq, ns, frame):
 
 def _laser(seq, ns, r, it, a0, inc, dt):
     fl = struct.pack("<7f", a0, a0 + inc * (len(r) - 1), inc, dt, 0.02, 0.5, 40.0)
-    return (_header(seq, ns, "laser_link") + fl + _u32(len(r)) + r.astype("<f4").tobytes()
-            + _u32(len(it)) + it.astype("<f4").tobytes())
+    return (
+        _header(seq, ns, "laser_link")
+        + fl
+        + _u32(len(r))
+        + r.astype("<f4").tobytes()
+        + _u32(len(it))
+        + it.astype("<f4").tobytes()
+    )
 
 
 def _jointstate(seq, ns, names, q):
-    return (_header(seq, ns, "") + _u32(len(names)) + b"".join(_string(n) for n in names)
-            + _u32(len(q)) + np.asarray(q, "<f8").tobytes() + _u32(0) + _u32(0))
+    return (
+        _header(seq, ns, "")
+        + _u32(len(names))
+        + b"".join(_string(n) for n in names)
+        + _u32(len(q))
+        + np.asarray(q, "<f8").tobytes()
+        + _u32(0)
+        + _u32(0)
+    )
 
 
 def _minimal_bag(path, msgs, conns):
     """msgs: list of (conn_id, ns, bytes) in time order; conns: list of (topic, type, md5, def)."""
+
     def conn_rec(cid):
         topic, typ, md5, d = conns[cid]
-        data = b"".join(_field(k, v) for k, v in (
-            ("topic", topic.encode()), ("type", typ.encode()), ("md5sum", md5.encode()),
-            ("message_definition", d.encode())))
+        data = b"".join(
+            _field(k, v)
+            for k, v in (
+                ("topic", topic.encode()),
+                ("type", typ.encode()),
+                ("md5sum", md5.encode()),
+                ("message_definition", d.encode()),
+            )
+        )
         return _record([("op", b"\x07"), ("conn", _u32(cid)), ("topic", topic.encode())], data)
 
     chunk = b"".join(conn_rec(c) for c in range(len(conns)))
@@ -283,17 +303,30 @@ def _minimal_bag(path, msgs, conns):
     chunk_pos = len(magic) + head_len
     body = _record([("op", b"\x05"), ("compression", b"none"), ("size", _u32(len(chunk)))], chunk)
     for cid, items in index.items():
-        body += _record([("op", b"\x04"), ("ver", _u32(1)), ("conn", _u32(cid)), ("count", _u32(len(items)))],
-                        b"".join(_time(ns) + _u32(off) for ns, off in items))
+        body += _record(
+            [("op", b"\x04"), ("ver", _u32(1)), ("conn", _u32(cid)), ("count", _u32(len(items)))],
+            b"".join(_time(ns) + _u32(off) for ns, off in items),
+        )
     index_pos = chunk_pos + len(body)
     tail = b"".join(conn_rec(c) for c in range(len(conns)))
     times = [ns for _, ns, _ in msgs]
     tail += _record(
-        [("op", b"\x06"), ("ver", _u32(1)), ("chunk_pos", struct.pack("<Q", chunk_pos)),
-         ("start_time", _time(min(times))), ("end_time", _time(max(times))), ("count", _u32(len(conns)))],
-        b"".join(_u32(c) + _u32(len(index[c])) for c in range(len(conns))))
-    hfields = [("op", b"\x03"), ("index_pos", struct.pack("<Q", index_pos)), ("conn_count", _u32(len(conns))),
-               ("chunk_count", _u32(1))]
+        [
+            ("op", b"\x06"),
+            ("ver", _u32(1)),
+            ("chunk_pos", struct.pack("<Q", chunk_pos)),
+            ("start_time", _time(min(times))),
+            ("end_time", _time(max(times))),
+            ("count", _u32(len(conns))),
+        ],
+        b"".join(_u32(c) + _u32(len(index[c])) for c in range(len(conns))),
+    )
+    hfields = [
+        ("op", b"\x03"),
+        ("index_pos", struct.pack("<Q", index_pos)),
+        ("conn_count", _u32(len(conns))),
+        ("chunk_count", _u32(1)),
+    ]
     h = b"".join(_field(k, v) for k, v in hfields)
     pad = 4096 - 4 - len(h) - 4
     bag_header = struct.pack("<I", len(h)) + h + struct.pack("<I", pad) + b" " * pad
@@ -318,12 +351,15 @@ def test_independent_minimal_bag(tmp_path):
     msgs = [(0, ns, _laser(k, ns, r, it, a0, inc, dt)) for k, (ns, r, it) in enumerate(scans)]
     msgs += [(1, ns, _jointstate(k, ns, bag_names, q[perm])) for k, (ns, q) in enumerate(js)]
     msgs.sort(key=lambda m: m[1])
-    conns = [("/laser/scan", "sensor_msgs/LaserScan", LASER_MD5, LASER_DEF),
-             ("/joint_states", "sensor_msgs/JointState", JOINT_MD5, JOINT_DEF)]
+    conns = [
+        ("/laser/scan", "sensor_msgs/LaserScan", LASER_MD5, LASER_DEF),
+        ("/joint_states", "sensor_msgs/JointState", JOINT_MD5, JOINT_DEF),
+    ]
     _minimal_bag(tmp_path / "min.bag", msgs, conns)
 
-    rec = read_recording(tmp_path / "min.bag", scan_topic="/laser/scan", joint_topic="/joint_states",
-                         robot="kr16", T_flange_sensor=I4)
+    rec = read_recording(
+        tmp_path / "min.bag", scan_topic="/laser/scan", joint_topic="/joint_states", robot="kr16", T_flange_sensor=I4
+    )
     P = rec.profiles
     assert len(P) == n_scan and P.n_beams == B
     assert np.array_equal(P.stamps_s, np.array([ns // 10**9 + (ns % 10**9) * 1e-9 for ns, _, _ in scans]))
@@ -369,15 +405,28 @@ def _recorded_bag(path, P, J, record_offset_s=0.001):
             rt = int(round(rec_t[k] * 1e6)) * 1000
             if kind == 0:
                 s, n = stamps_to_sec_nsec(P.stamps_s[i])
-                m = b.LaserScan(header=b.header(i, s[0], n[0], "laser"), angle_min=float(P.angles_rad[0]),
-                                angle_max=float(P.angles_rad[-1]), angle_increment=float(P.angles_rad[1] - P.angles_rad[0]),
-                                time_increment=P.beam_dt_s, scan_time=0.02, range_min=0.5, range_max=40.0,
-                                ranges=P.ranges_m[i], intensities=P.intensities[i])
+                m = b.LaserScan(
+                    header=b.header(i, s[0], n[0], "laser"),
+                    angle_min=float(P.angles_rad[0]),
+                    angle_max=float(P.angles_rad[-1]),
+                    angle_increment=float(P.angles_rad[1] - P.angles_rad[0]),
+                    time_increment=P.beam_dt_s,
+                    scan_time=0.02,
+                    range_min=0.5,
+                    range_max=40.0,
+                    ranges=P.ranges_m[i],
+                    intensities=P.intensities[i],
+                )
                 w.write(cs, rt, b.serialize(m, "sensor_msgs/msg/LaserScan"))
             else:
                 s, n = stamps_to_sec_nsec(J.stamps_s[i])
-                m = b.JointState(header=b.header(i, s[0], n[0], ""), name=list(J.names), position=J.q_rad[i],
-                                 velocity=np.zeros(0), effort=np.zeros(0))
+                m = b.JointState(
+                    header=b.header(i, s[0], n[0], ""),
+                    name=list(J.names),
+                    position=J.q_rad[i],
+                    velocity=np.zeros(0),
+                    effort=np.zeros(0),
+                )
                 w.write(cj, rt, b.serialize(m, "sensor_msgs/msg/JointState"))
 
 
@@ -469,16 +518,31 @@ def _tf_bag(path, P, T, stamps, kind):
         LS = Ty["sensor_msgs/msg/LaserScan"]
         ps, pn = stamps_to_sec_nsec(P.stamps_s)
         for i in range(len(P)):
-            m = LS(header=Header(seq=i, stamp=Time(sec=int(ps[i]), nanosec=int(pn[i])), frame_id="laser"),
-                   angle_min=-1.0, angle_max=1.0, angle_increment=2.0 / (P.n_beams - 1), time_increment=1e-5,
-                   scan_time=0.02, range_min=0.5, range_max=40.0, ranges=P.ranges_m[i], intensities=P.intensities[i])
+            m = LS(
+                header=Header(seq=i, stamp=Time(sec=int(ps[i]), nanosec=int(pn[i])), frame_id="laser"),
+                angle_min=-1.0,
+                angle_max=1.0,
+                angle_increment=2.0 / (P.n_beams - 1),
+                time_increment=1e-5,
+                scan_time=0.02,
+                range_min=0.5,
+                range_max=40.0,
+                ranges=P.ranges_m[i],
+                intensities=P.intensities[i],
+            )
             w.write(cs, int(ps[i]) * 10**9 + int(pn[i]), ts.serialize_ros1(m, "sensor_msgs/msg/LaserScan"))
         for i in range(len(stamps)):
+
             def tr(parent, child, k=i):
-                return TrS(header=Header(seq=k, stamp=Time(sec=int(sec[k]), nanosec=int(nsec[k])), frame_id=parent),
-                           child_frame_id=child,
-                           transform=Tr(translation=V3(x=T[k, 0, 3], y=T[k, 1, 3], z=T[k, 2, 3]),
-                                        rotation=Q(x=q[k, 0], y=q[k, 1], z=q[k, 2], w=q[k, 3])))
+                return TrS(
+                    header=Header(seq=k, stamp=Time(sec=int(sec[k]), nanosec=int(nsec[k])), frame_id=parent),
+                    child_frame_id=child,
+                    transform=Tr(
+                        translation=V3(x=T[k, 0, 3], y=T[k, 1, 3], z=T[k, 2, 3]),
+                        rotation=Q(x=q[k, 0], y=q[k, 1], z=q[k, 2], w=q[k, 3]),
+                    ),
+                )
+
             ns = int(sec[i]) * 10**9 + int(nsec[i])
             if kind == "tf":
                 msg = Ty["tf2_msgs/msg/TFMessage"](transforms=[tr("world", "base_link"), tr("/base_link", "flange")])
@@ -497,7 +561,10 @@ def test_tf_and_transform_stamped(tmp_path, kind):
     assert np.array_equal(rec.poses.stamps_s, PS.stamps_s)
     assert np.abs(rec.poses.T_base_flange - PS.T_base_flange).max() < 1e-12
     if kind == "tf":
-        with pytest.raises(InputError, match=r"no transform from 'base_link' to 'tool0' \(frame pairs seen: base_link->flange, world->base_link\)"):
+        with pytest.raises(
+            InputError,
+            match=r"no transform from 'base_link' to 'tool0' \(frame pairs seen: base_link->flange, world->base_link\)",
+        ):
             read_recording(tmp_path / "tf.bag", tf_frames=("base_link", "tool0"), robot="kr16", T_flange_sensor=I4)
         with pytest.raises(InputError, match=r"'/tf' is tf2_msgs/msg/TFMessage; give the \(parent, child\) frames"):
             read_recording(tmp_path / "tf.bag", pose_topic="/tf", robot="kr16", T_flange_sensor=I4)
@@ -525,7 +592,9 @@ def test_not_a_bag(tmp_path):
 
 def test_wrong_suffix(tmp_path, bag1):
     (tmp_path / "rec.dat").write_bytes(bag1.read_bytes())
-    with pytest.raises(InputError, match=r"rec\.dat: the content is a ros1 bag but the name ends in '\.dat'; rename it to \*\.bag"):
+    with pytest.raises(
+        InputError, match=r"rec\.dat: the content is a ros1 bag but the name ends in '\.dat'; rename it to \*\.bag"
+    ):
         read_recording(tmp_path / "rec.dat")
 
 
@@ -541,7 +610,7 @@ def test_unclosed_bag(tmp_path, bag1):
     data = bytearray(bag1.read_bytes())
     # a recorder killed before closing leaves index_pos = 0 in the bag header
     i = data.index(b"index_pos=") + len(b"index_pos=")
-    data[i:i + 8] = b"\x00" * 8
+    data[i : i + 8] = b"\x00" * 8
     (tmp_path / "u.bag").write_bytes(bytes(data))
     with pytest.raises(InputError, match=r"truncated or not closed properly \(Bag is not indexed"):
         read_recording(tmp_path / "u.bag", robot="kr16", T_flange_sensor=I4)
@@ -558,20 +627,35 @@ def test_empty_bag(tmp_path):
 
 
 def test_missing_topic_lists_existing(bag1):
-    with pytest.raises(InputError, match=(
+    with pytest.raises(
+        InputError,
+        match=(
             r"no topic '/laser' \(laser\); the bag has: /rsi/joint_states \(sensor_msgs/msg/JointState\), "
-            r"/rsi/tool_pose \(geometry_msgs/msg/PoseStamped\), /scan \(sensor_msgs/msg/LaserScan\)")):
+            r"/rsi/tool_pose \(geometry_msgs/msg/PoseStamped\), /scan \(sensor_msgs/msg/LaserScan\)"
+        ),
+    ):
         read_recording(bag1, scan_topic="/laser", robot="kr16", T_flange_sensor=I4)
-    with pytest.raises(InputError, match=r"no topic '/joint_states' \(arm\); .*for poses use the pose topic option \(e.g. /rsi/tool_pose\)"):
+    with pytest.raises(
+        InputError,
+        match=r"no topic '/joint_states' \(arm\); .*for poses use the pose topic option \(e.g. /rsi/tool_pose\)",
+    ):
         read_recording(bag1, joint_topic="/joint_states", robot="kr16", T_flange_sensor=I4)
 
 
 def test_wrong_message_type(bag1):
-    with pytest.raises(InputError, match=r"topic '/rsi/joint_states' has type sensor_msgs/msg/JointState, expected sensor_msgs/msg/LaserScan"):
+    with pytest.raises(
+        InputError,
+        match=r"topic '/rsi/joint_states' has type sensor_msgs/msg/JointState, expected sensor_msgs/msg/LaserScan",
+    ):
         read_recording(bag1, scan_topic="/rsi/joint_states", robot="kr16", T_flange_sensor=I4)
-    with pytest.raises(InputError, match=r"topic '/rsi/tool_pose' has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/JointState"):
+    with pytest.raises(
+        InputError,
+        match=r"topic '/rsi/tool_pose' has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/JointState",
+    ):
         read_recording(bag1, joint_topic="/rsi/tool_pose", robot="kr16", T_flange_sensor=I4)
-    with pytest.raises(InputError, match=r"topic '/scan' has type sensor_msgs/msg/LaserScan, expected geometry_msgs/msg/PoseStamped or"):
+    with pytest.raises(
+        InputError, match=r"topic '/scan' has type sensor_msgs/msg/LaserScan, expected geometry_msgs/msg/PoseStamped or"
+    ):
         read_recording(bag1, pose_topic="/scan", scan_topic="/scan", robot="kr16", T_flange_sensor=I4)
 
 
@@ -579,9 +663,13 @@ def test_joint_names_do_not_match(tmp_path):
     J0 = joints(10)
     J = JointStream(J0.stamps_s, J0.q_rad, ("j1", "j2", "j3", "j4", "j5", "j6"))
     write_ros1_bag(tmp_path / "n.bag", profiles(5, B=10), J, None)
-    with pytest.raises(InputError, match=(
+    with pytest.raises(
+        InputError,
+        match=(
             r"'/rsi/joint_states': JointState names \['j1', 'j2', 'j3', 'j4', 'j5', 'j6'\] do not match the joints "
-            r"of arm 'kr16' \['joint_a1', 'joint_a2', 'joint_a3', 'joint_a4', 'joint_a5', 'joint_a6'\]")):
+            r"of arm 'kr16' \['joint_a1', 'joint_a2', 'joint_a3', 'joint_a4', 'joint_a5', 'joint_a6'\]"
+        ),
+    ):
         read_recording(tmp_path / "n.bag", robot="kr16", T_flange_sensor=I4)
     # partly matching names: the message index is named
     J2 = JointStream(J0.stamps_s, J0.q_rad, ("joint_a1", "joint_a2", "joint_a3", "joint_a4", "joint_a5", "wrist"))
@@ -597,14 +685,30 @@ def test_profiles_of_varying_length(tmp_path):
         c = w.add_connection("/scan", "sensor_msgs/msg/LaserScan", typestore=ts)
         cj = w.add_connection("/rsi/joint_states", "sensor_msgs/msg/JointState", typestore=ts)
         for i, n in enumerate([10, 10, 11, 10]):
-            h = T["std_msgs/msg/Header"](seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=100 + i, nanosec=0), frame_id="laser")
-            m = T["sensor_msgs/msg/LaserScan"](header=h, angle_min=-1, angle_max=1, angle_increment=0.2, time_increment=1e-5,
-                                               scan_time=0.02, range_min=0.5, range_max=40, ranges=np.ones(n, np.float32),
-                                               intensities=np.ones(n, np.float32))
+            h = T["std_msgs/msg/Header"](
+                seq=i, stamp=T["builtin_interfaces/msg/Time"](sec=100 + i, nanosec=0), frame_id="laser"
+            )
+            m = T["sensor_msgs/msg/LaserScan"](
+                header=h,
+                angle_min=-1,
+                angle_max=1,
+                angle_increment=0.2,
+                time_increment=1e-5,
+                scan_time=0.02,
+                range_min=0.5,
+                range_max=40,
+                ranges=np.ones(n, np.float32),
+                intensities=np.ones(n, np.float32),
+            )
             w.write(c, (100 + i) * 10**9, ts.serialize_ros1(m, "sensor_msgs/msg/LaserScan"))
-            js = T["sensor_msgs/msg/JointState"](header=h, name=list(KR16), position=np.zeros(6), velocity=np.zeros(0), effort=np.zeros(0))
+            js = T["sensor_msgs/msg/JointState"](
+                header=h, name=list(KR16), position=np.zeros(6), velocity=np.zeros(0), effort=np.zeros(0)
+            )
             w.write(cj, (100 + i) * 10**9 + 1, ts.serialize_ros1(js, "sensor_msgs/msg/JointState"))
-    with pytest.raises(InputError, match=r"v\.bag: topic '/scan' message 2: 11 ranges but the earlier profiles have 10 \(profiles of varying length\)"):
+    with pytest.raises(
+        InputError,
+        match=r"v\.bag: topic '/scan' message 2: 11 ranges but the earlier profiles have 10 \(profiles of varying length\)",
+    ):
         read_recording(tmp_path / "v.bag", robot="kr16", T_flange_sensor=I4)
 
 
@@ -612,7 +716,9 @@ def test_stamps_unusable(tmp_path):
     P0 = profiles(10, B=5)
     P = Profiles(np.full(10, EPOCH), P0.ranges_m, P0.intensities, P0.angles_rad, P0.beam_dt_s)
     write_ros1_bag(tmp_path / "z.bag", P, joints(10), None)
-    with pytest.raises(InputError, match=r"'/scan': header stamps are not increasing \(9 of 10 messages out of order\)"):
+    with pytest.raises(
+        InputError, match=r"'/scan': header stamps are not increasing \(9 of 10 messages out of order\)"
+    ):
         read_recording(tmp_path / "z.bag", robot="kr16", T_flange_sensor=I4)
 
 
@@ -648,26 +754,39 @@ def _two_publisher_bag(path, P, J, *, frames=None, intensities=True):
         for t, kind, k in ev:
             s, n = stamps_to_sec_nsec(np.array([t]))
             frame = "laser" if frames is None or kind else frames[k % len(frames)]
-            h = T["std_msgs/msg/Header"](seq=k, stamp=T["builtin_interfaces/msg/Time"](sec=int(s[0]), nanosec=int(n[0])),
-                                         frame_id=frame)
+            h = T["std_msgs/msg/Header"](
+                seq=k, stamp=T["builtin_interfaces/msg/Time"](sec=int(s[0]), nanosec=int(n[0])), frame_id=frame
+            )
             rt = int(round(t * 1e6)) * 1000
             if kind == 0:
                 m = T["sensor_msgs/msg/LaserScan"](
-                    header=h, angle_min=float(P.angles_rad[0]), angle_max=float(P.angles_rad[-1]),
-                    angle_increment=float(P.angles_rad[1] - P.angles_rad[0]), time_increment=P.beam_dt_s, scan_time=0.02,
-                    range_min=0.5, range_max=40.0, ranges=P.ranges_m[k],
-                    intensities=P.intensities[k] if intensities else np.zeros(0, np.float32))
+                    header=h,
+                    angle_min=float(P.angles_rad[0]),
+                    angle_max=float(P.angles_rad[-1]),
+                    angle_increment=float(P.angles_rad[1] - P.angles_rad[0]),
+                    time_increment=P.beam_dt_s,
+                    scan_time=0.02,
+                    range_min=0.5,
+                    range_max=40.0,
+                    ranges=P.ranges_m[k],
+                    intensities=P.intensities[k] if intensities else np.zeros(0, np.float32),
+                )
                 w.write(c, rt, ts.serialize_ros1(m, "sensor_msgs/msg/LaserScan"))
             else:
                 gripper = k % 7 == 3
                 m = T["sensor_msgs/msg/JointState"](
-                    header=h, name=["finger"] if gripper else list(J.names),
-                    position=np.zeros(1) if gripper else J.q_rad[k], velocity=np.zeros(0), effort=np.zeros(0))
+                    header=h,
+                    name=["finger"] if gripper else list(J.names),
+                    position=np.zeros(1) if gripper else J.q_rad[k],
+                    velocity=np.zeros(0),
+                    effort=np.zeros(0),
+                )
                 w.write(cj, rt, ts.serialize_ros1(m, "sensor_msgs/msg/JointState"))
 
 
-@pytest.mark.parametrize("case", ["written", "recorded_with_repairs", "no_intensities", "two_publishers",
-                                  "varying_frame_id"])
+@pytest.mark.parametrize(
+    "case", ["written", "recorded_with_repairs", "no_intensities", "two_publishers", "varying_frame_id"]
+)
 def test_topic_decoding_equals_the_per_message_path(tmp_path, monkeypatch, streams, case):
     import slam.io.bag.read as rd
 
@@ -694,6 +813,7 @@ def test_topic_decoding_equals_the_per_message_path(tmp_path, monkeypatch, strea
             out = fn(raws)
             decoded.append(out is not None)
             return out
+
         return wrapped
 
     monkeypatch.setattr(rd, "decode_scans", spy(rd.decode_scans))
@@ -701,8 +821,16 @@ def test_topic_decoding_equals_the_per_message_path(tmp_path, monkeypatch, strea
     fast = read_recording(path, robot="kr16", T_flange_sensor=I4)
     # the topics that share one layout were decoded at once, the others message by message
     # (the joint topics of _two_publisher_bag hold a gripper's messages too: another layout)
-    assert decoded == {"written": [True, True], "recorded_with_repairs": [True, True], "no_intensities": [True, False],
-                       "two_publishers": [True, False], "varying_frame_id": [False, False]}[case]
+    assert (
+        decoded
+        == {
+            "written": [True, True],
+            "recorded_with_repairs": [True, True],
+            "no_intensities": [True, False],
+            "two_publishers": [True, False],
+            "varying_frame_id": [False, False],
+        }[case]
+    )
     monkeypatch.setattr(rd, "_batchable", lambda *a: False)
     slow = read_recording(path, robot="kr16", T_flange_sensor=I4)
     _same_recording(fast, slow)
@@ -720,20 +848,45 @@ def test_topic_decoding_of_raw_messages():
 
     b = MessageBuilder(1)
     r = np.array([[1.5, np.nan, 3.25], [2.0, 0.75, 39.5]], np.float32)
-    raws = [b.serialize(b.LaserScan(header=b.header(k, 100 + k, 5 * k, "scanner"), angle_min=-0.5, angle_max=0.5,
-                                    angle_increment=0.5, time_increment=1e-4, scan_time=0.02, range_min=0.1,
-                                    range_max=30.0, ranges=r[k], intensities=np.array([7, 8, 9], np.float32) * k),
-                        "sensor_msgs/msg/LaserScan") for k in range(2)]
+    raws = [
+        b.serialize(
+            b.LaserScan(
+                header=b.header(k, 100 + k, 5 * k, "scanner"),
+                angle_min=-0.5,
+                angle_max=0.5,
+                angle_increment=0.5,
+                time_increment=1e-4,
+                scan_time=0.02,
+                range_min=0.1,
+                range_max=30.0,
+                ranges=r[k],
+                intensities=np.array([7, 8, 9], np.float32) * k,
+            ),
+            "sensor_msgs/msg/LaserScan",
+        )
+        for k in range(2)
+    ]
     s = decode_scans(raws)
     assert s.frame_id == "scanner" and s.sec.tolist() == [100, 101] and s.nsec.tolist() == [0, 5]
     assert np.array_equal(s.ranges, r, equal_nan=True) and s.intensities[1].tolist() == [7, 8, 9]
     assert np.array_equal(s.params, np.float32([[-0.5, 0.5, 1e-4, 0.1, 30.0]] * 2).astype(float))
     assert decode_scans(raws[:1] + [raws[1][:-4]]) is None  # a shorter message: another layout
     q = np.arange(12.0).reshape(2, 6)
-    jr = [b.serialize(b.JointState(header=b.header(k, 7, k, ""), name=list(KR16), position=q[k], velocity=np.zeros(0),
-                                   effort=np.ones(2)), "sensor_msgs/msg/JointState") for k in range(2)]
+    jr = [
+        b.serialize(
+            b.JointState(
+                header=b.header(k, 7, k, ""), name=list(KR16), position=q[k], velocity=np.zeros(0), effort=np.ones(2)
+            ),
+            "sensor_msgs/msg/JointState",
+        )
+        for k in range(2)
+    ]
     j = decode_joints(jr)
     assert j.names == KR16 and np.array_equal(j.position, q) and j.nsec.tolist() == [0, 1]
-    other = b.serialize(b.JointState(header=b.header(2, 7, 2, ""), name=list(KR16[::-1]), position=q[0],
-                                     velocity=np.zeros(0), effort=np.ones(2)), "sensor_msgs/msg/JointState")
+    other = b.serialize(
+        b.JointState(
+            header=b.header(2, 7, 2, ""), name=list(KR16[::-1]), position=q[0], velocity=np.zeros(0), effort=np.ones(2)
+        ),
+        "sensor_msgs/msg/JointState",
+    )
     assert decode_joints(jr + [other]) is None  # same size, other names

@@ -21,8 +21,10 @@ def test_round_trip(tmp_path, name):
 
 def test_hand_written_yaml_with_exponents(tmp_path):
     p = tmp_path / "h.yaml"
-    p.write_text("# mount\nrobot: kr16\nT_flange_sensor:\n  - [1, 0, 0, 1e-3]\n  - [0, 1, 0, 0]\n"
-                 "  - [0, 0, 1, 0.05]\n  - [0, 0, 0, 1]\n")
+    p.write_text(
+        "# mount\nrobot: kr16\nT_flange_sensor:\n  - [1, 0, 0, 1e-3]\n  - [0, 1, 0, 0]\n"
+        "  - [0, 0, 1, 0.05]\n  - [0, 0, 0, 1]\n"
+    )
     robot, T = read_calibration(p)
     assert robot == "kr16" and T[0, 3] == 1e-3 and T[2, 3] == 0.05
 
@@ -36,21 +38,30 @@ def _write(tmp_path, data, name="c.json"):
 I4 = np.eye(4).tolist()
 
 
-@pytest.mark.parametrize("data, match", [
-    ({"robot": "kr16", "T_flange_sensor": I4, "offset": 1}, r"unknown key\(s\) offset \(allowed: robot, T_flange_sensor, time_offset_s"),
-    ({"robot": "kr16"}, r"missing key\(s\) T_flange_sensor"),
-    ({"robot": "kr16", "T_flange_sensor": np.eye(3).tolist()}, r"must be a 4x4 matrix"),
-    ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, 0]] * 3 + [[0, 0, 0]]}, r"must be a 4x4 matrix"),
-    ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, "a"]] + I4[1:]}, r"T_flange_sensor\[0\]\[3\] = 'a' is not a finite number"),
-    ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, True]] + I4[1:]}, r"is not a finite number"),
-    ({"robot": "kr16", "T_flange_sensor": (2 * np.eye(4)).tolist()}, r"last row|not a rigid transform"),
-    ({"robot": "kr16", "T_flange_sensor": [[1, 0.1, 0, 0]] + I4[1:]}, r"not a rigid transform"),
-    ({"robot": "kr16", "T_flange_sensor": np.diag([1, 1, -1, 1.0]).tolist()}, r"det = -1"),
-    ({"robot": "kr16", "T_flange_sensor": I4[:3] + [[0, 0, 1, 1]]}, r"last row"),
-    ({"robot": 16, "T_flange_sensor": I4}, r"'robot' must be a non-empty string"),
-    ([1, 2], r"expected a mapping"),
-    ("{not json", r"not valid JSON"),
-])
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        (
+            {"robot": "kr16", "T_flange_sensor": I4, "offset": 1},
+            r"unknown key\(s\) offset \(allowed: robot, T_flange_sensor, time_offset_s",
+        ),
+        ({"robot": "kr16"}, r"missing key\(s\) T_flange_sensor"),
+        ({"robot": "kr16", "T_flange_sensor": np.eye(3).tolist()}, r"must be a 4x4 matrix"),
+        ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, 0]] * 3 + [[0, 0, 0]]}, r"must be a 4x4 matrix"),
+        (
+            {"robot": "kr16", "T_flange_sensor": [[1, 0, 0, "a"]] + I4[1:]},
+            r"T_flange_sensor\[0\]\[3\] = 'a' is not a finite number",
+        ),
+        ({"robot": "kr16", "T_flange_sensor": [[1, 0, 0, True]] + I4[1:]}, r"is not a finite number"),
+        ({"robot": "kr16", "T_flange_sensor": (2 * np.eye(4)).tolist()}, r"last row|not a rigid transform"),
+        ({"robot": "kr16", "T_flange_sensor": [[1, 0.1, 0, 0]] + I4[1:]}, r"not a rigid transform"),
+        ({"robot": "kr16", "T_flange_sensor": np.diag([1, 1, -1, 1.0]).tolist()}, r"det = -1"),
+        ({"robot": "kr16", "T_flange_sensor": I4[:3] + [[0, 0, 1, 1]]}, r"last row"),
+        ({"robot": 16, "T_flange_sensor": I4}, r"'robot' must be a non-empty string"),
+        ([1, 2], r"expected a mapping"),
+        ("{not json", r"not valid JSON"),
+    ],
+)
 def test_malformed(tmp_path, data, match):
     with pytest.raises(InputError, match=match):
         read_calibration(_write(tmp_path, data))

@@ -17,7 +17,9 @@ from slam.types import Trajectory
 
 from _slam_io_data import joints, poses, profiles, random_T
 
-_SETTINGS = dict(deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+_SETTINGS = dict(
+    deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
+)
 
 
 def FUZZ(test):
@@ -33,9 +35,16 @@ def _seeds():
     d = {}
     T = random_T(6, seed=3)
     d["tum"] = format_tum(Trajectory(1e9 + np.arange(6) * 0.1, T)).encode()
-    write_cloud(_TMP / "seed.ply", __import__("slam.types", fromlist=["PointCloud"]).PointCloud(
-        xyz_m=np.arange(18.0).reshape(6, 3), intensity=np.ones(6, np.float32), profile=np.arange(6),
-        beam=np.arange(6), stamp_s=np.arange(6.0)))
+    write_cloud(
+        _TMP / "seed.ply",
+        __import__("slam.types", fromlist=["PointCloud"]).PointCloud(
+            xyz_m=np.arange(18.0).reshape(6, 3),
+            intensity=np.ones(6, np.float32),
+            profile=np.arange(6),
+            beam=np.arange(6),
+            stamp_s=np.arange(6.0),
+        ),
+    )
     d["ply"] = (_TMP / "seed.ply").read_bytes()
     write_calibration(_TMP / "seed.yaml", "kr16", T[0])
     d["yaml"] = (_TMP / "seed.yaml").read_bytes()
@@ -69,7 +78,7 @@ def mutated(draw, kind):
         elif op == "insert":
             base[i:i] = draw(st.binary(min_size=1, max_size=8))
         elif op == "delete":
-            del base[i:i + draw(st.integers(1, 16))]
+            del base[i : i + draw(st.integers(1, 16))]
         else:
             j = draw(st.integers(i, min(len(base), i + 64)))
             base[i:i] = base[i:j]

@@ -84,9 +84,11 @@ def test_we_read_plyfile_output_identically(tmp_path, mode):
 
 def test_type_aliases_and_elements_before_vertex(tmp_path):
     n = 3
-    head = (b"ply\r\nformat binary_little_endian 1.0\r\ncomment made by hand\r\nobj_info x\r\n"
-            b"element camera 1\r\nproperty float32 fx\r\nproperty uint8 id\r\n"
-            b"element vertex 3\r\nproperty float64 x\r\nproperty int32 k\r\nproperty uint16 u\r\nend_header\r\n")
+    head = (
+        b"ply\r\nformat binary_little_endian 1.0\r\ncomment made by hand\r\nobj_info x\r\n"
+        b"element camera 1\r\nproperty float32 fx\r\nproperty uint8 id\r\n"
+        b"element vertex 3\r\nproperty float64 x\r\nproperty int32 k\r\nproperty uint16 u\r\nend_header\r\n"
+    )
     cam = np.array([(500.0, 7)], dtype=[("fx", "<f4"), ("id", "u1")]).tobytes()
     v = np.array([(1.5, -3, 9), (2.5, 4, 10), (3.5, 5, 11)], dtype=[("x", "<f8"), ("k", "<i4"), ("u", "<u2")])
     (tmp_path / "h.ply").write_bytes(head + cam + v.tobytes())
@@ -97,9 +99,17 @@ def test_type_aliases_and_elements_before_vertex(tmp_path):
 
 def test_cloudcompare_scalar_names_and_optional_intensity(tmp_path):
     c = _cloud(20)
-    write_ply(tmp_path / "cc.ply", {"x": c.xyz_m[:, 0], "y": c.xyz_m[:, 1], "z": c.xyz_m[:, 2],
-                                    "scalar_profile": c.profile.astype(np.float32),
-                                    "scalar_beam": c.beam.astype(np.float32), "scalar_time": c.stamp_s})
+    write_ply(
+        tmp_path / "cc.ply",
+        {
+            "x": c.xyz_m[:, 0],
+            "y": c.xyz_m[:, 1],
+            "z": c.xyz_m[:, 2],
+            "scalar_profile": c.profile.astype(np.float32),
+            "scalar_beam": c.beam.astype(np.float32),
+            "scalar_time": c.stamp_s,
+        },
+    )
     back = read_cloud(tmp_path / "cc.ply")
     assert np.array_equal(back.profile, c.profile) and np.all(back.intensity == 0)
 
@@ -120,9 +130,14 @@ def test_written_in_blocks_the_bytes_of_one_record_array(tmp_path, monkeypatch):
     rec = np.empty(1003, [(k, "<" + ("u1" if v.dtype == bool else v.dtype.str[1:])) for k, v in cols.items()])
     for k, v in cols.items():
         rec[k] = v
-    head = "ply\nformat binary_little_endian 1.0\nelement vertex 1003\n" + "".join(
-        f"property {t} {k}\n" for k, t in zip(cols, ["char", "uchar", "short", "ushort", "int", "uint", "float",
-                                                       "double", "uchar"])) + "end_header\n"
+    head = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 1003\n"
+        + "".join(
+            f"property {t} {k}\n"
+            for k, t in zip(cols, ["char", "uchar", "short", "ushort", "int", "uint", "float", "double", "uchar"])
+        )
+        + "end_header\n"
+    )
     for block in (1, 100, 1 << 20):  # one row, a few rows, everything at a time
         monkeypatch.setattr(ply, "_BLOCK_BYTES", block)
         write_ply(tmp_path / "b.ply", cols)
@@ -143,27 +158,45 @@ def _good(tmp_path):
 def test_truncated(tmp_path):
     data = _good(tmp_path)
     (tmp_path / "t.ply").write_bytes(data[:-7])
-    with pytest.raises(InputError, match=r"t\.ply: truncated PLY: 10 vertices need 440 bytes of data, the file has 433"):
+    with pytest.raises(
+        InputError, match=r"t\.ply: truncated PLY: 10 vertices need 440 bytes of data, the file has 433"
+    ):
         read_ply(tmp_path / "t.ply")
     (tmp_path / "h.ply").write_bytes(data[:60])
     with pytest.raises(InputError, match=r"h\.ply: PLY header has no 'end_header'"):
         read_ply(tmp_path / "h.ply")
 
 
-@pytest.mark.parametrize("head, match", [
-    (b"plx\n", r"not a PLY file"),
-    (b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty quad x\nend_header\n", r"unknown PLY type 'quad'"),
-    (b"ply\nformat binary_middle_endian 1.0\nend_header\n", r"unknown format"),
-    (b"ply\nelement vertex 1\nproperty float x\nend_header\n", r"no 'format' line"),
-    (b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n3 0 1 2\n",
-     r"no 'vertex' element \(elements: face\)"),
-    (b"ply\nformat ascii 1.0\nelement vertex two\nend_header\n", r"element count 'two' is not an integer"),
-    (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nend_header\n1 2\n3\n",
-     r"vertex 1 \(data line 2\) has 1 values, expected 2"),
-    (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n", r"2 vertices expected, 1 data lines"),
-    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty int x\nend_header\n1.5\n", r"not valid integers"),
-    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nbogus line\nend_header\n1\n", r"unknown keyword 'bogus'"),
-])
+@pytest.mark.parametrize(
+    "head, match",
+    [
+        (b"plx\n", r"not a PLY file"),
+        (
+            b"ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty quad x\nend_header\n",
+            r"unknown PLY type 'quad'",
+        ),
+        (b"ply\nformat binary_middle_endian 1.0\nend_header\n", r"unknown format"),
+        (b"ply\nelement vertex 1\nproperty float x\nend_header\n", r"no 'format' line"),
+        (
+            b"ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n3 0 1 2\n",
+            r"no 'vertex' element \(elements: face\)",
+        ),
+        (b"ply\nformat ascii 1.0\nelement vertex two\nend_header\n", r"element count 'two' is not an integer"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nend_header\n1 2\n3\n",
+            r"vertex 1 \(data line 2\) has 1 values, expected 2",
+        ),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n",
+            r"2 vertices expected, 1 data lines",
+        ),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty int x\nend_header\n1.5\n", r"not valid integers"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nbogus line\nend_header\n1\n",
+            r"unknown keyword 'bogus'",
+        ),
+    ],
+)
 def test_wrong_header_or_data(tmp_path, head, match):
     (tmp_path / "w.ply").write_bytes(head)
     with pytest.raises(InputError, match=match):
@@ -172,7 +205,9 @@ def test_wrong_header_or_data(tmp_path, head, match):
 
 def test_missing_required_property_lists_existing(tmp_path):
     write_ply(tmp_path / "m.ply", {"x": np.zeros(3), "y": np.zeros(3), "z": np.zeros(3), "beam": np.zeros(3, np.int32)})
-    with pytest.raises(InputError, match=r"m\.ply: PLY vertex element has no property 'profile' \(it has: x, y, z, beam\)"):
+    with pytest.raises(
+        InputError, match=r"m\.ply: PLY vertex element has no property 'profile' \(it has: x, y, z, beam\)"
+    ):
         read_cloud(tmp_path / "m.ply")
 
 

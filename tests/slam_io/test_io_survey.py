@@ -85,10 +85,15 @@ def test_disagreeing_trajectory_and_cloud(tmp_path):
     m = json.loads(mp.read_text())
     m["n_profiles"], m["profile_id_runs"] = 9, [[0, 9]]
     mp.write_text(json.dumps(m))
-    with pytest.raises(InputError, match=r"cloud\.ply point \d+ has profile id 9, which is not in trajectory\.tum \(9 profiles\)"):
+    with pytest.raises(
+        InputError, match=r"cloud\.ply point \d+ has profile id 9, which is not in trajectory\.tum \(9 profiles\)"
+    ):
         read_survey(tmp_path / "s")
     mp.unlink()
-    with pytest.raises(InputError, match=r"trajectory\.tum has 9 poses but cloud\.ply has 10 profile ids \(range 0\.\.9\); cannot match them without survey\.json"):
+    with pytest.raises(
+        InputError,
+        match=r"trajectory\.tum has 9 poses but cloud\.ply has 10 profile ids \(range 0\.\.9\); cannot match them without survey\.json",
+    ):
         read_survey(tmp_path / "s")
     with pytest.raises(InputError, match=r"not a folder"):
         read_survey(tmp_path / "nope")
@@ -189,6 +194,8 @@ def test_point_twice_and_unsorted_cloud(tmp_path):
     write_cloud(tmp_path / "s" / "cloud.ply", shuffled)
     _check_same(s, read_survey(tmp_path / "s"))  # point order does not matter
     k = np.r_[np.arange(len(c)), 7]
-    write_cloud(tmp_path / "s" / "cloud.ply", PointCloud(c.xyz_m[k], c.intensity[k], c.profile[k], c.beam[k], c.stamp_s[k]))
+    write_cloud(
+        tmp_path / "s" / "cloud.ply", PointCloud(c.xyz_m[k], c.intensity[k], c.profile[k], c.beam[k], c.stamp_s[k])
+    )
     with pytest.raises(InputError, match=rf"cloud\.ply holds profile {c.profile[7]} beam {c.beam[7]} more than once"):
         read_survey(tmp_path / "s")

@@ -61,19 +61,22 @@ def test_small_quaternion_deviation_is_normalised(tmp_path):
     assert np.allclose(R, se3.R_from_quat_xyzw(q / np.linalg.norm(q)))
 
 
-@pytest.mark.parametrize("text, match", [
-    ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n", r"b\.tum:2: expected 8 columns .* found 7"),
-    ("1.0 0 0 0 0 0 0 1 9\n", r"b\.tum:1: expected 8 columns .* found 9"),
-    ("1.0 0 0 0 0 0 0 1\n2.0 0 abc 0 0 0 0 1\n", r"b\.tum:2: 'abc' is not a number"),
-    ("1.0 0 0 0 0 0 0 0\n", r"b\.tum:1: zero quaternion"),
-    ("1.0 0 0 0 0 0 0 2\n", r"b\.tum:1: quaternion norm 2 is not 1"),
-    ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n3.0 0 0 0", r"b\.tum:3: truncated last line \(4 of 8 columns"),
-    ("1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", r"b\.tum:2: stamp 1\.000000000 s is not after the previous one"),
-    ("2.0 0 0 0 0 0 0 1\n# c\n1.0 0 0 0 0 0 0 1\n", r"b\.tum:3: stamp .* line 1\)"),
-    ("1.0 nan 0 0 0 0 0 1\n", r"b\.tum:1: NaN or infinite"),
-    ("# only a comment\n", r"b\.tum: no poses"),
-    ("", r"b\.tum: no poses"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 1\n", r"b\.tum:2: expected 8 columns .* found 7"),
+        ("1.0 0 0 0 0 0 0 1 9\n", r"b\.tum:1: expected 8 columns .* found 9"),
+        ("1.0 0 0 0 0 0 0 1\n2.0 0 abc 0 0 0 0 1\n", r"b\.tum:2: 'abc' is not a number"),
+        ("1.0 0 0 0 0 0 0 0\n", r"b\.tum:1: zero quaternion"),
+        ("1.0 0 0 0 0 0 0 2\n", r"b\.tum:1: quaternion norm 2 is not 1"),
+        ("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n3.0 0 0 0", r"b\.tum:3: truncated last line \(4 of 8 columns"),
+        ("1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n", r"b\.tum:2: stamp 1\.000000000 s is not after the previous one"),
+        ("2.0 0 0 0 0 0 0 1\n# c\n1.0 0 0 0 0 0 0 1\n", r"b\.tum:3: stamp .* line 1\)"),
+        ("1.0 nan 0 0 0 0 0 1\n", r"b\.tum:1: NaN or infinite"),
+        ("# only a comment\n", r"b\.tum: no poses"),
+        ("", r"b\.tum: no poses"),
+    ],
+)
 def test_malformed(tmp_path, text, match):
     p = tmp_path / "b.tum"
     p.write_text(text)

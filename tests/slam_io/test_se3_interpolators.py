@@ -90,8 +90,16 @@ def test_points_world_with_per_beam_poses_uses_the_spline():
     ranges = rng.uniform(1, 5, (n, B)).astype(np.float32)
     ranges[3, 4] = np.nan
     angles = np.linspace(-2.35, 2.35, B)
-    prof = Profiles(stamps_s=stamps, ranges_m=ranges, intensities=np.ones((n, B), np.float32), angles_rad=angles,
-                    beam_dt_s=1 / 36000, profile_id=np.arange(n), range_min_m=0.5, range_max_m=40.0)
+    prof = Profiles(
+        stamps_s=stamps,
+        ranges_m=ranges,
+        intensities=np.ones((n, B), np.float32),
+        angles_rad=angles,
+        beam_dt_s=1 / 36000,
+        profile_id=np.arange(n),
+        range_min_m=0.5,
+        range_max_m=40.0,
+    )
     pc = Survey(prof, Trajectory(stamps, T), per_beam_poses=True).points_world()
     assert len(pc) == n * B - 1
     k, b = pc.profile, pc.beam

@@ -95,9 +95,18 @@ def raycast(o: np.ndarray, d: np.ndarray) -> np.ndarray:
     return t
 
 
-def make_profiles(motion: Motion, T_flange_sensor: np.ndarray | None = None, *, rate_hz: float = 50.0,
-                  phase_s: float = 0.0071, noise_m: float = 0.0, dropout: float = 0.0, seed: int = 0,
-                  laser_offset_s: float = 0.0, fk=toy_fk) -> tuple[Profiles, np.ndarray]:
+def make_profiles(
+    motion: Motion,
+    T_flange_sensor: np.ndarray | None = None,
+    *,
+    rate_hz: float = 50.0,
+    phase_s: float = 0.0071,
+    noise_m: float = 0.0,
+    dropout: float = 0.0,
+    seed: int = 0,
+    laser_offset_s: float = 0.0,
+    fk=toy_fk,
+) -> tuple[Profiles, np.ndarray]:
     """Laser profiles of the motion and the true sensor pose (N,4,4) at every first beam."""
     rng = np.random.default_rng(seed)
     Tfs = np.eye(4) if T_flange_sensor is None else T_flange_sensor
@@ -112,15 +121,27 @@ def make_profiles(motion: Motion, T_flange_sensor: np.ndarray | None = None, *, 
         r = r + rng.normal(0, noise_m, r.shape)
     if dropout > 0:
         r[rng.random(r.shape) < dropout] = np.nan
-    prof = Profiles(stamps_s=EPOCH + t_first + laser_offset_s, ranges_m=r.astype(np.float32),
-                    intensities=np.where(np.isfinite(r), 0.5, 0.0).astype(np.float32),
-                    angles_rad=ANGLES, beam_dt_s=BEAM_DT)
+    prof = Profiles(
+        stamps_s=EPOCH + t_first + laser_offset_s,
+        ranges_m=r.astype(np.float32),
+        intensities=np.where(np.isfinite(r), 0.5, 0.0).astype(np.float32),
+        angles_rad=ANGLES,
+        beam_dt_s=BEAM_DT,
+    )
     T_first = fk(motion.q(t_first)) @ Tfs
     return prof, T_first
 
 
-def make_joints(motion: Motion, *, period_s: float = 0.012, delay_s: float = 0.0, jitter_s: float = 0.0,
-                quantum_rad: float = 0.0, noise_rad: float = 0.0, seed: int = 1) -> JointStream:
+def make_joints(
+    motion: Motion,
+    *,
+    period_s: float = 0.012,
+    delay_s: float = 0.0,
+    jitter_s: float = 0.0,
+    quantum_rad: float = 0.0,
+    noise_rad: float = 0.0,
+    seed: int = 1,
+) -> JointStream:
     """The toy arm's joint stream: samples every period, stamps = true time + delay (+ jitter)."""
     rng = np.random.default_rng(seed)
     t = np.arange(0.0, motion.total_s, period_s)

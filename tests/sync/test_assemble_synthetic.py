@@ -29,8 +29,9 @@ def _truth_points(motion: Motion, prof: Profiles, T_fs: np.ndarray) -> np.ndarra
 def pose_recording():
     prof, _ = make_profiles(MOTION, T_FS)
     js = make_joints(MOTION, delay_s=0.0173)
-    rec = Recording(profiles=prof, joints=None, poses=PoseStream(js.stamps_s, toy_fk(js.q_rad)), robot="toy",
-                    T_flange_sensor=T_FS)
+    rec = Recording(
+        profiles=prof, joints=None, poses=PoseStream(js.stamps_s, toy_fk(js.q_rad)), robot="toy", T_flange_sensor=T_FS
+    )
     return rec, _truth_points(MOTION, prof, T_FS)
 
 
@@ -86,7 +87,8 @@ def test_keep_all_and_outside_arm_span(pose_recording):
     res = assemble(short, AssembleOptions(keep_all=True, offset_s=0.0173))
     n_out = res.meta["counts"]["profiles_outside_arm_stream"]
     assert n_out > 0 and len(res.survey) + n_out == len(rec.profiles) - int(
-        np.sum(rec.profiles.stamps_s < rec.poses.stamps_s[0] - 0.0173))
+        np.sum(rec.profiles.stamps_s < rec.poses.stamps_s[0] - 0.0173)
+    )
     assert any("outside the arm stream" in w for w in res.meta["warnings"])
 
 
@@ -110,8 +112,9 @@ def test_sync_error_without_standstill_but_no_sync_keeps_all():
     prof, _ = make_profiles(MOTION)
     t = np.arange(0.0, MOTION.total_s, 0.012)
     q = np.asarray(MOTION.q0)[None, :] + (t / t[-1])[:, None] * np.asarray(MOTION.dq)[None, :]
-    rec = Recording(profiles=prof, joints=None, poses=PoseStream(EPOCH + t, toy_fk(q)), robot="toy",
-                    T_flange_sensor=np.eye(4))
+    rec = Recording(
+        profiles=prof, joints=None, poses=PoseStream(EPOCH + t, toy_fk(q)), robot="toy", T_flange_sensor=np.eye(4)
+    )
     with pytest.raises(SyncError, match="--no-sync"):
         assemble(rec)
     res = assemble(rec, AssembleOptions(no_sync=True))
@@ -134,8 +137,13 @@ def _kr16_recording(names=None, period=0.012, delay=0.0):
     js = JointStream(EPOCH + t + delay, q_of(t), names or arm.joint_names)
     n = 180
     ts = EPOCH + 0.0043 + np.arange(n) * 0.02
-    prof = Profiles(stamps_s=ts, ranges_m=np.full((n, B), 2.0, np.float32), intensities=np.zeros((n, B), np.float32),
-                    angles_rad=ANGLES, beam_dt_s=BEAM_DT)
+    prof = Profiles(
+        stamps_s=ts,
+        ranges_m=np.full((n, B), 2.0, np.float32),
+        intensities=np.zeros((n, B), np.float32),
+        angles_rad=ANGLES,
+        beam_dt_s=BEAM_DT,
+    )
     from robots.mount import default_T_flange_sensor
 
     T_fs = default_T_flange_sensor()
@@ -162,7 +170,9 @@ def test_kr16_joint_names_are_mapped_or_rejected():
     js = rec.joints
     shuffled = JointStream(js.stamps_s, js.q_rad[:, perm], tuple(arm.joint_names[i] for i in perm))
     a = assemble(rec, AssembleOptions(no_sync=True, keep_all=True)).survey.trajectory.T_world_sensor
-    b = assemble(replace(rec, joints=shuffled), AssembleOptions(no_sync=True, keep_all=True)).survey.trajectory.T_world_sensor
+    b = assemble(
+        replace(rec, joints=shuffled), AssembleOptions(no_sync=True, keep_all=True)
+    ).survey.trajectory.T_world_sensor
     np.testing.assert_allclose(a, b, atol=1e-12)
     wrong = JointStream(js.stamps_s, js.q_rad, tuple(f"elbow_{i}" for i in range(6)))
     with pytest.raises(InputError, match="do not match arm"):
@@ -174,5 +184,7 @@ def test_duplicate_arm_stamps_are_dropped_with_a_warning():
     js = rec.joints
     st = js.stamps_s.copy()
     st[50] = st[49]  # a repeated stamp
-    res = assemble(replace(rec, joints=JointStream(st, js.q_rad, js.names)), AssembleOptions(no_sync=True, keep_all=True))
+    res = assemble(
+        replace(rec, joints=JointStream(st, js.q_rad, js.names)), AssembleOptions(no_sync=True, keep_all=True)
+    )
     assert any("does not increase" in w for w in res.meta["warnings"])

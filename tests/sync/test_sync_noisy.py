@@ -52,8 +52,9 @@ def test_whole_motion_converges_from_a_few_ms_off(noisy):
     T_bs = arm.fk(js.q_rad) @ rec.T_flange_sensor
     mv = truth["moving_interval_s"]
     true = truth["arm_behind_laser_s"]
-    wf = fit_whole_motion(rec.profiles, js.stamps_s, T_bs, true + 6e-3, (mv[0] - 0.3, mv[1] + 0.3),
-                          WholeMotionOptions())
+    wf = fit_whole_motion(
+        rec.profiles, js.stamps_s, T_bs, true + 6e-3, (mv[0] - 0.3, mv[1] + 0.3), WholeMotionOptions()
+    )
     assert wf is not None and wf.converged
     assert abs(wf.delta_s - true) < 1e-3
     assert 0 < wf.sigma_s < 1e-3 and np.isfinite(wf.scale_m)

@@ -29,8 +29,12 @@ PROGRAMS = ("circle", "multiline", "x")
 def datasets(tmp_path_factory):
     out = {}
     for prog, d in simulate_short(tmp_path_factory.mktemp("sync_sim"), PROGRAMS, seed=3, noise="none").items():
-        out[prog] = (d, read_recording(d), read_truth_points(d / "truth" / "points.ply"),
-                     read_tum(d / "truth" / "trajectory.tum"))
+        out[prog] = (
+            d,
+            read_recording(d),
+            read_truth_points(d / "truth" / "points.ply"),
+            read_tum(d / "truth" / "trajectory.tum"),
+        )
     return out
 
 
@@ -80,8 +84,9 @@ def test_no_sync_per_beam_matches_truth(datasets, prog):
     np.testing.assert_allclose(traj.stamps_s[idx], sv.trajectory.stamps_s, rtol=0, atol=1e-6)
     dp = np.linalg.norm(traj.positions_m[idx] - sv.trajectory.positions_m, axis=1)
     assert dp.max() < 1e-4
-    ang = se3.rotation_angle(np.einsum("nji,njk->nik", traj.T_world_sensor[idx, :3, :3],
-                                       sv.trajectory.T_world_sensor[:, :3, :3]))
+    ang = se3.rotation_angle(
+        np.einsum("nji,njk->nik", traj.T_world_sensor[idx, :3, :3], sv.trajectory.T_world_sensor[:, :3, :3])
+    )
     assert np.degrees(ang.max()) < 5e-3
     # only the motion between the standstills is kept: the simulator's own count, within a profile
     ds = json.loads((d / "dataset.json").read_text())
@@ -119,8 +124,26 @@ def test_sync_estimates_the_rsi_delay(datasets, prog, delay_ms):
 
 def test_cli_cloud_end_to_end(tmp_path, capsys):
     ds = tmp_path / "ds"
-    assert main(["simulate", "--program", "multiline", "--time-scale", "0.1", "--seed", "3", "--noise", "none",
-                 "--rsi-delay-ms", "17.3", "--out", str(ds)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--program",
+                "multiline",
+                "--time-scale",
+                "0.1",
+                "--seed",
+                "3",
+                "--noise",
+                "none",
+                "--rsi-delay-ms",
+                "17.3",
+                "--out",
+                str(ds),
+            ]
+        )
+        == 0
+    )
     truth_delay = json.loads((ds / "dataset.json").read_text())["truth"]["arm_behind_laser_s"]
     assert truth_delay == pytest.approx(0.0173)
     out = tmp_path / "cloud"

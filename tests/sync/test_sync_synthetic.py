@@ -26,8 +26,11 @@ def test_offset_within_1ms(clean_profiles, delay_ms):
     assert 0 < r.uncertainty_s < 2e-3
 
 
-@pytest.mark.parametrize("kw", [dict(period_s=0.004), dict(period_s=0.02), dict(quantum_rad=1.7e-5, jitter_s=5e-4),
-                                dict(noise_rad=2e-6)], ids=["4ms", "50Hz", "quantised+jitter", "joint-noise"])
+@pytest.mark.parametrize(
+    "kw",
+    [dict(period_s=0.004), dict(period_s=0.02), dict(quantum_rad=1.7e-5, jitter_s=5e-4), dict(noise_rad=2e-6)],
+    ids=["4ms", "50Hz", "quantised+jitter", "joint-noise"],
+)
 def test_offset_any_rate_and_quantisation(clean_profiles, kw):
     js = make_joints(MOTION, delay_s=0.0173, **kw)
     r = synchronise(clean_profiles, js.stamps_s, toy_fk(js.q_rad), q_rad=js.q_rad)
@@ -85,8 +88,7 @@ def test_standstill_intervals_and_moving_interval(clean_profiles):
 
 def test_onset_method_is_sub_sample_but_coarser(clean_profiles):
     js = make_joints(MOTION, delay_s=0.0173)
-    r = synchronise(clean_profiles, js.stamps_s, toy_fk(js.q_rad), q_rad=js.q_rad,
-                    options=SyncOptions(method="onset"))
+    r = synchronise(clean_profiles, js.stamps_s, toy_fk(js.q_rad), q_rad=js.q_rad, options=SyncOptions(method="onset"))
     assert r.method == "onset"
     assert abs(r.rsi_delay_s - 0.0173) < 0.03
     assert abs(r.rsi_delay_s - 0.0173) < 3 * r.uncertainty_s

@@ -192,7 +192,9 @@ class JointAcc:
             if cols is None:
                 cols = match_joint_names(names, self.names)
                 if cols is None:
-                    raise InputError(f"{where}: joint names {list(names)} differ from earlier messages {list(self.names)}")
+                    raise InputError(
+                        f"{where}: joint names {list(names)} differ from earlier messages {list(self.names)}"
+                    )
             return cols
         self.names = self.arm_names
         cols = match_joint_names(names, self.arm_names)

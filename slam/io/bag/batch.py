@@ -66,7 +66,7 @@ def _records(raws: list[bytes], fields: list[tuple], same: tuple[str, ...]) -> n
     for name in same:
         if name in dtype.fields:
             a = dtype.fields[name][1]
-            col = as_bytes[:, a:a + dtype.fields[name][0].itemsize]
+            col = as_bytes[:, a : a + dtype.fields[name][0].itemsize]
             if not np.array_equal(col, np.broadcast_to(col[0], col.shape)):
                 return None
     return np.frombuffer(buf, dtype=dtype)
@@ -80,23 +80,40 @@ def decode_scans(raws: list[bytes]) -> Scans | None:
     try:
         r0 = raws[0]
         n_frame, off = _u32(r0, 12)
-        frame_id = r0[off:off + n_frame].decode("utf-8")
+        frame_id = r0[off : off + n_frame].decode("utf-8")
         n_r, _ = _u32(r0, off + n_frame + 28)
         n_i, _ = _u32(r0, off + n_frame + 32 + 4 * n_r)
     except (struct.error, UnicodeDecodeError):
         return None
     if n_r == 0 or n_i not in (0, n_r):
         return None
-    rec = _records(raws, [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("n_frame", "<u4"), ("frame", f"V{n_frame}"),
-                          ("f", "<f4", (7,)), ("n_r", "<u4"), ("ranges", "<f4", (n_r,)), ("n_i", "<u4"),
-                          ("inten", "<f4", (n_i,))], ("n_frame", "frame", "n_r", "n_i"))
+    rec = _records(
+        raws,
+        [
+            ("seq", "<u4"),
+            ("sec", "<u4"),
+            ("nsec", "<u4"),
+            ("n_frame", "<u4"),
+            ("frame", f"V{n_frame}"),
+            ("f", "<f4", (7,)),
+            ("n_r", "<u4"),
+            ("ranges", "<f4", (n_r,)),
+            ("n_i", "<u4"),
+            ("inten", "<f4", (n_i,)),
+        ],
+        ("n_frame", "frame", "n_r", "n_i"),
+    )
     if rec is None:
         return None
     f = rec["f"].astype(np.float64)  # angle_min, angle_max, increment, time_increment, scan_time, rmin, rmax
-    return Scans(sec=rec["sec"].astype(np.int64), nsec=rec["nsec"].astype(np.int64),
-                 ranges=np.ascontiguousarray(rec["ranges"]),
-                 intensities=np.ascontiguousarray(rec["inten"]) if n_i else None,
-                 params=np.ascontiguousarray(f[:, [0, 2, 3, 5, 6]]), frame_id=frame_id)
+    return Scans(
+        sec=rec["sec"].astype(np.int64),
+        nsec=rec["nsec"].astype(np.int64),
+        ranges=np.ascontiguousarray(rec["ranges"]),
+        intensities=np.ascontiguousarray(rec["inten"]) if n_i else None,
+        params=np.ascontiguousarray(f[:, [0, 2, 3, 5, 6]]),
+        frame_id=frame_id,
+    )
 
 
 def decode_joints(raws: list[bytes]) -> Joints | None:
@@ -112,7 +129,7 @@ def decode_joints(raws: list[bytes]) -> Joints | None:
         names = []
         for _ in range(n_names):
             n, off = _u32(r0, off)
-            names.append(r0[off:off + n].decode("utf-8"))
+            names.append(r0[off : off + n].decode("utf-8"))
             off += n
         names_len = off - (16 + n_frame)
         n_pos, off = _u32(r0, off)
@@ -122,11 +139,29 @@ def decode_joints(raws: list[bytes]) -> Joints | None:
         return None
     if n_names == 0 or n_pos != n_names:
         return None
-    rec = _records(raws, [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("n_frame", "<u4"), ("frame", f"V{n_frame}"),
-                          ("names", f"V{names_len}"), ("n_pos", "<u4"), ("pos", "<f8", (n_pos,)), ("n_vel", "<u4"),
-                          ("vel", "<f8", (n_vel,)), ("n_eff", "<u4"), ("eff", "<f8", (n_eff,))],
-                   ("n_frame", "frame", "names", "n_pos", "n_vel", "n_eff"))
+    rec = _records(
+        raws,
+        [
+            ("seq", "<u4"),
+            ("sec", "<u4"),
+            ("nsec", "<u4"),
+            ("n_frame", "<u4"),
+            ("frame", f"V{n_frame}"),
+            ("names", f"V{names_len}"),
+            ("n_pos", "<u4"),
+            ("pos", "<f8", (n_pos,)),
+            ("n_vel", "<u4"),
+            ("vel", "<f8", (n_vel,)),
+            ("n_eff", "<u4"),
+            ("eff", "<f8", (n_eff,)),
+        ],
+        ("n_frame", "frame", "names", "n_pos", "n_vel", "n_eff"),
+    )
     if rec is None:
         return None
-    return Joints(sec=rec["sec"].astype(np.int64), nsec=rec["nsec"].astype(np.int64), names=tuple(names),
-                  position=np.ascontiguousarray(rec["pos"]))
+    return Joints(
+        sec=rec["sec"].astype(np.int64),
+        nsec=rec["nsec"].astype(np.int64),
+        names=tuple(names),
+        position=np.ascontiguousarray(rec["pos"]),
+    )

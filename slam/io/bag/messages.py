@@ -78,8 +78,14 @@ def _uniform_angles(angles: np.ndarray) -> tuple[float, float]:
     return float(a[0]), float(inc)
 
 
-def messages(profiles: Profiles | None, joints: JointStream | None, tool_poses: PoseStream | None,
-             frame_id: str, pose_frame_id: str, b: MessageBuilder) -> Iterator[tuple[int, int, bytes]]:
+def messages(
+    profiles: Profiles | None,
+    joints: JointStream | None,
+    tool_poses: PoseStream | None,
+    frame_id: str,
+    pose_frame_id: str,
+    b: MessageBuilder,
+) -> Iterator[tuple[int, int, bytes]]:
     """Yield (stream index into :data:`STREAM_TYPES`, record time ns, serialized bytes) in
     record-time order; ties are broken by stream (scan, joints, pose), then message order."""
     streams = []  # (rank, sec, nsec)
@@ -109,10 +115,16 @@ def messages(profiles: Profiles | None, joints: JointStream | None, tool_poses: 
         h = b.header(i, sec[k], nsec[k], frame_id if r == 0 else pose_frame_id if r == 2 else "")
         if r == 0:
             msg = b.LaserScan(
-                header=h, angle_min=angle_min, angle_max=angle_max, angle_increment=inc,
-                time_increment=profiles.beam_dt_s, scan_time=SCAN_TIME_S,
-                range_min=profiles.range_min_m, range_max=profiles.range_max_m,
-                ranges=profiles.ranges_m[i], intensities=profiles.intensities[i],
+                header=h,
+                angle_min=angle_min,
+                angle_max=angle_max,
+                angle_increment=inc,
+                time_increment=profiles.beam_dt_s,
+                scan_time=SCAN_TIME_S,
+                range_min=profiles.range_min_m,
+                range_max=profiles.range_max_m,
+                ranges=profiles.ranges_m[i],
+                intensities=profiles.intensities[i],
             )
         elif r == 1:
             msg = b.JointState(header=h, name=names, position=joints.q_rad[i], velocity=empty, effort=empty)
@@ -120,7 +132,9 @@ def messages(profiles: Profiles | None, joints: JointStream | None, tool_poses: 
             p, q = pos[i], quat[i]
             msg = b.PoseStamped(
                 header=h,
-                pose=b.Pose(position=b.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-                            orientation=b.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3]))),
+                pose=b.Pose(
+                    position=b.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                    orientation=b.Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+                ),
             )
         yield r, int(ns[k]), b.serialize(msg, STREAM_TYPES[r])

@@ -106,8 +106,14 @@ def read_recording(
 # what to read
 
 
-def _choose_arm(src: Source, p: Path, robot: str | None, T_flange_sensor: np.ndarray | None,
-                calibration: Path | str | None, warnings: list[str]) -> Arm:
+def _choose_arm(
+    src: Source,
+    p: Path,
+    robot: str | None,
+    T_flange_sensor: np.ndarray | None,
+    calibration: Path | str | None,
+    warnings: list[str],
+) -> Arm:
     """The robot and the mount: option, else calibration file, else dataset.json, else the default."""
     cal_robot = cal_T = None
     if calibration is not None:
@@ -137,15 +143,16 @@ def _choose_arm(src: Source, p: Path, robot: str | None, T_flange_sensor: np.nda
     else:
         T_mount, mount_src = _default_mount(), "default"
         if T_mount is None:
-            raise InputError(
-                f"{p}: no T_flange_sensor (pass it, a calibration file, or read a dataset folder)"
-            )
-        warnings.append("no T_flange_sensor given (option, calibration file or dataset.json); using the default LMS141 mount")
+            raise InputError(f"{p}: no T_flange_sensor (pass it, a calibration file, or read a dataset folder)")
+        warnings.append(
+            "no T_flange_sensor given (option, calibration file or dataset.json); using the default LMS141 mount"
+        )
     return Arm(robot_name, robot_src, T_mount, mount_src)
 
 
-def _choose_topics(scan_topic: str, joint_topic: str | None, pose_topic: str | None,
-                   tf_frames: tuple[str, str] | None) -> Topics:
+def _choose_topics(
+    scan_topic: str, joint_topic: str | None, pose_topic: str | None, tf_frames: tuple[str, str] | None
+) -> Topics:
     if tf_frames is not None:
         if len(tf_frames) != 2 or not all(isinstance(f, str) and f for f in tf_frames):
             raise InputError(f"tf_frames must be (parent, child) frame ids, got {tf_frames!r}")
@@ -271,9 +278,7 @@ class _Index:
         types = self.types(topic)
         bad = sorted(t for t in types if t not in allowed)
         if bad:
-            raise InputError(
-                f"{bagname}: topic {topic!r} has type {', '.join(bad)}, expected {' or '.join(allowed)}"
-            )
+            raise InputError(f"{bagname}: topic {topic!r} has type {', '.join(bad)}, expected {' or '.join(allowed)}")
         if self.topics[topic][1] == 0:
             raise InputError(f"{bagname}: topic {topic!r} has no messages")
         return sorted(types)[0]
@@ -284,8 +289,7 @@ def _check_topics(index: _Index, sel: Topics, bagname: str) -> str:
     if not index.topics or sum(c for _, c in index.topics.values()) == 0:
         raise InputError(f"{bagname}: the bag holds no messages (topics: {index.listing})")
     index.need(sel.scan_topic, (LASER_TYPE,), "laser", bagname, sel.use_poses)
-    arm_type = index.need(sel.arm_topic, POSE_TYPES if sel.use_poses else (JOINT_TYPE,), "arm", bagname,
-                          sel.use_poses)
+    arm_type = index.need(sel.arm_topic, POSE_TYPES if sel.use_poses else (JOINT_TYPE,), "arm", bagname, sel.use_poses)
     if TF_TYPE in index.types(sel.arm_topic) and sel.tf_frames is None:
         raise InputError(f"{bagname}: topic {sel.arm_topic!r} is {TF_TYPE}; give the (parent, child) frames to use")
     if sel.arm_topic == sel.scan_topic:
@@ -293,8 +297,9 @@ def _check_topics(index: _Index, sel: Topics, bagname: str) -> str:
     return arm_type
 
 
-def _accumulators(index: _Index, sel: Topics, arm_type: str, robot: str, bag: Path,
-                  warnings: list[str]) -> tuple[ScanAcc, JointAcc | PoseAcc]:
+def _accumulators(
+    index: _Index, sel: Topics, arm_type: str, robot: str, bag: Path, warnings: list[str]
+) -> tuple[ScanAcc, JointAcc | PoseAcc]:
     """Accumulators preallocated from the message counts, bounded by what the file can hold (every
     message takes at least ~32 bytes) so that a damaged index cannot ask for gigabytes."""
     size = size_bytes(bag)
@@ -309,8 +314,9 @@ def _accumulators(index: _Index, sel: Topics, arm_type: str, robot: str, bag: Pa
     return scan, JointAcc(sel.arm_topic, n_arm, arm_names, robot)
 
 
-def _stream(reader, index: _Index, sel: Topics, scan: ScanAcc, arm: JointAcc | PoseAcc, bagname: str,
-            progress: Progress | None) -> None:
+def _stream(
+    reader, index: _Index, sel: Topics, scan: ScanAcc, arm: JointAcc | PoseAcc, bagname: str, progress: Progress | None
+) -> None:
     """Every message of the two topics into its accumulator, in record order.
 
     A ROS1 bag whose two topics hold the standard LaserScan and JointState definitions is read raw
@@ -334,8 +340,9 @@ def _stream(reader, index: _Index, sel: Topics, scan: ScanAcc, arm: JointAcc | P
         else:
             _replay(reader, raws, sel, scan, arm, bagname)
     else:
-        _iterate(reader, conns, bagname, total, progress,
-                 lambda conn, raw: _add(reader, conn, raw, sel, scan, arm, bagname))
+        _iterate(
+            reader, conns, bagname, total, progress, lambda conn, raw: _add(reader, conn, raw, sel, scan, arm, bagname)
+        )
     for acc in (scan, arm):
         if acc.n_msgs == 0:
             raise InputError(f"{bagname}: topic {acc.topic!r} has no messages")
@@ -359,8 +366,9 @@ def _iterate(reader, conns: list, bagname: str, total: int, progress: Progress |
         except StopIteration:
             break
         except Exception as e:
-            raise InputError(f"{bagname}: message {done} of the selected topics: cannot read it: "
-                             f"{_explain_reader_error(e)}") from None
+            raise InputError(
+                f"{bagname}: message {done} of the selected topics: cannot read it: {_explain_reader_error(e)}"
+            ) from None
         conn, _t, raw = item
         sink(conn, raw)
         done += 1
@@ -387,8 +395,7 @@ def _replay(reader, raws: list, sel: Topics, scan: ScanAcc, arm: JointAcc | Pose
         _add(reader, conn, raw, sel, scan, arm, bagname)
 
 
-def _read_open(reader, src: Source, sel: Topics, arm: Arm, warnings: list[str],
-               progress: Progress | None) -> Recording:
+def _read_open(reader, src: Source, sel: Topics, arm: Arm, warnings: list[str], progress: Progress | None) -> Recording:
     bagname = str(src.bag)
     index = _Index.of(reader, bagname)
     arm_type = _check_topics(index, sel, bagname)
@@ -405,15 +412,21 @@ def _read_open(reader, src: Source, sel: Topics, arm: Arm, warnings: list[str],
         n_arm = len(joints)
     for w in warnings:
         log.warning("%s", w)
-    counts = {"scan_messages": scan.n_msgs, "profiles": len(profiles), "arm_messages": arm_acc.n_msgs,
-              "arm_samples": n_arm}
+    counts = {
+        "scan_messages": scan.n_msgs,
+        "profiles": len(profiles),
+        "arm_messages": arm_acc.n_msgs,
+        "arm_samples": n_arm,
+    }
     meta = _meta(src, index, sel, arm, arm_type, counts, warnings) | scan_meta | meta_arm
-    return Recording(profiles=profiles, joints=joints, poses=poses, robot=arm.robot,
-                     T_flange_sensor=arm.T_flange_sensor, meta=meta)
+    return Recording(
+        profiles=profiles, joints=joints, poses=poses, robot=arm.robot, T_flange_sensor=arm.T_flange_sensor, meta=meta
+    )
 
 
-def _meta(src: Source, index: _Index, sel: Topics, arm: Arm, arm_type: str, counts: dict,
-          warnings: list[str]) -> dict[str, Any]:
+def _meta(
+    src: Source, index: _Index, sel: Topics, arm: Arm, arm_type: str, counts: dict, warnings: list[str]
+) -> dict[str, Any]:
     topics = index.topics
     return {
         "input": str(src.input),
@@ -473,8 +486,15 @@ def _build_profiles(scan: ScanAcc, bagname: str, warnings: list[str]) -> tuple[P
         sec, nsec = sec[keep], nsec[keep]
     n_nan_in = int(np.isnan(ranges).sum())
     # invalid ranges -> NaN; limits per message (they may differ, e.g. a driver reconfigured)
-    ranges, inten = repair_ranges(ranges, inten, params[:, 3:4].astype(np.float32),
-                                  params[:, 4:5].astype(np.float32), what, warnings, (rmin, rmax))
+    ranges, inten = repair_ranges(
+        ranges,
+        inten,
+        params[:, 3:4].astype(np.float32),
+        params[:, 4:5].astype(np.float32),
+        what,
+        warnings,
+        (rmin, rmax),
+    )
     B = scan.B
     prof = Profiles(
         stamps_s=sec_nsec_to_stamps(sec, nsec),
@@ -518,7 +538,10 @@ def _build_joints(acc: JointAcc, bagname: str, warnings: list[str]) -> tuple[Joi
     keep = repair_order(sec * 1_000_000_000 + nsec, q, what, warnings)
     js = JointStream(stamps_s=sec_nsec_to_stamps(sec[keep], nsec[keep]), q_rad=q[keep], names=acc.names)
     bag_names = [list(k) for k, v in acc.cache.items() if v is not None]
-    return js, {"joint_names": list(acc.names), "joint_names_in_bag": bag_names[0] if len(bag_names) == 1 else bag_names}
+    return js, {
+        "joint_names": list(acc.names),
+        "joint_names_in_bag": bag_names[0] if len(bag_names) == 1 else bag_names,
+    }
 
 
 def _build_poses(acc: PoseAcc, bagname: str, warnings: list[str]) -> PoseStream:
@@ -527,7 +550,8 @@ def _build_poses(acc: PoseAcc, bagname: str, warnings: list[str]) -> PoseStream:
         seen = ", ".join(f"{a}->{b}" for a, b in sorted(acc.pairs_seen)) or "none"
         raise InputError(
             f"{what}: no transform from {acc.frames[0]!r} to {acc.frames[1]!r} (frame pairs seen: {seen})"
-            if acc.frames else f"{what}: no poses"
+            if acc.frames
+            else f"{what}: no poses"
         )
     sec, nsec, pq = acc.sec.get(), acc.nsec.get(), acc.pq.get()
     keep = repair_order(sec * 1_000_000_000 + nsec, pq, what, warnings)

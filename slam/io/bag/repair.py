@@ -96,15 +96,21 @@ def repair_order(ns: np.ndarray, rows: np.ndarray, what: str, warnings: list[str
             )
         first = int(idx[np.nonzero(~lis)[0][0]])
         warnings.append(
-            f"{what}: dropped {n_bad} message(s) whose stamps go backwards or repeat "
-            f"(first at message {first})"
+            f"{what}: dropped {n_bad} message(s) whose stamps go backwards or repeat (first at message {first})"
         )
         idx = idx[lis]
     return idx
 
 
-def repair_ranges(ranges: np.ndarray, inten: np.ndarray, lo: np.ndarray, hi: np.ndarray, what: str,
-                  warnings: list[str], limits: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+def repair_ranges(
+    ranges: np.ndarray,
+    inten: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    what: str,
+    warnings: list[str],
+    limits: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray]:
     """Ranges (N, B) float32 that are infinite, below ``lo`` or beyond ``hi`` (N, 1) set to NaN and
     their intensities to 0; ``limits`` = the first message's (range_min, range_max) for the warning."""
     inf = np.isinf(ranges)

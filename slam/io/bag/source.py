@@ -78,7 +78,9 @@ def resolve(path: Path) -> Source:
         )
     if want != kind:
         ext = {v: k for k, v in _SUFFIX_KIND.items()}[kind]
-        raise InputError(f"{path}: the content is a {kind} bag but the name ends in {path.suffix!r}; rename it to *{ext}")
+        raise InputError(
+            f"{path}: the content is a {kind} bag but the name ends in {path.suffix!r}; rename it to *{ext}"
+        )
     return Source(path, path, kind)
 
 

@@ -49,9 +49,17 @@ class BagLayout:
         return self.scan_topic, self.joint_topic, self.pose_topic
 
 
-def write_bag(path: Path | str, profiles: Profiles | None, joints: JointStream | None,
-              tool_poses: PoseStream | None, *, ros: Literal[1, 2] = 1, storage: str = "sqlite3",
-              layout: BagLayout = BagLayout(), overwrite: bool = False) -> None:
+def write_bag(
+    path: Path | str,
+    profiles: Profiles | None,
+    joints: JointStream | None,
+    tool_poses: PoseStream | None,
+    *,
+    ros: Literal[1, 2] = 1,
+    storage: str = "sqlite3",
+    layout: BagLayout = BagLayout(),
+    overwrite: bool = False,
+) -> None:
     """Write the laser, joint and tool-pose streams as a ROS1 bag (``ros`` 1: uncompressed,
     version 2.0) or a ROS2 bag folder (``ros`` 2: ``storage`` "sqlite3" or "mcap", CDR, ROS2 Humble
     definitions, no ``seq`` in headers).
@@ -78,8 +86,9 @@ def write_bag(path: Path | str, profiles: Profiles | None, joints: JointStream |
     present = (profiles is not None, joints is not None, tool_poses is not None)
     try:
         with _writer(tmp, ros, storage) as w:
-            conns = {r: w.add_connection(layout.topics[r], STREAM_TYPES[r], typestore=b.ts)
-                     for r in range(3) if present[r]}
+            conns = {
+                r: w.add_connection(layout.topics[r], STREAM_TYPES[r], typestore=b.ts) for r in range(3) if present[r]
+            }
             for r, ns, data in messages(profiles, joints, tool_poses, layout.frame_id, layout.pose_frame_id, b):
                 w.write(conns[r], ns, data)
         if tmp.is_dir() and path.exists():
@@ -119,25 +128,59 @@ def _remove(p: Path) -> None:
         p.unlink(missing_ok=True)
 
 
-def write_ros1_bag(path: Path | str, profiles: Profiles | None, joints: JointStream | None,
-                   tool_poses: PoseStream | None, scan_topic: str = "/scan", joint_topic: str = "/rsi/joint_states",
-                   pose_topic: str = "/rsi/tool_pose", frame_id: str = "laser", *, pose_frame_id: str = "base_link",
-                   overwrite: bool = False) -> None:
+def write_ros1_bag(
+    path: Path | str,
+    profiles: Profiles | None,
+    joints: JointStream | None,
+    tool_poses: PoseStream | None,
+    scan_topic: str = "/scan",
+    joint_topic: str = "/rsi/joint_states",
+    pose_topic: str = "/rsi/tool_pose",
+    frame_id: str = "laser",
+    *,
+    pose_frame_id: str = "base_link",
+    overwrite: bool = False,
+) -> None:
     """Write a ROS1 bag (uncompressed, version 2.0): :func:`write_bag` with ``ros=1``.
 
     The same inputs give byte-identical files.
     """
-    write_bag(path, profiles, joints, tool_poses, ros=1, overwrite=overwrite,
-              layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id))
+    write_bag(
+        path,
+        profiles,
+        joints,
+        tool_poses,
+        ros=1,
+        overwrite=overwrite,
+        layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id),
+    )
 
 
-def write_ros2_bag(path: Path | str, profiles: Profiles | None, joints: JointStream | None,
-                   tool_poses: PoseStream | None, scan_topic: str = "/scan", joint_topic: str = "/rsi/joint_states",
-                   pose_topic: str = "/rsi/tool_pose", frame_id: str = "laser", *, storage: str = "sqlite3",
-                   pose_frame_id: str = "base_link", overwrite: bool = False) -> None:
+def write_ros2_bag(
+    path: Path | str,
+    profiles: Profiles | None,
+    joints: JointStream | None,
+    tool_poses: PoseStream | None,
+    scan_topic: str = "/scan",
+    joint_topic: str = "/rsi/joint_states",
+    pose_topic: str = "/rsi/tool_pose",
+    frame_id: str = "laser",
+    *,
+    storage: str = "sqlite3",
+    pose_frame_id: str = "base_link",
+    overwrite: bool = False,
+) -> None:
     """Write a ROS2 bag folder (``storage`` "sqlite3" or "mcap"): :func:`write_bag` with ``ros=2``.
 
     The same inputs give byte-identical folders.
     """
-    write_bag(path, profiles, joints, tool_poses, ros=2, storage=storage, overwrite=overwrite,
-              layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id))
+    write_bag(
+        path,
+        profiles,
+        joints,
+        tool_poses,
+        ros=2,
+        storage=storage,
+        overwrite=overwrite,
+        layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id),
+    )
