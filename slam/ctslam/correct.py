@@ -59,7 +59,7 @@ from slam.ctslam.pairs import (
     reduce_points,
     world_points,
 )
-from slam.ctslam.params import SlamParams
+from slam.ctslam.params import PairOptions, PointOptions, PriorOptions, RangeOffsetOptions, SlamParams
 from slam.ctslam.semirigid import (
     KnotMap,
     SystemParts,
@@ -338,6 +338,250 @@ def correct(survey: Survey, params: SlamParams, progress: Progress | None = None
         return _correct(survey, params, progress)
 
 
+@dataclass(frozen=True)
+class _Points:
+    """The points of the pair search, after the reduction (step 1 of the module doc).
+
+    Attributes
+    ----------
+    ps : the reduced points that are pair targets or queries (P of them; sensor frame, with their
+        profiles, angles, times and beams).
+    X0 : (P, 3) their world positions at the input trajectory (not re-centred), m.
+    tgt_idx : (n_t,) indices into ``ps`` of the pair targets.
+    q_idx : (n_q,) indices into ``ps`` of the queries.
+    tangents : (P, 3) scan-line tangents in the sensor frame (NaN where the scan-line test is off),
+        or None (no scan-line test).
+    n_reduced : points after the voxel reduction, before keeping only the targets and queries.
+    """
+
+    ps: PointSet
+    X0: np.ndarray
+    tgt_idx: np.ndarray
+    q_idx: np.ndarray
+    tangents: np.ndarray | None
+    n_reduced: int
+
+
+def _turn_rates(T_in: np.ndarray, stamps_rel: np.ndarray) -> np.ndarray:
+    """The input's turn rate per profile (N,), deg/s, from the poses T_in (N, 4, 4) at the times
+    stamps_rel (N,), s (the last profile repeats the last link's rate).
+
+    Where the scanner hardly turns, a point's neighbourhood spreads by the trajectory's
+    translation alone: its normal carries the trajectory's errors.
+    """
+    turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
+    return np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
+
+
+def _select_points(
+    survey: Survey,
+    T_in: np.ndarray,
+    stamps_rel: np.ndarray,
+    points: PointOptions,
+    pairs: PairOptions,
+    report: SlamReport,
+) -> tuple[_Points, np.ndarray]:
+    """Reduce the survey's points and choose the pair targets and the queries.
+
+    Parameters
+    ----------
+    survey : the input.
+    T_in : (N, 4, 4) its trajectory, T_world_sensor.
+    stamps_rel : (N,) profile times from the first, s.
+    points, pairs : ``params.points`` and ``params.pairs``.
+    report : gets ``turn_thresholds_deg_s``.
+
+    Returns
+    -------
+    The points (:class:`_Points`) and c (3,), the world mean of all reduced points at T_in, m (the
+    origin of the re-centred frame).
+    """
+    ps = reduce_points(survey.profiles, points.voxel_m, survey.per_beam_poses, points.edge_filter_m)
+    if len(ps) == 0:
+        raise SlamError("the survey has no valid points")
+    X0 = world_points(T_in, ps)
+    c = X0.mean(axis=0)
+    # pair targets: one point per voxel per short time block; queries: a few per profile
+    tgt_idx = block_voxel_subset(ps, X0, points.target_voxel_m, points.target_block_s)
+    q_idx = per_profile_subset(ps, points.queries_per_profile)
+    # from here on only the points that are targets or queries (every iteration re-projects them)
+    used_mask = np.zeros(len(ps), dtype=bool)
+    used_mask[tgt_idx] = True
+    used_mask[q_idx] = True
+    used = np.nonzero(used_mask)[0]  # (sorted, as np.union1d but without its sort)
+    turn_deg_s = _turn_rates(T_in, stamps_rel)
+    target_turn, tangent_turn = turn_thresholds(turn_deg_s, pairs)
+    report.turn_thresholds_deg_s = {
+        "median_turn": float(np.median(turn_deg_s)),
+        "targets_min": target_turn,
+        "scan_line_max": tangent_turn,
+    }
+    if target_turn > 0:
+        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > target_turn]
+        if len(tgt_idx) == 0:
+            raise SlamError(
+                f"pairs.target_min_turn_deg_s={pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
+                f"faster than that, so no point can be a pair target (lower it or set it to 0)"
+            )
+        # (the points dropped as targets stay in the neighbourhoods of the normals)
+    tangents = None
+    if pairs.by_orientation and pairs.tangent_max_angle_deg > 0:
+        tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
+        if tangent_turn > 0:
+            # the scan-line test only where the scanner hardly turns
+            tangents[(turn_deg_s > tangent_turn)[ps.profile[used]]] = np.nan
+    tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
+    return _Points(ps.subset(used), X0[used], tgt_idx, q_idx, tangents, len(ps)), c
+
+
+def _planar_points(
+    pts: _Points, T_in: np.ndarray, params: SlamParams, report: SlamReport
+) -> tuple[_Points, np.ndarray | None, np.ndarray | None]:
+    """The normals of the point-to-plane metric, and the targets and queries kept where the
+    neighbourhood is planar (both need a normal: the pair's normals must agree).
+
+    Parameters
+    ----------
+    pts : the points (:func:`_select_points`).
+    T_in : (N, 4, 4) the input trajectory, T_world_sensor (its X0 places the points).
+    params : ``normals``, ``pairs.metric``, ``pairs.means`` and ``workers`` are used.
+    report : gets the wall time ``normals``.
+
+    Returns
+    -------
+    The points with the non-planar targets and queries dropped, (P, 3) unit normals in the sensor
+    frame, and (P, 3) offsets of the neighbourhood means in the sensor frame, m (None unless
+    ``pairs.means``); with ``pairs.metric == "point"`` the points unchanged and None, None.
+    """
+    if params.pairs.metric != "plane":
+        return pts, None, None
+    t0 = time.perf_counter()
+    # neighbourhoods from the same points (one per voxel per 0.2 s block: dense over a second)
+    n_sensor, planar, cen_offset = _sensor_normals(pts.X0, T_in, pts.ps, params)
+    pts = replace(pts, tgt_idx=pts.tgt_idx[planar[pts.tgt_idx]], q_idx=pts.q_idx[planar[pts.q_idx]])
+    report.wall_s["normals"] = time.perf_counter() - t0
+    if len(pts.tgt_idx) == 0:
+        raise SlamError(
+            "no point has a planar neighbourhood: the point-to-plane metric cannot work (use pairs.metric='point')"
+        )
+    return pts, n_sensor, cen_offset
+
+
+def _find_jumps(T_input: np.ndarray, prior: PriorOptions, report: SlamReport) -> np.ndarray:
+    """The steps of the input trajectory T_input (N, 4, 4): (N - 1,) bool per link, which the
+    smoothness term does not hold (``prior.jump_m``, ``prior.jump_rad``); reported and warned of."""
+    jumps = input_jumps(T_input, prior.jump_m, prior.jump_rad)
+    report.input_jumps = [int(i) for i in np.nonzero(jumps)[0]]
+    if report.input_jumps:
+        msg = (
+            f"the input trajectory jumps between {len(report.input_jumps)} pair(s) of consecutive profiles "
+            f"(first after profile {report.input_jumps[0]}); the smoothness term does not hold those steps"
+        )
+        log.warning("ct-SLAM: %s", msg)
+        report.warnings.append(msg)
+    return jumps
+
+
+def _checked_metascans(
+    T: np.ndarray,
+    pts: _Points,
+    n_sensor: np.ndarray | None,
+    stamps_rel: np.ndarray,
+    jumps: np.ndarray,
+    params: SlamParams,
+    report: SlamReport,
+    progress: Progress | None,
+) -> np.ndarray:
+    """The metascan stage (step 2 of the module doc) at the trajectory T (N, 4, 4), re-centred:
+    the corrected trajectory, or T itself if ``metascans.check`` finds that the surfaces agree
+    worse after it at the fine d_max (then ``report.metascan_check`` says so)."""
+    is_tgt = np.zeros(len(pts.ps), dtype=bool)
+    is_tgt[pts.tgt_idx] = True
+    T_meta = _metascan_stage(
+        T,
+        pts.ps,
+        n_sensor,
+        is_tgt,
+        stamps_rel,
+        params,
+        params.metascans.d_max_factors,
+        params.metascans.sequential,
+        report,
+        progress,
+        jumps,
+    )
+    if params.metascans.check and T_meta is not T:
+        # keep the metascan correction only if it makes the surfaces agree better at the fine scale:
+        # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
+        before = _consistency(T, pts.ps, n_sensor, pts.tgt_idx, pts.q_idx, params)
+        after = _consistency(T_meta, pts.ps, n_sensor, pts.tgt_idx, pts.q_idx, params)
+        report.metascan_check = {"before": before, "after": after, "kept": after < before}
+        return T_meta if after < before else T
+    return T_meta
+
+
+def _report_unconstrained(
+    pairs_per_profile: np.ndarray, stamps_rel: np.ndarray, params: SlamParams, report: SlamReport
+) -> None:
+    """Report (and warn of) the stretches the last iteration's pairs (N,) per profile leave
+    unconstrained (fewer than ``min_pairs_per_s`` pairs per second over ``pairs.td_s``)."""
+    report.unconstrained = unconstrained_stretches(
+        pairs_per_profile, stamps_rel, params.pairs.td_s, params.min_pairs_per_s
+    )
+    if report.unconstrained and params.solver.iterations > 0:
+        N = len(pairs_per_profile)
+        n_bad = sum(u["last_profile"] - u["first_profile"] + 1 for u in report.unconstrained)
+        msg = (
+            f"{n_bad} of {N} profiles in {len(report.unconstrained)} stretch(es) have fewer than "
+            f"{params.min_pairs_per_s:g} point pairs per second: the data do not constrain them; there the "
+            f"correction keeps the input's relative motions"
+        )
+        log.warning("ct-SLAM: %s", msg)
+        report.warnings.append(msg)
+
+
+def _output_trajectory(T: np.ndarray, c: np.ndarray, T_in: np.ndarray) -> np.ndarray:
+    """The corrected poses (N, 4, 4), T_world_sensor, from the re-centred ones T: moved back by c
+    (3,), m, profile 0 set to the input's T_in[0], rotations re-orthonormalised."""
+    T_out = np.einsum("ij,njk->nik", _translate(c), T)
+    # profile 0 fixes the frame: remove any round-off of its pose
+    fix = T_in[0] @ se3.inv_T(T_out[0])
+    T_out = np.einsum("ij,njk->nik", fix, T_out)
+    R = T_out[:, :3, :3]
+    U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
+    T_out[:, :3, :3] = U @ Vt
+    return T_out
+
+
+def _kept_range_offset(bias: float, bias_lim: float, range_offset: RangeOffsetOptions, report: SlamReport) -> float:
+    """The estimated range offset ``bias`` (m) the output keeps: 0 (with a warning) if it ran to
+    its limit ``bias_lim`` (m); sets ``report.range_bias_m``."""
+    if range_offset.estimate and abs(bias) >= bias_lim * (1 - 1e-9):
+        msg = (
+            f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
+            f"determine it; the corrected cloud keeps the measured ranges"
+        )
+        log.warning("ct-SLAM: %s", msg)
+        report.warnings.append(msg)
+        bias = 0.0
+    report.range_bias_m = bias
+    return bias
+
+
+def _output_survey(survey: Survey, T_out: np.ndarray, bias: float) -> Survey:
+    """The survey with the trajectory T_out (N, 4, 4) and every range shortened by ``bias`` (m)."""
+    out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
+    if bias != 0.0:
+        # the corrected cloud without the estimated range offset
+        P = survey.profiles
+        out = Survey(
+            replace(P, ranges_m=(P.ranges_m.astype(np.float64) - bias).astype(np.float32)),
+            out.trajectory,
+            out.per_beam_poses,
+        )
+    return out
+
+
 def _correct(survey: Survey, params: SlamParams, progress: Progress | None = None) -> SlamResult:
     """Continuous-time SLAM of a survey (see the module doc).
 
@@ -354,108 +598,25 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     """
     t_start = time.perf_counter()
     _check_input(survey, params)
-    P = survey.profiles
     N = len(survey)
-    stamps_rel = P.stamps_s - P.stamps_s[0]
+    stamps_rel = survey.profiles.stamps_s - survey.profiles.stamps_s[0]
     report = SlamReport(params=params.model_dump(mode="json"), n_profiles=N, n_points=0, n_queries=0, n_metascans=0)
 
     t0 = time.perf_counter()
-    ps = reduce_points(P, params.points.voxel_m, survey.per_beam_poses, params.points.edge_filter_m)
-    if len(ps) == 0:
-        raise SlamError("the survey has no valid points")
     T_in = survey.trajectory.T_world_sensor
-    X0 = world_points(T_in, ps)
-    c = X0.mean(axis=0)
+    pts, c = _select_points(survey, T_in, stamps_rel, params.points, params.pairs, report)
     T = np.einsum("ij,njk->nik", _translate(-c), T_in)
     T_input = T.copy()
-    # pair targets: one point per voxel per short time block; queries: a few per profile
-    tgt_idx = block_voxel_subset(ps, X0, params.points.target_voxel_m, params.points.target_block_s)
-    q_idx = per_profile_subset(ps, params.points.queries_per_profile)
-    n_reduced = len(ps)
-    # from here on only the points that are targets or queries (every iteration re-projects them)
-    used_mask = np.zeros(len(ps), dtype=bool)
-    used_mask[tgt_idx] = True
-    used_mask[q_idx] = True
-    used = np.nonzero(used_mask)[0]  # (sorted, as np.union1d but without its sort)
-    # the input's turn rate per profile, deg/s (where the scanner hardly turns, a point's
-    # neighbourhood spreads by the trajectory's translation alone: its normal carries the trajectory's errors)
-    turn_deg_s = np.rad2deg(se3.step_angles(T_in[:, :3, :3])) / np.maximum(np.diff(stamps_rel), 1e-9)
-    turn_deg_s = np.append(turn_deg_s, turn_deg_s[-1])  # (N,): _check_input makes N >= 2
-    target_turn, tangent_turn = turn_thresholds(turn_deg_s, params.pairs)
-    report.turn_thresholds_deg_s = {
-        "median_turn": float(np.median(turn_deg_s)),
-        "targets_min": target_turn,
-        "scan_line_max": tangent_turn,
-    }
-    if target_turn > 0:
-        tgt_idx = tgt_idx[turn_deg_s[ps.profile[tgt_idx]] > target_turn]
-        if len(tgt_idx) == 0:
-            raise SlamError(
-                f"pairs.target_min_turn_deg_s={params.pairs.target_min_turn_deg_s:g}: the input trajectory never turns "
-                f"faster than that, so no point can be a pair target (lower it or set it to 0)"
-            )
-        # (the points dropped as targets stay in the neighbourhoods of the normals)
-    tangents = None
-    if params.pairs.by_orientation and params.pairs.tangent_max_angle_deg > 0:
-        tangents = profile_tangents(ps)[used]  # from all reduced points: their neighbours are 5 cm apart
-        if tangent_turn > 0:
-            # the scan-line test only where the scanner hardly turns
-            tangents[(turn_deg_s > tangent_turn)[ps.profile[used]]] = np.nan
-    ps, X0 = ps.subset(used), X0[used]
-    tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
     report.wall_s["reduce"] = time.perf_counter() - t0
-    n_sensor = None
-    if params.pairs.metric == "plane":
-        t0 = time.perf_counter()
-        # neighbourhoods from the same points (one per voxel per 0.2 s block: dense over a second);
-        # targets and queries both need one (the pair's normals must agree)
-        n_sensor, planar, cen_offset = _sensor_normals(X0, T_in, ps, params)
-        tgt_idx = tgt_idx[planar[tgt_idx]]
-        q_idx = q_idx[planar[q_idx]]
-        report.wall_s["normals"] = time.perf_counter() - t0
-        if len(tgt_idx) == 0:
-            raise SlamError(
-                "no point has a planar neighbourhood: the point-to-plane metric cannot work (use pairs.metric='point')"
-            )
-    is_tgt = np.zeros(len(ps), dtype=bool)
-    is_tgt[tgt_idx] = True
-    report.n_points, report.n_targets, report.n_queries = n_reduced, len(tgt_idx), len(q_idx)
-
-    jumps = input_jumps(T_input, params.prior.jump_m, params.prior.jump_rad)
-    report.input_jumps = [int(i) for i in np.nonzero(jumps)[0]]
-    if report.input_jumps:
-        msg = (
-            f"the input trajectory jumps between {len(report.input_jumps)} pair(s) of consecutive profiles "
-            f"(first after profile {report.input_jumps[0]}); the smoothness term does not hold those steps"
-        )
-        log.warning("ct-SLAM: %s", msg)
-        report.warnings.append(msg)
+    pts, n_sensor, cen_offset = _planar_points(pts, T_in, params, report)
+    report.n_points, report.n_targets, report.n_queries = pts.n_reduced, len(pts.tgt_idx), len(pts.q_idx)
+    jumps = _find_jumps(T_input, params.prior, report)
 
     t0 = time.perf_counter()
-    T_meta = _metascan_stage(
-        T,
-        ps,
-        n_sensor,
-        is_tgt,
-        stamps_rel,
-        params,
-        params.metascans.d_max_factors,
-        params.metascans.sequential,
-        report,
-        progress,
-        jumps,
-    )
-    if params.metascans.check and T_meta is not T:
-        # keep the metascan correction only if it makes the surfaces agree better at the fine scale:
-        # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
-        before = _consistency(T, ps, n_sensor, tgt_idx, q_idx, params)
-        after = _consistency(T_meta, ps, n_sensor, tgt_idx, q_idx, params)
-        report.metascan_check = {"before": before, "after": after, "kept": after < before}
-        if after < before:
-            T = T_meta
-    else:
-        T = T_meta
+    T = _checked_metascans(T, pts, n_sensor, stamps_rel, jumps, params, report, progress)
     report.wall_s["metascans"] = time.perf_counter() - t0
+
+    ps, tgt_idx, q_idx, tangents = pts.ps, pts.tgt_idx, pts.q_idx, pts.tangents
 
     t_semi = time.perf_counter()
     block_s = params.pairs.td_s / FOREST_BLOCKS_PER_TD
@@ -747,42 +908,9 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
             break
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi
 
-    report.unconstrained = unconstrained_stretches(
-        pairs_per_profile, stamps_rel, params.pairs.td_s, params.min_pairs_per_s
-    )
-    if report.unconstrained and params.solver.iterations > 0:
-        n_bad = sum(u["last_profile"] - u["first_profile"] + 1 for u in report.unconstrained)
-        msg = (
-            f"{n_bad} of {N} profiles in {len(report.unconstrained)} stretch(es) have fewer than "
-            f"{params.min_pairs_per_s:g} point pairs per second: the data do not constrain them; there the "
-            f"correction keeps the input's relative motions"
-        )
-        log.warning("ct-SLAM: %s", msg)
-        report.warnings.append(msg)
-
-    T_out = np.einsum("ij,njk->nik", _translate(c), T)
-    # profile 0 fixes the frame: remove any round-off of its pose
-    fix = T_in[0] @ se3.inv_T(T_out[0])
-    T_out = np.einsum("ij,njk->nik", fix, T_out)
-    R = T_out[:, :3, :3]
-    U, _, Vt = np.linalg.svd(R)  # re-orthonormalise after many small updates
-    T_out[:, :3, :3] = U @ Vt
-    out = survey.with_trajectory(Trajectory(survey.trajectory.stamps_s, T_out))
-    if params.range_offset.estimate and abs(bias) >= bias_lim * (1 - 1e-9):
-        msg = (
-            f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
-            f"determine it; the corrected cloud keeps the measured ranges"
-        )
-        log.warning("ct-SLAM: %s", msg)
-        report.warnings.append(msg)
-        bias = 0.0
-    report.range_bias_m = bias
-    if bias != 0.0:
-        # the corrected cloud without the estimated range offset
-        out = Survey(
-            replace(P, ranges_m=(P.ranges_m.astype(np.float64) - bias).astype(np.float32)),
-            out.trajectory,
-            out.per_beam_poses,
-        )
+    _report_unconstrained(pairs_per_profile, stamps_rel, params, report)
+    T_out = _output_trajectory(T, c, T_in)
+    bias = _kept_range_offset(bias, bias_lim, params.range_offset, report)
+    out = _output_survey(survey, T_out, bias)
     report.wall_s["total"] = time.perf_counter() - t_start
     return SlamResult(out, report)
