@@ -59,7 +59,15 @@ from slam.ctslam.pairs import (
     reduce_points,
     world_points,
 )
-from slam.ctslam.params import PairOptions, PointOptions, PriorOptions, RangeOffsetOptions, SlamParams
+from slam.ctslam.params import (
+    NormalOptions,
+    PairOptions,
+    PointOptions,
+    PriorOptions,
+    RangeOffsetOptions,
+    SlamParams,
+    SolverOptions,
+)
 from slam.ctslam.semirigid import (
     KnotMap,
     SystemParts,
@@ -582,6 +590,585 @@ def _output_survey(survey: Survey, T_out: np.ndarray, bias: float) -> Survey:
     return out
 
 
+@dataclass(frozen=True)
+class _SemiRigid:
+    """What the semi-rigid iterations (step 3 of the module doc) hold fixed.
+
+    Attributes
+    ----------
+    ps0 : the points (P of them) with their measured ranges, sensor frame.
+    xyz0 : (P, 3) their sensor-frame coordinates, m.
+    unit : (P, 3) their unit rays (the range offset moves them along these).
+    origins : the sensor origins of the points (zero coordinates; world rays from them).
+    tgt_idx, q_idx : indices into ``ps0`` of the pair targets and the queries.
+    tangents : (P, 3) scan-line tangents in the sensor frame, or None (:class:`_Points`).
+    T_input : (N, 4, 4) the input trajectory re-centred, T_world_sensor (the smoothness prior's).
+    stamps_rel : (N,) profile times from the first, s.
+    jumps : (N - 1,) bool, the input's steps the prior does not hold.
+    block_s : time blocks of the pair search's forest, s.
+    bias_lim : largest range offset, m (3 prior sigmas).
+    use_means : pairs between neighbourhood means (``pairs.means`` with normals).
+    use_accel : the second-order prior is on.
+    floors : the smallest sigma per group the estimation may choose.
+    knots : the knots of the solve, or None (one unknown pose per profile).
+    cos_normal : cosine of ``normals.max_angle_deg``.
+    sin_tangent : sine of ``pairs.tangent_max_angle_deg``.
+    """
+
+    ps0: PointSet
+    xyz0: np.ndarray
+    unit: np.ndarray
+    origins: PointSet
+    tgt_idx: np.ndarray
+    q_idx: np.ndarray
+    tangents: np.ndarray | None
+    T_input: np.ndarray
+    stamps_rel: np.ndarray
+    jumps: np.ndarray
+    block_s: float
+    bias_lim: float
+    use_means: bool
+    use_accel: bool
+    floors: dict
+    knots: KnotMap | None
+    cos_normal: float
+    sin_tangent: float
+
+
+@dataclass
+class _IterationState:
+    """What one semi-rigid iteration changes.
+
+    Attributes
+    ----------
+    T : (N, 4, 4) the trajectory, re-centred, T_world_sensor.
+    bias : the range offset estimated so far, m.
+    sig : the sigmas of the pairs (float, m) and of the priors ((3,) per world axis, per group).
+    n_sensor : (P, 3) the points' unit normals in the sensor frame, or None (point-to-point).
+    cen_offset : (P, 3) offsets of the neighbourhood means in the sensor frame, m, or None.
+    pairs_per_profile : (N,) pairs per profile of the last iteration.
+    probe_rng : the random stream of the trace probes.
+    """
+
+    T: np.ndarray
+    bias: float
+    sig: dict
+    n_sensor: np.ndarray | None
+    cen_offset: np.ndarray | None
+    pairs_per_profile: np.ndarray
+    probe_rng: np.random.Generator
+
+
+@dataclass(frozen=True)
+class _Pairs:
+    """The point pairs of one iteration (n of them).
+
+    Attributes
+    ----------
+    qi, tj : (n,) indices into the points of the queries and of their targets.
+    pi, pj : (n,) the profiles of the queries and of the targets.
+    d : (n,) the pairs' distances at the search, m.
+    """
+
+    qi: np.ndarray
+    tj: np.ndarray
+    pi: np.ndarray
+    pj: np.ndarray
+    d: np.ndarray
+
+
+@dataclass(frozen=True)
+class _System:
+    """The linear system of one iteration over the pose steps of profiles 1 .. N-1.
+
+    Attributes
+    ----------
+    A : (6(N-1), 6(N-1)) sparse SPD matrix; b : (6(N-1),) right-hand side.
+    parts : its blocks (:class:`SystemParts`; the preconditioner's).
+    Xq, Xt : (n, 3) world positions of the pairs' queries and targets (or their neighbourhood
+        means), m.
+    nq : (n, 3) world normals at the targets (point-to-plane), or None.
+    sigma : the pairs' sigma of this system, m.
+    profile_pairs : pairs of profiles the data terms couple.
+    offset : the range offset's terms (C (N, 6), h, e: :func:`range_offset_terms`), or None.
+    """
+
+    A: Any
+    b: np.ndarray
+    parts: SystemParts
+    Xq: np.ndarray
+    Xt: np.ndarray
+    nq: np.ndarray | None
+    sigma: float
+    profile_pairs: int
+    offset: tuple[np.ndarray, float, float] | None
+
+
+@dataclass(frozen=True)
+class _Step:
+    """The solution of one iteration's system.
+
+    Attributes
+    ----------
+    x : (6(N-1),) the pose steps of profiles 1 .. N-1 (translation m, rotation rad, world frame).
+    Yp : (6(N-1), m) A^-1 times the probes; probes : (6(N-1), m) the random +-1 probes.
+    beta : the range offset's step, m (0 if not estimated).
+    bias : the range offset after the step, m.
+    sinfo : the solver's information (:func:`solve_system`).
+    """
+
+    x: np.ndarray
+    Yp: np.ndarray
+    probes: np.ndarray
+    beta: float
+    bias: float
+    sinfo: dict
+
+
+def _initial_sigmas(pairs: PairOptions, prior: PriorOptions) -> dict:
+    """The sigmas of the pairs (one, m) and of the priors (one per world axis); the estimation
+    changes them."""
+    return {
+        "pair": pairs.sigma_m,
+        "vel_m": np.full(3, prior.vel_sigma_m),
+        "vel_rad": np.full(3, prior.vel_sigma_rad),
+        "acc_m": np.full(3, prior.acc_sigma_m),
+        "acc_rad": np.full(3, prior.acc_sigma_rad),
+    }
+
+
+def _semi_rigid_setup(
+    pts: _Points,
+    n_sensor: np.ndarray | None,
+    T_input: np.ndarray,
+    stamps_rel: np.ndarray,
+    jumps: np.ndarray,
+    params: SlamParams,
+) -> _SemiRigid:
+    """The fixed inputs of the semi-rigid iterations (:class:`_SemiRigid`) from the points, their
+    normals (P, 3) or None, the re-centred input trajectory (N, 4, 4), the times (N,), s, and the
+    input's jumps (N - 1,)."""
+    ps = pts.ps
+    # the range offset (scanner bias): the points move along their rays, ps0 keeps the measured ones
+    xyz0 = ps.xyz_sensor_m
+    prior = params.prior
+    return _SemiRigid(
+        ps0=ps,
+        xyz0=xyz0,
+        unit=xyz0 / np.linalg.norm(xyz0, axis=1)[:, None],
+        origins=PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam),
+        tgt_idx=pts.tgt_idx,
+        q_idx=pts.q_idx,
+        tangents=pts.tangents,
+        T_input=T_input,
+        stamps_rel=stamps_rel,
+        jumps=jumps,
+        block_s=params.pairs.td_s / FOREST_BLOCKS_PER_TD,
+        bias_lim=3.0 * params.range_offset.prior_m,
+        use_means=params.pairs.means and n_sensor is not None,
+        use_accel=prior.acc_sigma_m > 0 and prior.acc_sigma_rad > 0,
+        floors={
+            "vel_m": prior.vel_min_m,
+            "vel_rad": prior.vel_min_rad,
+            "acc_m": prior.acc_min_m,
+            "acc_rad": prior.acc_min_rad,
+            "pair": 1e-4,
+        },
+        knots=KnotMap.build(stamps_rel, params.solver.knot_s) if params.solver.knot_s > 0 else None,
+        cos_normal=float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
+        sin_tangent=float(np.sin(np.deg2rad(params.pairs.tangent_max_angle_deg))),
+    )
+
+
+def _semi_rigid(
+    s: _IterationState, fx: _SemiRigid, params: SlamParams, report: SlamReport, progress: Progress | None
+) -> None:
+    """The semi-rigid iterations: until convergence, ``solver.iterations``, or an iteration
+    without pairs; they update ``s`` and append to ``report.iterations``."""
+    for it in range(params.solver.iterations):
+        done = _iteration(it, s, fx, params, report)
+        if done is None:
+            break
+        st, beta = done
+        report.iterations.append(st)
+        _log_iteration(st)
+        if progress is not None:
+            progress(it + 1, params.solver.iterations, "semi-rigid")
+        if _converged(st, beta, len(params.pairs.d_max_factors), params.solver):
+            report.converged = True
+            break
+
+
+def _iteration(
+    it: int, s: _IterationState, fx: _SemiRigid, params: SlamParams, report: SlamReport
+) -> tuple[IterationStats, float] | None:
+    """One semi-rigid iteration ``it``: pairs at the trajectory ``s.T``, the system, its solve
+    (with the range offset and the variance components if asked), the pose update.
+
+    Returns the iteration's statistics and the range offset's step (m), or None (and a warning in
+    the report) if no pair was found.
+    """
+    t0 = time.perf_counter()
+    ps = fx.ps0 if s.bias == 0.0 else _with_range_offset(fx.ps0, fx.unit, fx.xyz0, s.bias)
+    X = world_points(s.T, ps)
+    renew = s.n_sensor is not None and _renews_normals(it, params.normals)
+    if renew:
+        # the first normals came from the input trajectory, whose errors tilt them (a floor seen
+        # while the wave moves the scanner up and down); after the coarse iterations the
+        # trajectory is closer, and with renormal_every closer again every few iterations.
+        # The planar selection of targets and queries is kept.
+        s.n_sensor, _, s.cen_offset = _sensor_normals(X, s.T, ps, params)
+    f = params.pairs.d_max_factors
+    factor = f[min(it, len(f) - 1)]
+    d_max = params.pairs.d_max_m * factor
+    pairs = _find_pairs(X, s.T, ps, s.n_sensor, fx, params.pairs, d_max, factor, params.workers)
+    t_pairs = time.perf_counter() - t0
+    if len(pairs.qi) == 0:
+        msg = "no point pairs at least td apart within d_max: the data cannot constrain the trajectory"
+        log.warning("ct-SLAM: %s", msg)
+        report.warnings.append(msg)
+        return None
+    t0 = time.perf_counter()
+    system = _system(X, s, fx, pairs, params)
+    t_asm = time.perf_counter() - t0
+    do_vce = params.prior.estimate and it >= params.prior.estimate_from
+    nprobe = params.prior.probes if do_vce else 0
+    step = _solve(system, s.probe_rng, nprobe, s.bias, fx, params)
+    s.bias = step.bias
+    vce_info = {}
+    sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in s.sig.items()}
+    if do_vce and params.pairs.metric == "plane":
+        vce_info = _estimate_sigmas(system, step, pairs, s, fx, params.prior, nprobe)
+    t1 = time.perf_counter()
+    N = len(s.T)
+    delta = np.zeros((N, 6))
+    delta[1:] = step.x.reshape(N - 1, 6)
+    s.T = geo.apply_motion(delta, s.T)
+    t_solve = step.sinfo["solve_s"] + time.perf_counter() - t1
+    mdt, mdr, xdt = _motion_stats(delta, s.T)
+    s.pairs_per_profile = (np.bincount(pairs.pi, minlength=N) + np.bincount(pairs.pj, minlength=N)).astype(float)
+    st = IterationStats(
+        it,
+        int(len(pairs.qi)),
+        system.profile_pairs,
+        mdt,
+        mdr,
+        xdt,
+        float(np.sqrt(np.mean(pairs.d**2))),
+        system.sigma,
+        t_pairs,
+        t_asm,
+        t_solve,
+        step.sinfo,
+        s.bias,
+        renew,
+        sig_used,
+        vce_info,
+    )
+    return st, step.beta
+
+
+def _renews_normals(it: int, normals: NormalOptions) -> bool:
+    """Whether iteration ``it`` estimates the normals again (``normals.renew_iteration``, then
+    every ``normals.renew_every``)."""
+    r0, r_every = normals.renew_iteration, normals.renew_every
+    return r0 > 0 and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0))
+
+
+def _find_pairs(
+    X: np.ndarray,
+    T: np.ndarray,
+    ps: PointSet,
+    n_sensor: np.ndarray | None,
+    fx: _SemiRigid,
+    pairs: PairOptions,
+    d_max: float,
+    factor: float,
+    workers: int,
+) -> _Pairs:
+    """The point pairs at the world points X (P, 3) placed by T (N, 4, 4): each query's nearest
+    allowed target at least ``pairs.td_s`` before it within ``d_max`` (m), the anchors' extra pairs,
+    then those whose normals (P, 3, sensor frame, or None) agree, trimmed unless the d_max
+    ``factor`` of the iteration is coarse (> 1)."""
+    d, j, agree = _nearest_past(X, T, ps, n_sensor, fx, pairs, d_max, workers)
+    ok = j >= 0
+    q_idx_all = fx.q_idx
+    if pairs.anchor_s > 0:
+        q_idx_all, d, j, ok = _with_anchor_pairs(X, ps, fx, q_idx_all, d, j, ok, pairs, d_max, workers)
+    if n_sensor is not None and ok.any():
+        ok &= _normals_agree(T, ps, n_sensor, q_idx_all, j, agree, fx.cos_normal)
+    if pairs.trim > 0 and factor <= 1.0 and ok.any():
+        # (not in the coarse iterations: there the far pairs carry the large corrections)
+        ok &= d <= pairs.trim * np.median(d[ok])
+    qi, tj = q_idx_all[ok], j[ok]
+    return _Pairs(qi, tj, ps.profile[qi], ps.profile[tj], d[ok])
+
+
+def _nearest_past(
+    X: np.ndarray,
+    T: np.ndarray,
+    ps: PointSet,
+    n_sensor: np.ndarray | None,
+    fx: _SemiRigid,
+    pairs: PairOptions,
+    d_max: float,
+    workers: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Each query's nearest target at least td before it within d_max (m): (n_q,) distances, m,
+    (n_q,) target indices into the points (-1: none), and with ``pairs.by_orientation`` the
+    (n_q,) agreement of the normals (:func:`query_past_by_orientation`), else None."""
+    if pairs.by_orientation and n_sensor is not None:
+        R = T[ps.profile, :3, :3]
+        n_world = np.einsum("pij,pj->pi", R, n_sensor)
+        tan_w = None if fx.tangents is None else np.einsum("pij,pj->pi", R, fx.tangents)
+        return query_past_by_orientation(
+            X,
+            ps.t_s,
+            n_world,
+            fx.tgt_idx,
+            fx.q_idx,
+            fx.block_s,
+            pairs.td_s,
+            d_max,
+            fx.cos_normal,
+            workers,
+            tan_w,
+            fx.sin_tangent,
+            pairs.tangent_all_targets,
+        )
+    forest = TimeForest(X[fx.tgt_idx], ps.t_s[fx.tgt_idx], fx.block_s)
+    d, j = forest.query_past(X[fx.q_idx], ps.t_s[fx.q_idx], pairs.td_s, d_max, workers)
+    j = np.where(j >= 0, fx.tgt_idx[np.maximum(j, 0)], -1)
+    return d, j, None
+
+
+def _with_anchor_pairs(
+    X: np.ndarray,
+    ps: PointSet,
+    fx: _SemiRigid,
+    q_idx_all: np.ndarray,
+    d: np.ndarray,
+    j: np.ndarray,
+    ok: np.ndarray,
+    pairs: PairOptions,
+    d_max: float,
+    workers: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The candidate pairs (queries, distances in m, targets, found) with the anchors' extra pairs
+    appended: the queries of the first (and with ``pairs.anchor_end`` the last) ``pairs.anchor_s``
+    seconds with the nearest target on the other side, at least td beyond."""
+    # the two ends are held by half the pairs of the middle (the first stretch has no past,
+    # the last none of the later queries that would take its points as targets): their
+    # queries also pair with the other side, everything at least td beyond anchor_s, so
+    # that the map is tied to the first profiles, which fix the frame, and the last
+    # profiles to the map
+    a_s, td = pairs.anchor_s, pairs.td_s
+    t_q, t_t, t_end = ps.t_s[fx.q_idx], ps.t_s[fx.tgt_idx], float(ps.t_s.max())
+    sides = [(t_q < a_s, t_t >= a_s + td)]
+    if pairs.anchor_end:
+        sides.append((t_q > t_end - a_s, t_t <= t_end - a_s - td))
+    for sel_q, sel_t in sides:
+        extra_q, extra_t, de = _anchor_pairs(X, fx.q_idx[sel_q], fx.tgt_idx[sel_t], d_max, workers)
+        q_idx_all = np.concatenate([q_idx_all, extra_q])
+        d = np.concatenate([d, de])
+        j = np.concatenate([j, extra_t])
+        ok = np.concatenate([ok, np.ones(len(extra_q), dtype=bool)])
+    return q_idx_all, d, j, ok
+
+
+def _normals_agree(
+    T: np.ndarray,
+    ps: PointSet,
+    n_sensor: np.ndarray,
+    q_idx_all: np.ndarray,
+    j: np.ndarray,
+    agree: np.ndarray | None,
+    cos_normal: float,
+) -> np.ndarray:
+    """Per candidate pair (queries q_idx_all, targets j), whether the two normals (P, 3, sensor
+    frame, turned to the world by T (N, 4, 4)) differ by less than the angle of ``cos_normal``."""
+    # the normals of a pair must agree (a point matched to another surface nearby is wrong)
+    # (the orientation search already ranked the queries' own candidates: only the anchor's
+    # extra pairs after them are checked here)
+    start = 0 if agree is None else len(agree)
+    qa, ja = q_idx_all[start:], np.maximum(j[start:], 0)
+    nq_w = np.einsum("pij,pj->pi", T[ps.profile[qa], :3, :3], n_sensor[qa])
+    nt_w = np.einsum("pij,pj->pi", T[ps.profile[ja], :3, :3], n_sensor[ja])
+    agrees = np.abs(np.einsum("pi,pi->p", nq_w, nt_w)) >= cos_normal
+    if agree is not None:
+        agrees = np.concatenate([agree >= 1, agrees])
+    return agrees
+
+
+def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, params: SlamParams) -> _System:
+    """The iteration's linear system at the world points X (P, 3): the pairs' data terms (and
+    the range offset's, with ``range_offset.estimate``), the smoothness prior, the damping."""
+    T, N = s.T, len(s.T)
+    qi, tj, pi, pj = pairs.qi, pairs.tj, pairs.pi, pairs.pj
+    nq = None
+    if params.pairs.metric == "plane":
+        nq = np.einsum("pij,pj->pi", T[pj, :3, :3], s.n_sensor[tj])
+    # the pairs' weight: 1 / pair_sigma^2, fixed. (Estimating sigma from the residuals, as LUM
+    # does per edge, would turn a large misalignment into a large sigma and let the
+    # smoothness term win exactly when the data have the most to say.)
+    sigma = s.sig["pair"]
+    w = 1.0 / sigma**2
+    if fx.use_means:
+        Xq, Xt = _means(X, T, qi, pi, s.cen_offset), _means(X, T, tj, pj, s.cen_offset)
+    else:
+        Xq, Xt = X[qi], X[tj]
+    diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.pairs.metric, nq)
+    offset = None
+    if params.range_offset.estimate:
+        # unit rays, sensor origin to point, of the pairs' two points
+        pq = np.concatenate([qi, tj])
+        Dr = X[pq] - world_points(T, fx.origins.subset(pq))
+        Dr /= np.linalg.norm(Dr, axis=1)[:, None]
+        offset = range_offset_terms(Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w, N, params.pairs.metric, nq)
+    diag_s, sub, rhs_s, _ = smoothness_terms(T, fx.T_input, fx.stamps_rel, s.sig["vel_m"], s.sig["vel_rad"], fx.jumps)
+    diag = diag_d + diag_s
+    sub2 = None
+    if fx.use_accel:
+        diag_a, sub_a, sub2, rhs_a, _ = accel_terms(
+            T, fx.T_input, fx.stamps_rel, s.sig["acc_m"], s.sig["acc_rad"], fx.jumps
+        )
+        diag, sub, rhs_s = diag + diag_a, sub + sub_a, rhs_s + rhs_a
+    if params.solver.damping_m > 0:
+        diag = diag + _damping(T, params.solver)
+    parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
+    A, b = assemble(parts)
+    return _System(A, b, parts, Xq, Xt, nq, sigma, int(len(off_ij)), offset)
+
+
+def _damping(T: np.ndarray, solver: SolverOptions) -> np.ndarray:
+    """(N, 6, 6) Levenberg-Marquardt damping blocks at the poses T (N, 4, 4).
+
+    The step is damped in the sensor's own terms (its displacement d + w x t and its rotation w,
+    with ``solver.damping_m`` and ``solver.damping_rad``): directions the data barely see (e.g.
+    the whole map moving against the first profile) cannot jump on a few wrong pairs; at
+    convergence the step is zero and the damping has no effect on the solution.
+    """
+    N = len(T)
+    J = np.zeros((N, 6, 6))
+    J[:, :3, :3] = np.eye(3)
+    J[:, :3, 3:] = -geo.skew(T[:, :3, 3])
+    J[:, 3:, 3:] = np.eye(3)
+    lam = np.concatenate([np.full(3, 1 / solver.damping_m**2), np.full(3, 1 / solver.damping_rad**2)])
+    return np.einsum("nki,k,nkj->nij", J, lam, J)
+
+
+def _solve(
+    system: _System, probe_rng: np.random.Generator, nprobe: int, bias: float, fx: _SemiRigid, params: SlamParams
+) -> _Step:
+    """Solve the system for the pose steps (and the range offset's step), with ``nprobe``
+    random probes (drawn from ``probe_rng``) for the variance components; over the knots if
+    there are any, expanded to every profile."""
+    knots, solver = fx.knots, params.solver
+    if knots is not None:
+        # the unknowns are the knots' steps; every profile's step is interpolated between them
+        A_s, b_s, parts_s = knots.reduce(system.A, system.b)
+        coarse_s = max(2, int(round(solver.coarse_profiles / knots.per_knot))) if solver.coarse_profiles else 0
+    else:
+        A_s, b_s, parts_s, coarse_s = system.A, system.b, system.parts, solver.coarse_profiles
+    probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
+    if system.offset is not None:
+        # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
+        # with A x1 = b and A y = C solved with one preconditioner
+        C_b, h_b, e_b = system.offset
+        prior = 1.0 / params.range_offset.prior_m**2
+        damp = 1.0 / solver.damping_m**2 if solver.damping_m > 0 else 0.0
+        Cf = C_b[1:].ravel()
+        Cf_s = Cf if knots is None else knots.P.T @ Cf
+        rhs = np.column_stack([b_s, Cf_s, probes])
+        tols = np.array([solver.cg_tol, solver.cg_tol] + [params.prior.probe_tol] * nprobe)
+        xy, sinfo = solve_system(
+            A_s, rhs, parts_s, solver.method, solver.cg_tol, solver.cg_maxiter, coarse_s, rhs_tol=tols
+        )
+        x1, y = xy[:, 0], xy[:, 1]
+        Yp = xy[:, 2:]
+        schur = h_b + prior + damp - Cf_s @ y
+        if schur > 4.0 * prior:
+            beta = float((-e_b - prior * bias - Cf_s @ x1) / schur)
+            # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
+            # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
+            beta = float(np.clip(bias + beta, -fx.bias_lim, fx.bias_lim) - bias)
+        else:
+            beta = 0.0  # the data barely see the offset (less than 3x the prior's information)
+        x = x1 - beta * y
+        bias += beta
+    else:
+        beta = 0.0
+        rhs = np.column_stack([b_s, probes])
+        tols = np.array([solver.cg_tol] + [params.prior.probe_tol] * nprobe)
+        xs, sinfo = solve_system(
+            A_s, rhs, parts_s, solver.method, solver.cg_tol, solver.cg_maxiter, coarse_s, rhs_tol=tols
+        )
+        x, Yp = xs[:, 0], xs[:, 1:]
+    if knots is not None:
+        x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
+    return _Step(x, Yp, probes, beta, bias, sinfo)
+
+
+def _estimate_sigmas(
+    system: _System, step: _Step, pairs: _Pairs, s: _IterationState, fx: _SemiRigid, prior: PriorOptions, nprobe: int
+) -> dict:
+    """Variance-component estimation (:mod:`slam.ctslam.vce`) from the solve at the trajectory
+    ``s.T`` (before the step): the groups of ``prior.groups`` get their new sigmas in ``s.sig``
+    (not below ``fx.floors``); returns the estimation's report."""
+    from slam.ctslam.vce import PriorJacobians, estimate_components
+
+    t_v = time.perf_counter()
+    N = len(s.T)
+    xN = np.zeros((N, 6))
+    xN[1:] = step.x.reshape(N - 1, 6)
+    Zp = np.zeros((N, 6, nprobe))
+    Zp[1:] = step.probes.reshape(N - 1, 6, nprobe)
+    Yn = np.zeros((N, 6, nprobe))
+    Yn[1:] = step.Yp.reshape(N - 1, 6, nprobe)
+    Xq, Xt, nq = system.Xq, system.Xt, system.nq
+    u = 0.5 * (Xq + Xt)
+    pJ = np.concatenate([nq, geo.cross(u, nq)], axis=1)
+    e_pairs = np.einsum("pi,pi->p", nq, Xq - Xt)
+    pri = PriorJacobians.at(s.T, fx.T_input, fx.stamps_rel, fx.jumps)
+    est = estimate_components(pJ, e_pairs, pairs.pi, pairs.pj, xN, Zp, Yn, pri, s.sig, fx.use_accel)
+    floors = fx.floors
+    for g, ge in est.items():
+        if g in prior.groups:
+            s.sig[g] = np.maximum(ge.sigma_new, floors[g]) if g != "pair" else max(float(ge.sigma_new), floors[g])
+    vce_info = {g: ge.as_dict() for g, ge in est.items()}
+    vce_info["t_s"] = time.perf_counter() - t_v
+    return vce_info
+
+
+def _log_iteration(st: IterationStats) -> None:
+    """Log one iteration's statistics."""
+    log.info(
+        "ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
+        "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)",
+        st.iteration,
+        st.pairs,
+        st.mean_dt_m,
+        st.mean_dr_rad,
+        st.rms_pair_m,
+        st.pair_sigma_m,
+        st.t_pairs_s,
+        st.t_assembly_s,
+        st.t_solve_s,
+        st.solver.get("iterations"),
+    )
+
+
+def _converged(st: IterationStats, beta: float, n_factors: int, solver: SolverOptions) -> bool:
+    """Whether the iteration's mean pose change (and the range offset's step ``beta``, m) fell
+    below the convergence thresholds after the coarse-to-fine schedule of ``n_factors`` steps."""
+    return (
+        st.mean_dt_m < solver.convergence_m
+        and st.mean_dr_rad < solver.convergence_rad
+        and abs(beta) < solver.convergence_m
+        and st.iteration >= n_factors - 1
+    )
+
+
 def _correct(survey: Survey, params: SlamParams, progress: Progress | None = None) -> SlamResult:
     """Continuous-time SLAM of a survey (see the module doc).
 
@@ -616,301 +1203,23 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     T = _checked_metascans(T, pts, n_sensor, stamps_rel, jumps, params, report, progress)
     report.wall_s["metascans"] = time.perf_counter() - t0
 
-    ps, tgt_idx, q_idx, tangents = pts.ps, pts.tgt_idx, pts.q_idx, pts.tangents
-
     t_semi = time.perf_counter()
-    block_s = params.pairs.td_s / FOREST_BLOCKS_PER_TD
-    # the range offset (scanner bias): the points move along their rays, ps0 keeps the measured ones
-    bias = 0.0
-    ps0 = ps
-    xyz0 = ps.xyz_sensor_m
-    unit = xyz0 / np.linalg.norm(xyz0, axis=1)[:, None]
-    bias_lim = 3.0 * params.range_offset.prior_m
-    origins = PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam)
-    use_means = params.pairs.means and n_sensor is not None
-    pairs_per_profile = np.zeros(N)
-    # the sigmas of the pairs (one) and of the priors (one per world axis); the estimation changes them
-    sig = {
-        "pair": params.pairs.sigma_m,
-        "vel_m": np.full(3, params.prior.vel_sigma_m),
-        "vel_rad": np.full(3, params.prior.vel_sigma_rad),
-        "acc_m": np.full(3, params.prior.acc_sigma_m),
-        "acc_rad": np.full(3, params.prior.acc_sigma_rad),
-    }
-    use_accel = params.prior.acc_sigma_m > 0 and params.prior.acc_sigma_rad > 0
-    floors = {
-        "vel_m": params.prior.vel_min_m,
-        "vel_rad": params.prior.vel_min_rad,
-        "acc_m": params.prior.acc_min_m,
-        "acc_rad": params.prior.acc_min_rad,
-        "pair": 1e-4,
-    }
-    probe_rng = np.random.default_rng(params.seed + 7)
-    knots = KnotMap.build(stamps_rel, params.solver.knot_s) if params.solver.knot_s > 0 else None
-    cos_normal = float(np.cos(np.deg2rad(params.normals.max_angle_deg)))
-    sin_tangent = float(np.sin(np.deg2rad(params.pairs.tangent_max_angle_deg)))
-    for it in range(params.solver.iterations):
-        t0 = time.perf_counter()
-        ps = ps0 if bias == 0.0 else _with_range_offset(ps0, unit, xyz0, bias)
-        X = world_points(T, ps)
-        r0, r_every = params.normals.renew_iteration, params.normals.renew_every
-        renew = r0 > 0 and n_sensor is not None and (it == r0 or (r_every > 0 and it > r0 and (it - r0) % r_every == 0))
-        if renew:
-            # the first normals came from the input trajectory, whose errors tilt them (a floor seen
-            # while the wave moves the scanner up and down); after the coarse iterations the
-            # trajectory is closer, and with renormal_every closer again every few iterations.
-            # The planar selection of targets and queries is kept.
-            n_sensor, _, cen_offset = _sensor_normals(X, T, ps, params)
-        f = params.pairs.d_max_factors
-        d_max = params.pairs.d_max_m * f[min(it, len(f) - 1)]
-        if params.pairs.by_orientation and n_sensor is not None:
-            R = T[ps.profile, :3, :3]
-            n_world = np.einsum("pij,pj->pi", R, n_sensor)
-            tan_w = None if tangents is None else np.einsum("pij,pj->pi", R, tangents)
-            d, j, agree = query_past_by_orientation(
-                X,
-                ps.t_s,
-                n_world,
-                tgt_idx,
-                q_idx,
-                block_s,
-                params.pairs.td_s,
-                d_max,
-                cos_normal,
-                params.workers,
-                tan_w,
-                sin_tangent,
-                params.pairs.tangent_all_targets,
-            )
-        else:
-            agree = None
-            forest = TimeForest(X[tgt_idx], ps.t_s[tgt_idx], block_s)
-            d, j = forest.query_past(X[q_idx], ps.t_s[q_idx], params.pairs.td_s, d_max, params.workers)
-            j = np.where(j >= 0, tgt_idx[np.maximum(j, 0)], -1)
-        ok = j >= 0
-        q_idx_all = q_idx
-        if params.pairs.anchor_s > 0:
-            # the two ends are held by half the pairs of the middle (the first stretch has no past,
-            # the last none of the later queries that would take its points as targets): their
-            # queries also pair with the other side, everything at least td beyond anchor_s, so
-            # that the map is tied to the first profiles, which fix the frame, and the last
-            # profiles to the map
-            a_s, td = params.pairs.anchor_s, params.pairs.td_s
-            t_q, t_t, t_end = ps.t_s[q_idx], ps.t_s[tgt_idx], float(ps.t_s.max())
-            sides = [(t_q < a_s, t_t >= a_s + td)]
-            if params.pairs.anchor_end:
-                sides.append((t_q > t_end - a_s, t_t <= t_end - a_s - td))
-            for sel_q, sel_t in sides:
-                extra_q, extra_t, de = _anchor_pairs(X, q_idx[sel_q], tgt_idx[sel_t], d_max, params.workers)
-                q_idx_all = np.concatenate([q_idx_all, extra_q])
-                d = np.concatenate([d, de])
-                j = np.concatenate([j, extra_t])
-                ok = np.concatenate([ok, np.ones(len(extra_q), dtype=bool)])
-        if n_sensor is not None and ok.any():
-            # the normals of a pair must agree (a point matched to another surface nearby is wrong)
-            # (the orientation search already ranked the queries' own candidates: only the anchor's
-            # extra pairs after them are checked here)
-            start = 0 if agree is None else len(agree)
-            qa, ja = q_idx_all[start:], np.maximum(j[start:], 0)
-            nq_w = np.einsum("pij,pj->pi", T[ps.profile[qa], :3, :3], n_sensor[qa])
-            nt_w = np.einsum("pij,pj->pi", T[ps.profile[ja], :3, :3], n_sensor[ja])
-            agrees = np.abs(np.einsum("pi,pi->p", nq_w, nt_w)) >= cos_normal
-            if agree is not None:
-                agrees = np.concatenate([agree >= 1, agrees])
-            ok &= agrees
-        if params.pairs.trim > 0 and f[min(it, len(f) - 1)] <= 1.0 and ok.any():
-            # (not in the coarse iterations: there the far pairs carry the large corrections)
-            ok &= d <= params.pairs.trim * np.median(d[ok])
-        qi, tj = q_idx_all[ok], j[ok]
-        pi, pj = ps.profile[qi], ps.profile[tj]
-        t_pairs = time.perf_counter() - t0
-        if len(qi) == 0:
-            msg = "no point pairs at least td apart within d_max: the data cannot constrain the trajectory"
-            log.warning("ct-SLAM: %s", msg)
-            report.warnings.append(msg)
-            break
-        t0 = time.perf_counter()
-        nq = None
-        if params.pairs.metric == "plane":
-            nq = np.einsum("pij,pj->pi", T[pj, :3, :3], n_sensor[tj])
-        # the pairs' weight: 1 / pair_sigma^2, fixed. (Estimating sigma from the residuals, as LUM
-        # does per edge, would turn a large misalignment into a large sigma and let the
-        # smoothness term win exactly when the data have the most to say.)
-        sigma = sig["pair"]
-        w = 1.0 / sigma**2
-        if use_means:
-            Xq, Xt = _means(X, T, qi, pi, cen_offset), _means(X, T, tj, pj, cen_offset)
-        else:
-            Xq, Xt = X[qi], X[tj]
-        diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.pairs.metric, nq)
-        if params.range_offset.estimate:
-            # unit rays, sensor origin to point, of the pairs' two points
-            pq = np.concatenate([qi, tj])
-            Dr = X[pq] - world_points(T, origins.subset(pq))
-            Dr /= np.linalg.norm(Dr, axis=1)[:, None]
-            C_b, h_b, e_b = range_offset_terms(
-                Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w, N, params.pairs.metric, nq
-            )
-        diag_s, sub, rhs_s, _ = smoothness_terms(T, T_input, stamps_rel, sig["vel_m"], sig["vel_rad"], jumps)
-        diag = diag_d + diag_s
-        sub2 = None
-        if use_accel:
-            diag_a, sub_a, sub2, rhs_a, _ = accel_terms(T, T_input, stamps_rel, sig["acc_m"], sig["acc_rad"], jumps)
-            diag, sub, rhs_s = diag + diag_a, sub + sub_a, rhs_s + rhs_a
-        if params.solver.damping_m > 0:
-            # Levenberg-Marquardt damping of the step, in the sensor's own terms (its displacement
-            # d + w x t and its rotation w): directions the data barely see (e.g. the whole map
-            # moving against the first profile) cannot jump on a few wrong pairs; at convergence
-            # the step is zero and the damping has no effect on the solution.
-            J = np.zeros((N, 6, 6))
-            J[:, :3, :3] = np.eye(3)
-            J[:, :3, 3:] = -geo.skew(T[:, :3, 3])
-            J[:, 3:, 3:] = np.eye(3)
-            lam = np.concatenate(
-                [np.full(3, 1 / params.solver.damping_m**2), np.full(3, 1 / params.solver.damping_rad**2)]
-            )
-            diag = diag + np.einsum("nki,k,nkj->nij", J, lam, J)
-        parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
-        A, b = assemble(parts)
-        t_asm = time.perf_counter() - t0
-        do_vce = params.prior.estimate and it >= params.prior.estimate_from
-        nprobe = params.prior.probes if do_vce else 0
-        if knots is not None:
-            # the unknowns are the knots' steps; every profile's step is interpolated between them
-            A_s, b_s, parts_s = knots.reduce(A, b)
-            coarse_s = (
-                max(2, int(round(params.solver.coarse_profiles / knots.per_knot)))
-                if params.solver.coarse_profiles
-                else 0
-            )
-        else:
-            A_s, b_s, parts_s, coarse_s = A, b, parts, params.solver.coarse_profiles
-        probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
-        if params.range_offset.estimate:
-            # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
-            # with A x1 = b and A y = C solved with one preconditioner
-            prior = 1.0 / params.range_offset.prior_m**2
-            damp = 1.0 / params.solver.damping_m**2 if params.solver.damping_m > 0 else 0.0
-            Cf = C_b[1:].ravel()
-            Cf_s = Cf if knots is None else knots.P.T @ Cf
-            rhs = np.column_stack([b_s, Cf_s, probes])
-            tols = np.array([params.solver.cg_tol, params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
-            xy, sinfo = solve_system(
-                A_s,
-                rhs,
-                parts_s,
-                params.solver.method,
-                params.solver.cg_tol,
-                params.solver.cg_maxiter,
-                coarse_s,
-                rhs_tol=tols,
-            )
-            x1, y = xy[:, 0], xy[:, 1]
-            Yp = xy[:, 2:]
-            schur = h_b + prior + damp - Cf_s @ y
-            if schur > 4.0 * prior:
-                beta = float((-e_b - prior * bias - Cf_s @ x1) / schur)
-                # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
-                # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
-                beta = float(np.clip(bias + beta, -bias_lim, bias_lim) - bias)
-            else:
-                beta = 0.0  # the data barely see the offset (less than 3x the prior's information)
-            x = x1 - beta * y
-            bias += beta
-        else:
-            beta = 0.0
-            rhs = np.column_stack([b_s, probes])
-            tols = np.array([params.solver.cg_tol] + [params.prior.probe_tol] * nprobe)
-            xs, sinfo = solve_system(
-                A_s,
-                rhs,
-                parts_s,
-                params.solver.method,
-                params.solver.cg_tol,
-                params.solver.cg_maxiter,
-                coarse_s,
-                rhs_tol=tols,
-            )
-            x, Yp = xs[:, 0], xs[:, 1:]
-        if knots is not None:
-            x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
-        vce_info = {}
-        sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in sig.items()}
-        if do_vce and params.pairs.metric == "plane":
-            from slam.ctslam.vce import PriorJacobians, estimate_components
-
-            t_v = time.perf_counter()
-            xN = np.zeros((N, 6))
-            xN[1:] = x.reshape(N - 1, 6)
-            Zp = np.zeros((N, 6, nprobe))
-            Zp[1:] = probes.reshape(N - 1, 6, nprobe)
-            Yn = np.zeros((N, 6, nprobe))
-            Yn[1:] = Yp.reshape(N - 1, 6, nprobe)
-            u = 0.5 * (Xq + Xt)
-            pJ = np.concatenate([nq, geo.cross(u, nq)], axis=1)
-            e_pairs = np.einsum("pi,pi->p", nq, Xq - Xt)
-            pri = PriorJacobians.at(T, T_input, stamps_rel, jumps)
-            est = estimate_components(pJ, e_pairs, pi, pj, xN, Zp, Yn, pri, sig, use_accel)
-            for g, ge in est.items():
-                if g in params.prior.groups:
-                    sig[g] = np.maximum(ge.sigma_new, floors[g]) if g != "pair" else max(float(ge.sigma_new), floors[g])
-            vce_info = {g: ge.as_dict() for g, ge in est.items()}
-            vce_info["t_s"] = time.perf_counter() - t_v
-        t1 = time.perf_counter()
-        delta = np.zeros((N, 6))
-        delta[1:] = x.reshape(N - 1, 6)
-        T = geo.apply_motion(delta, T)
-        t_solve = sinfo["solve_s"] + time.perf_counter() - t1
-        mdt, mdr, xdt = _motion_stats(delta, T)
-        pairs_per_profile = (np.bincount(pi, minlength=N) + np.bincount(pj, minlength=N)).astype(float)
-        st = IterationStats(
-            it,
-            int(len(qi)),
-            int(len(off_ij)),
-            mdt,
-            mdr,
-            xdt,
-            float(np.sqrt(np.mean(d[ok] ** 2))),
-            sigma,
-            t_pairs,
-            t_asm,
-            t_solve,
-            sinfo,
-            bias,
-            renew,
-            sig_used,
-            vce_info,
-        )
-        report.iterations.append(st)
-        log.info(
-            "ct-SLAM iteration %d: %d pairs, mean change %.2e m %.2e rad, rms pair %.4f m, sigma %.4f m, "
-            "pairs %.2f s, assembly %.2f s, solve %.2f s (%s)",
-            it,
-            len(qi),
-            mdt,
-            mdr,
-            st.rms_pair_m,
-            sigma,
-            t_pairs,
-            t_asm,
-            t_solve,
-            sinfo.get("iterations"),
-        )
-        if progress is not None:
-            progress(it + 1, params.solver.iterations, "semi-rigid")
-        if (
-            mdt < params.solver.convergence_m
-            and mdr < params.solver.convergence_rad
-            and abs(beta) < params.solver.convergence_m
-            and it >= len(f) - 1
-        ):
-            report.converged = True
-            break
+    fx = _semi_rigid_setup(pts, n_sensor, T_input, stamps_rel, jumps, params)
+    s = _IterationState(
+        T,
+        0.0,
+        _initial_sigmas(params.pairs, params.prior),
+        n_sensor,
+        cen_offset,
+        np.zeros(N),
+        np.random.default_rng(params.seed + 7),
+    )
+    _semi_rigid(s, fx, params, report, progress)
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi
 
-    _report_unconstrained(pairs_per_profile, stamps_rel, params, report)
-    T_out = _output_trajectory(T, c, T_in)
-    bias = _kept_range_offset(bias, bias_lim, params.range_offset, report)
+    _report_unconstrained(s.pairs_per_profile, stamps_rel, params, report)
+    T_out = _output_trajectory(s.T, c, T_in)
+    bias = _kept_range_offset(s.bias, fx.bias_lim, params.range_offset, report)
     out = _output_survey(survey, T_out, bias)
     report.wall_s["total"] = time.perf_counter() - t_start
     return SlamResult(out, report)
