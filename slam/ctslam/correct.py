@@ -30,6 +30,12 @@ term keeps the input's relative motions and the correction bridges between the c
 neighbours. Metascans without edges to the first are reported too. Steps in the input (a link
 whose motion differs from its neighbours' by more than ``jump_m`` / ``jump_rad``) are reported,
 and the smoothness term does not hold them.
+
+The code follows the schedule: ``_correct`` runs the steps in turn (``_select_points``,
+``_planar_points``, ``_find_jumps``, ``_checked_metascans``, ``_semi_rigid``, then the reports and
+the output), and ``_iteration`` is one semi-rigid iteration (``_find_pairs``, ``_system``,
+``_solve``, ``_estimate_sigmas``, the pose update); ``_SemiRigid`` holds what the iterations keep
+fixed and ``_IterationState`` what they change.
 """
 
 from __future__ import annotations
