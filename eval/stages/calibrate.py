@@ -132,9 +132,8 @@ def run_calibrate(
     The initial guess: the mount of ``calibration`` (else the recording's), its time offset (or
     ``offset_ms``, else 0) and its range offset (else 0). ``options``: CalibrateOptions.
     """
-    from eval.stages.cloud import parse_tf_frames
+    from eval.stages.cloud import parse_tf_frames, read_source
     from slam.calibrate import CalibrateOptions, calibrate
-    from slam.io.bag import read_recording
     from slam.io.calib import read_calibration_file, write_calibration
     from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
 
@@ -156,21 +155,7 @@ def run_calibrate(
     )
     b0 = cal.range_offset_m if cal is not None and cal.range_offset_m is not None else 0.0
 
-    def report(stage: str, frac: float) -> None:
-        if progress is not None:
-            progress(stage, frac)
-
-    use_poses = pose_topic is not None or frames is not None
-    rec = read_recording(
-        inp,
-        scan_topic=scan_topic,
-        joint_topic=None if use_poses else (joint_topic or "/rsi/joint_states"),
-        pose_topic=pose_topic,
-        tf_frames=frames,
-        robot=robot,
-        calibration=calibration,
-        progress=lambda done, total: report("read", done / max(total, 1)),
-    )
+    rec, source, report = read_source(inp, scan_topic, joint_topic, pose_topic, frames, robot, calibration, progress)
     res = calibrate(rec, o, time_offset_s=t0, range_offset_m=b0, robot=robot, progress=report)
     q_before = q_after = None
     if map_quality:
@@ -192,12 +177,7 @@ def run_calibrate(
     give_time = "time" in res.estimated or offset_ms is not None or (cal is not None and cal.time_offset_s is not None)
     give_range = "range" in res.estimated or (cal is not None and cal.range_offset_m is not None)
     config = {
-        "input": str(inp),
-        "scan_topic": scan_topic,
-        "joint_topic": None if use_poses else (joint_topic or "/rsi/joint_states"),
-        "pose_topic": pose_topic,
-        "tf_frames": list(frames) if frames else None,
-        "calibration": None if calibration is None else str(calibration),
+        **source,
         "offset_ms": offset_ms,
         "robot": res.robot,
         "options": o.model_dump(mode="json"),

@@ -36,6 +36,51 @@ def parse_tf_frames(text: str | None) -> tuple[str, str] | None:
     return parts[0].strip(), parts[1].strip()
 
 
+def read_source(
+    inp: Path | str,
+    scan_topic: str,
+    joint_topic: str | None,
+    pose_topic: str | None,
+    frames: tuple[str, str] | None,
+    robot: str | None,
+    calibration: Path | str | None,
+    progress: Callable[[str, float], None] | None,
+) -> tuple[Any, dict, Callable[[str, float], None]]:
+    """Read the recording ``inp`` as ``ctbench cloud`` and ``ctbench calibrate`` do (a pose
+    topic or /tf frames, else the joint topic, default ``/rsi/joint_states``).
+
+    Returns (the recording, the input entries of config.json, the ``(stage, fraction)`` callback
+    that calls ``progress`` when given; the read reports as stage "read").
+    """
+    from slam.io.bag import read_recording
+
+    def report(stage: str, frac: float) -> None:
+        if progress is not None:
+            progress(stage, frac)
+
+    use_poses = pose_topic is not None or frames is not None
+    joints = None if use_poses else (joint_topic or "/rsi/joint_states")
+    rec = read_recording(
+        inp,
+        scan_topic=scan_topic,
+        joint_topic=joints,
+        pose_topic=pose_topic,
+        tf_frames=frames,
+        robot=robot,
+        calibration=calibration,
+        progress=lambda done, total: report("read", done / max(total, 1)),
+    )
+    config = {
+        "input": str(inp),
+        "scan_topic": scan_topic,
+        "joint_topic": joints,
+        "pose_topic": pose_topic,
+        "tf_frames": list(frames) if frames else None,
+        "calibration": None if calibration is None else str(calibration),
+    }
+    return rec, config, report
+
+
 def build_options(
     *,
     robot: str | None = None,
@@ -89,7 +134,6 @@ def run_cloud(
     The output folder appears complete or not at all (:func:`slam.io.outdir.atomic_output_dir`).
     """
     from slam.assemble import assemble
-    from slam.io.bag import read_recording
     from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
 
     if fmt not in ("ply", "uos"):
@@ -124,30 +168,11 @@ def run_cloud(
     out = Path(out)
     check_output_dir(out, force)  # fail before reading a large bag, not after
 
-    def report(stage: str, frac: float) -> None:
-        if progress is not None:
-            progress(stage, frac)
-
-    use_poses = pose_topic is not None or frames is not None
-    rec = read_recording(
-        inp,
-        scan_topic=scan_topic,
-        joint_topic=None if use_poses else (joint_topic or "/rsi/joint_states"),
-        pose_topic=pose_topic,
-        tf_frames=frames,
-        robot=robot,
-        calibration=calibration,
-        progress=lambda done, total: report("read", done / max(total, 1)),
-    )
+    rec, config, report = read_source(inp, scan_topic, joint_topic, pose_topic, frames, robot, calibration, progress)
     res = assemble(rec, opts, progress=report)
     survey = res.survey
     config = {
-        "input": str(inp),
-        "scan_topic": scan_topic,
-        "joint_topic": None if use_poses else (joint_topic or "/rsi/joint_states"),
-        "pose_topic": pose_topic,
-        "tf_frames": list(frames) if frames else None,
-        "calibration": None if calibration is None else str(calibration),
+        **config,
         "format": fmt,
         "assemble": opts.model_dump(mode="json"),
         "robot": res.meta.get("robot"),
