@@ -38,3 +38,13 @@ def stage_progress(enabled: bool = True) -> Iterator[Callable[[str, float], None
 
 def echo(msg: str) -> None:
     typer.echo(msg)
+
+
+# ---- the options of the commands that read a recording (cloud, calibrate), declared once
+# (typer copies a declaration before it fills it in)
+RECORDING_IN = typer.Argument(..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap).")
+SCAN_TOPIC = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic.")
+JOINT_TOPIC = typer.Option(None, "--joint-topic", help="sensor_msgs/JointState topic [default: /rsi/joint_states].")
+POSE_TOPIC = typer.Option(None, "--pose-topic", help="Flange pose topic (PoseStamped, TransformStamped or /tf).")
+TF_FRAMES = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream.")
+ROBOT = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data].")

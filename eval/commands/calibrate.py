@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from eval.commands import _common as rec_opt
 from eval.commands._common import echo, stage_progress
 from eval.stages.calibrate import SHOW, build_calibrate_options, run_calibrate, show_value
 
@@ -31,24 +32,18 @@ from eval.stages.calibrate import SHOW, build_calibrate_options, run_calibrate, 
 def register(app: typer.Typer) -> None:
     @app.command("calibrate")
     def calibrate_cmd(
-        inp: Path = typer.Argument(
-            ..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."
-        ),
+        inp: Path = rec_opt.RECORDING_IN,
         out: Path = typer.Option(..., "--out", help="Output folder."),
         estimate: str = typer.Option(
             "mount,time,range",
             "--estimate",
             help="What to estimate: any of mount, time, range (or single components: x, y, z, roll, pitch, yaw).",
         ),
-        scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: str | None = typer.Option(
-            None, "--joint-topic", help="sensor_msgs/JointState topic [default: /rsi/joint_states]."
-        ),
-        pose_topic: str | None = typer.Option(
-            None, "--pose-topic", help="Flange pose topic (PoseStamped, TransformStamped or /tf)."
-        ),
-        tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
-        robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
+        scan_topic: str = rec_opt.SCAN_TOPIC,
+        joint_topic: str | None = rec_opt.JOINT_TOPIC,
+        pose_topic: str | None = rec_opt.POSE_TOPIC,
+        tf_frames: str | None = rec_opt.TF_FRAMES,
+        robot: str | None = rec_opt.ROBOT,
         calibration: Path | None = typer.Option(
             None,
             "--calibration",

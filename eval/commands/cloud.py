@@ -16,6 +16,7 @@ from pathlib import Path
 
 import typer
 
+from eval.commands import _common as rec_opt
 from eval.commands._common import echo, stage_progress
 from eval.stages.cloud import run_cloud
 
@@ -23,19 +24,13 @@ from eval.stages.cloud import run_cloud
 def register(app: typer.Typer) -> None:
     @app.command("cloud")
     def cloud_cmd(
-        inp: Path = typer.Argument(
-            ..., metavar="IN", help="Dataset folder or bag (ROS1 .bag, ROS2 folder/.db3/.mcap)."
-        ),
+        inp: Path = rec_opt.RECORDING_IN,
         out: Path = typer.Option(..., "--out", help="Output folder."),
-        scan_topic: str = typer.Option("/scan", "--scan-topic", help="sensor_msgs/LaserScan topic."),
-        joint_topic: str | None = typer.Option(
-            None, "--joint-topic", help="sensor_msgs/JointState topic [default: /rsi/joint_states]."
-        ),
-        pose_topic: str | None = typer.Option(
-            None, "--pose-topic", help="Flange pose topic (PoseStamped, TransformStamped or /tf)."
-        ),
-        tf_frames: str | None = typer.Option(None, "--tf-frames", help="PARENT:CHILD frames of a /tf pose stream."),
-        robot: str | None = typer.Option(None, "--robot", help="Arm name (kr16, ur10, ...) [default: from the data]."),
+        scan_topic: str = rec_opt.SCAN_TOPIC,
+        joint_topic: str | None = rec_opt.JOINT_TOPIC,
+        pose_topic: str | None = rec_opt.POSE_TOPIC,
+        tf_frames: str | None = rec_opt.TF_FRAMES,
+        robot: str | None = rec_opt.ROBOT,
         calibration: Path | None = typer.Option(
             None,
             "--calibration",
