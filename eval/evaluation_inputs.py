@@ -174,18 +174,11 @@ def _check_survey_cloud(traj: Trajectory, cloud: PointCloud, meta) -> tuple[np.n
 
     if not isinstance(meta, dict) or meta.get("format") != sio.FORMAT:
         return None
-    runs, B, per_beam = meta.get("profile_id_runs"), meta.get("n_beams"), meta.get("per_beam_poses")
-    if not isinstance(runs, list) or not all(
-        isinstance(r, list)
-        and len(r) == 2
-        and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
-        and r[1] >= 0
-        for r in runs
-    ):
+    ids, B, per_beam = sio.ids_of_runs(meta.get("profile_id_runs")), meta.get("n_beams"), meta.get("per_beam_poses")
+    if ids is None:
         return None
     if not isinstance(B, int) or isinstance(B, bool) or B < 0 or not isinstance(per_beam, bool):
         return None
-    ids = np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in runs]) if runs else np.zeros(0, np.int64)
     N = len(traj)
     if meta.get("n_profiles") != N or len(ids) != N or (N > 1 and np.any(np.diff(ids) <= 0)):
         return None

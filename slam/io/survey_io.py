@@ -60,7 +60,9 @@ def _runs(ids: np.ndarray) -> list[list[int]]:
     return [[int(ids[s]), int(e - s)] for s, e in zip(starts, ends)]
 
 
-def _from_runs(runs: Any, where: str) -> np.ndarray:
+def ids_of_runs(runs: Any) -> np.ndarray | None:
+    """The profile ids of survey.json's ``profile_id_runs`` ([[first, count], ...]), or None when
+    it is not a list of integer pairs with counts >= 0."""
     if not isinstance(runs, list) or not all(
         isinstance(r, list)
         and len(r) == 2
@@ -68,10 +70,17 @@ def _from_runs(runs: Any, where: str) -> np.ndarray:
         and r[1] >= 0
         for r in runs
     ):
-        raise InputError(f"{where}: 'profile_id_runs' must be a list of [first_id, count] integer pairs")
+        return None
     if not runs:
         return np.zeros(0, np.int64)
     return np.concatenate([np.arange(a, a + n, dtype=np.int64) for a, n in runs])
+
+
+def _from_runs(runs: Any, where: str) -> np.ndarray:
+    ids = ids_of_runs(runs)
+    if ids is None:
+        raise InputError(f"{where}: 'profile_id_runs' must be a list of [first_id, count] integer pairs")
+    return ids
 
 
 def survey_meta(survey: Survey, extra: dict | None = None) -> dict:
