@@ -55,6 +55,11 @@ def _u32(raw: bytes, off: int) -> tuple[int, int]:
     return _U32.unpack_from(raw, off)[0], off + 4
 
 
+def _header_fields(n_frame: int) -> list[tuple]:
+    """The fields of a ROS1 ``std_msgs/Header`` with a frame id of ``n_frame`` bytes."""
+    return [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("n_frame", "<u4"), ("frame", f"V{n_frame}")]
+
+
 def _records(raws: list[bytes], fields: list[tuple], same: tuple[str, ...]) -> np.ndarray | None:
     """The raw messages as one structured array of ``fields`` (zero-size ones left out), or None
     unless every message has its size and the same bytes in the fields ``same``."""
@@ -90,11 +95,7 @@ def decode_scans(raws: list[bytes]) -> Scans | None:
     rec = _records(
         raws,
         [
-            ("seq", "<u4"),
-            ("sec", "<u4"),
-            ("nsec", "<u4"),
-            ("n_frame", "<u4"),
-            ("frame", f"V{n_frame}"),
+            *_header_fields(n_frame),
             ("f", "<f4", (7,)),
             ("n_r", "<u4"),
             ("ranges", "<f4", (n_r,)),
@@ -142,11 +143,7 @@ def decode_joints(raws: list[bytes]) -> Joints | None:
     rec = _records(
         raws,
         [
-            ("seq", "<u4"),
-            ("sec", "<u4"),
-            ("nsec", "<u4"),
-            ("n_frame", "<u4"),
-            ("frame", f"V{n_frame}"),
+            *_header_fields(n_frame),
             ("names", f"V{names_len}"),
             ("n_pos", "<u4"),
             ("pos", "<f8", (n_pos,)),
