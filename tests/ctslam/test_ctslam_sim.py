@@ -123,6 +123,7 @@ def test_linear_distortion_is_reduced(sim, spec):
     assert res.report.iterations and res.report.iterations[-1].mean_dt_m < 1e-3
 
 
+@pytest.mark.slow
 def test_pairs_by_orientation_reduce_a_z_drift(sim):
     """The options of ``multiline-sine40``: the pair search by surface orientation (horizontal /
     other targets apart, pairs accepted by the scan line where the scanner does not turn), the
@@ -186,6 +187,7 @@ ACCEL = PARAMS.with_overrides(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "spec",
     [
@@ -306,6 +308,7 @@ def test_correct_command_end_to_end(sim, tmp_path, capsys):
 # (benchmarks/bench_ctslam.py): the bounds are the full-size ones (linear 3 mm / 0.1 deg; sine 0.06 m
 # of 0.2 m, here 30 % of the amplitude; random walk 15 mm / 0.1 deg). The sine's period is 12 s, as
 # a wavenumber of 20 on the full Multiline; the random walk moves all six axes at once.
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "dists, pos_max_m, rot_max_deg",
     [

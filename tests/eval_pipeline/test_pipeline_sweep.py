@@ -58,6 +58,7 @@ def test_finished_cells_are_skipped_on_resume(tiny_serial):
     assert before == after
 
 
+@pytest.mark.slow
 def test_two_local_workers_and_a_dask_cluster_give_the_same_results(tiny_serial, tmp_path):
     from dask.distributed import LocalCluster
 

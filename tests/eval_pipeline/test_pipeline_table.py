@@ -23,6 +23,7 @@ def test_table_rows_follow_the_papers_table_1():
         select_rows("circle-linear,spiral")
 
 
+@pytest.mark.slow
 def test_quick_table_writes_the_default_and_the_preset_beside_the_papers(tmp_path):
     res = run_table(tmp_path / "t", quick=True, rows=select_rows("x-linear-a"))
     md = res.markdown.read_text()
