@@ -47,12 +47,14 @@ class MetascanOptions(_Options):
     )
     convergence_rad: float = Field(1e-5, ge=0, description="... and the mean rotation below this, rad")
     smooth_sigma_m: float | None = Field(
-        None,
+        0.001,
         gt=0,
         description="smoothness between consecutive metascans in LUM, m/sqrt(s) (None: prior.vel_sigma_m); LUM "
-        "has only this term to tie metascans with little overlap",
+        "has only this term to tie metascans with little overlap, and no estimate of it: metascans that meet "
+        "at a small overlap slide along the motion where it is looser (the undistorted X: 0.89 m at 0.01, "
+        "74 mm at 0.001 m/sqrt(s) after the stage, docs/ctslam-tuning.md)",
     )
-    smooth_sigma_rad: float | None = Field(None, gt=0, description="... of their rotation, rad/sqrt(s)")
+    smooth_sigma_rad: float | None = Field(1e-4, gt=0, description="... of their rotation, rad/sqrt(s)")
     check: bool = Field(
         True,
         description="keep the stage's correction only if the surfaces agree better after it at the fine d_max: "
