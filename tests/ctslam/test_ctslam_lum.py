@@ -63,10 +63,11 @@ def test_lum_uses_its_own_smoothness_sigma():
     base = {"pairs.td_s": 0.5, "metascans.iterations": 4, "metascans.queries": 2000, "workers": 1}
     stiff = {"metascans.smooth_sigma_m": 1e-6, "metascans.smooth_sigma_rad": 1e-7}
     soft = {"prior.vel_sigma_m": 1.0, "prior.vel_sigma_rad": 1.0}
-    free = _register_pair(SlamParams().with_overrides({**base, **soft}))
+    unset = {"metascans.smooth_sigma_m": None, "metascans.smooth_sigma_rad": None}  # LUM takes the prior's
+    free = _register_pair(SlamParams().with_overrides({**base, **soft, **unset}))
     held = _register_pair(SlamParams().with_overrides({**base, **soft, **stiff}))
     fallback = _register_pair(
-        SlamParams().with_overrides({**base, "prior.vel_sigma_m": 1e-6, "prior.vel_sigma_rad": 1e-7})
+        SlamParams().with_overrides({**base, **unset, "prior.vel_sigma_m": 1e-6, "prior.vel_sigma_rad": 1e-7})
     )
     # weak smoothness: LUM follows the data and undoes the motion (about 5 mm, 2 mrad)
     assert np.linalg.norm(free[:3, 3]) > 3e-3
