@@ -67,15 +67,6 @@ class State:
         self.range_m += float(x[7])
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """(M, 3, 3) cross-product matrices of vectors (M, 3)."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
-    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
-    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
-    return S
-
-
 def world_points(
     samples: Samples, motion: FlangeMotion, T0: np.ndarray, st: State, jacobian: bool = True, chunk: int = 200_000
 ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -96,7 +87,7 @@ def world_points(
         if jacobian:
             RAD = RA @ st.R_D
             J[sl, :, 0:3] = RA
-            J[sl, :, 3:6] = -RAD @ skew(y)
+            J[sl, :, 3:6] = -RAD @ se3.skew(y)
             J[sl, :, 6] = v + np.cross(w, Pc - p)
             J[sl, :, 7] = -np.einsum("mij,mj->mi", RAD, samples.u[sl])
     return P, J
