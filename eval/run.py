@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from eval.runspec import RunSpec, spec_hash
-from slam.errors import InputError
+from slam.errors import InputError, validation_message
 from slam.io.outdir import read_json, write_json
 
 log = logging.getLogger(__name__)
@@ -56,7 +56,6 @@ def slam_params_for(spec: RunSpec):
     from pydantic import ValidationError
 
     from slam.ctslam import SlamParams, load_preset
-    from slam.ctslam.presets import validation_message
 
     base = load_preset(spec.preset) if spec.preset else SlamParams()
     if not spec.slam:

@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_serializer, model_validator
 
-from slam.errors import InputError
+from slam.errors import InputError, validation_message
 
 CALIB_KEYS = ("calib_dx_m", "calib_dy_m", "calib_dz_m", "calib_droll_deg", "calib_dpitch_deg", "calib_dyaw_deg")
 
@@ -148,7 +148,4 @@ def parse_spec(data: dict, where: str) -> RunSpec:
     try:
         return RunSpec(**data)
     except ValidationError as e:
-        first = e.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
-        msg = first["msg"].removeprefix("Value error, ")  # a model check's own message says what is wrong
-        raise InputError(f"{where}: {loc + ': ' if loc else ''}{msg}") from None
+        raise InputError(f"{where}: {validation_message(e)}") from None

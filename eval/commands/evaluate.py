@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from eval.commands._common import echo, stage_progress
-from slam.errors import InputError
+from slam.errors import InputError, validation_message
 
 
 def _fmt(v, unit: str, scale: float = 1.0) -> str:
@@ -63,8 +63,7 @@ def register(app: typer.Typer) -> None:
                 c2c_local_model=c2c_model, c2c_max_distance_m=max_distance, ape_align=align, figures=not no_figures
             )
         except ValidationError as e:
-            first = e.errors()[0]
-            raise InputError(f"invalid evaluate option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+            raise InputError(f"invalid evaluate option {validation_message(e)}") from None
         with stage_progress() as cb:
             res = evaluate_dirs(
                 estimate,

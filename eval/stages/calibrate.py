@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from eval.stages.options import parse_key_values
-from slam.errors import InputError
+from slam.errors import InputError, validation_issue
 
 #: calibration-file key of each component (slam.io.calib.COMPONENT_KEYS) and the factor from
 #: the library's units (m, rad, s, m) to the file's
@@ -68,11 +68,9 @@ def build_calibrate_options(estimate: str | None = None, params: list[str] | dic
     try:
         return CalibrateOptions(**over)
     except ValidationError as e:
-        first = e.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
+        loc, msg, kind = validation_issue(e)
         name = "--estimate" if loc == "estimate" else f"--param {loc}" if loc else "options"
-        msg = first["msg"].removeprefix("Value error, ")
-        if first["type"] == "extra_forbidden":
+        if kind == "extra_forbidden":
             msg = f"unknown calibration parameter; valid: {', '.join(sorted(CalibrateOptions.model_fields))}"
         raise InputError(f"{name}: {msg}") from None
 

@@ -14,7 +14,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from slam.errors import InputError
+from slam.errors import InputError, validation_message
 
 
 @dataclass(frozen=True)
@@ -107,8 +107,7 @@ def build_options(
             range_offset_m=range_offset_m,
         )
     except ValidationError as e:
-        first = e.errors()[0]
-        raise InputError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        raise InputError(f"invalid option {validation_message(e)}") from None
 
 
 def run_cloud(

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from eval.stages.options import parse_key_values
-from slam.errors import InputError
+from slam.errors import InputError, validation_issue
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,6 @@ def build_params(
     from pydantic import ValidationError
 
     from slam.ctslam import SlamParams, load_preset
-    from slam.ctslam.presets import validation_message
 
     base = load_preset(preset) if preset else SlamParams()
     over: dict[str, Any] = dict(params) if isinstance(params, dict) else parse_key_values(params or [], "--param")
@@ -66,11 +65,9 @@ def build_params(
     try:
         return base.with_overrides(over)
     except ValidationError as e:
-        first = e.errors()[0]
-        loc = ".".join(str(x) for x in first["loc"])
+        loc, msg, _ = validation_issue(e)
         name = OPTION_NAMES.get(loc, f"--param {loc}" if loc else "parameters")
-        msg = validation_message(e)
-        raise InputError(f"{name}: {msg.split(': ', 1)[1] if loc else msg}") from None
+        raise InputError(f"{name}: {msg}") from None
 
 
 def _listed(v: Any) -> Any:

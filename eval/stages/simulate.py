@@ -5,7 +5,7 @@ from __future__ import annotations
 from pydantic import ValidationError
 
 from eval.stages.options import parse_floats, parse_key_values
-from slam.errors import InputError
+from slam.errors import InputError, validation_message
 
 
 def build_sim_config(
@@ -53,6 +53,4 @@ def build_sim_config(
             calib_error=ce,
         )
     except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise InputError(f"invalid simulation option {where}: {first['msg']}") from None
+        raise InputError(f"invalid simulation option {validation_message(e)}") from None

@@ -20,7 +20,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from slam.ctslam.params import SlamParams
-from slam.errors import InputError, SlamError
+from slam.errors import InputError, SlamError, validation_message
 
 PRESET_DIR = Path(__file__).with_name("presets")
 VARIANTS = ("recommended", "paper")
@@ -94,11 +94,3 @@ def load_preset(name: str) -> SlamParams:
         return SlamParams().with_overrides(overrides)
     except ValidationError as e:
         raise InputError(f"{where}: {validation_message(e)}") from None
-
-
-def validation_message(e: ValidationError) -> str:
-    """One line for a pydantic error of the SLAM parameters: the dotted key and what is wrong."""
-    first = e.errors()[0]
-    loc = ".".join(str(x) for x in first["loc"])
-    msg = first["msg"].removeprefix("Value error, ")
-    return f"{loc}: {msg}" if loc else msg
