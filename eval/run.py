@@ -106,41 +106,73 @@ def run_pipeline(
     progress : callback (stage, fraction).
     variant : name of the correction and evaluation folders' suffix (see the module doc).
     """
-    from eval.evaluation import EvaluateOptions, evaluate_dirs
-    from eval.stages.cloud import run_cloud
-    from eval.stages.simulate import build_sim_config
     from sim.simulate import simulate
 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"run output {out} exists and is not a folder")
+    sim_cfg, params, cal_opts = _checked_options(spec)
+    out.mkdir(parents=True, exist_ok=True)
+    stages = _Stages(out, force, progress)
+    dataset = stages.run(
+        "dataset",
+        spec.section("dataset"),
+        lambda f: simulate(sim_cfg, f, force=True, progress=stages.progress_of("simulate")),
+    )
+    cloud = _cloud_stage(stages, spec, dataset)
+    base = cloud if cal_opts is None else _calibration_stages(stages, spec, dataset, cloud, cal_opts)
+    uncorrected = base
+    if spec.distortions:
+        uncorrected = stages.run("distorted", spec.section("distorted"), lambda f: _distort(base, f, spec.distortions))
+    suffix = f"-{variant}" if variant else ""
+    corrected = None if params is None else _correct_stage(stages, spec, uncorrected, params, suffix)
+    ev_dir, rrd = _eval_stage(stages, spec, dataset, uncorrected, corrected, suffix)
+    return _run_result(stages, spec, ev_dir, rrd, corrected is not None, suffix)
 
-    def cb(stage: str):
+
+@dataclass(frozen=True)
+class _Stages:
+    """The stages of one run folder: each is skipped when up to date, else built and marked; the
+    names of those built (in order) and their wall times are kept."""
+
+    out: Path
+    force: bool
+    progress: Progress | None
+    ran: list[str] = field(default_factory=list)
+    wall: dict[str, float] = field(default_factory=dict)
+
+    def progress_of(self, stage: str) -> Progress | None:
+        """The run's progress callback with the stage's name in front of the sub-stage's."""
+        progress = self.progress
         return (lambda s, f: progress(f"{stage}:{s}", f)) if progress else None
 
-    ran: list[str] = []
-    wall: dict[str, float] = {}
-
-    def stage(name: str, section: dict, fn: Callable[[Path], None]) -> Path:
-        folder = out / name
+    def run(self, name: str, section: dict, fn: Callable[[Path], None]) -> Path:
+        """The stage's folder, built by ``fn(folder)`` unless it holds the marker of ``section``."""
+        folder = self.out / name
         h = spec_hash(section)
         # a stage built from an upstream stage that was just rebuilt is stale whatever its marker
         # says (the upstream output changed under it, e.g. new SLAM defaults): rebuild it too
-        upstream_rebuilt = bool(ran)
+        upstream_rebuilt = bool(self.ran)
         if not upstream_rebuilt and _done(folder, h):
             log.info("stage %s: up to date, skipped", name)
             return folder
-        if (folder / "stage.json").exists() and not force and not upstream_rebuilt:
+        if (folder / "stage.json").exists() and not self.force and not upstream_rebuilt:
             raise InputError(f"{folder} holds the output of another configuration; pass --force to replace it")
         t0 = time.perf_counter()
         fn(folder)
-        wall[name] = round(time.perf_counter() - t0, 3)
-        _mark(folder, name, section, wall[name])
-        ran.append(name)
+        self.wall[name] = round(time.perf_counter() - t0, 3)
+        _mark(folder, name, section, self.wall[name])
+        self.ran.append(name)
         return folder
 
-    # every option a later stage needs is checked before the first stage runs: a bad --preset,
-    # --slam key or distortion must not cost a simulation first
+
+def _checked_options(spec: RunSpec):
+    """The simulation configuration, the SLAM parameters (None without ``correct``) and the
+    calibration options (None without ``calibrate``) of a run. Every option a later stage needs
+    is checked here, before the first stage runs: a bad --preset, --slam key or distortion must
+    not cost a simulation first."""
+    from eval.stages.simulate import build_sim_config
+
     sim_cfg = build_sim_config(
         spec.program,
         spec.seed,
@@ -162,16 +194,15 @@ def run_pipeline(
         from eval.stages.calibrate import build_calibrate_options
 
         cal_opts = build_calibrate_options(spec.calibrate_estimate)
-    out.mkdir(parents=True, exist_ok=True)
+    return sim_cfg, params, cal_opts
 
-    # dataset
-    dataset = stage(
-        "dataset", spec.section("dataset"), lambda f: simulate(sim_cfg, f, force=True, progress=cb("simulate"))
-    )
 
-    # cloud
+def _cloud_stage(stages: _Stages, spec: RunSpec, dataset: Path) -> Path:
+    """The survey of the dataset, synchronised as ``spec.sync`` says."""
+    from eval.stages.cloud import run_cloud
+
     offset_ms = (spec.rsi_delay_ms - spec.laser_offset_ms) if spec.sync == "truth" else None
-    cloud = stage(
+    return stages.run(
         "cloud",
         spec.section("cloud"),
         lambda f: run_cloud(
@@ -181,59 +212,62 @@ def run_pipeline(
             no_sync=spec.sync == "none",
             per_beam_poses=spec.per_beam_poses,
             force=True,
-            progress=cb("cloud"),
+            progress=stages.progress_of("cloud"),
         ),
     )
 
-    # calibration: estimated from the recording, the cloud built again with it
-    base = cloud
-    if cal_opts is not None:
-        calib = stage(
-            "calibration",
-            spec.section("calibration"),
-            lambda f: _calibrate(
-                dataset, cloud, f, cal_opts, light=spec.evaluation == "metrics", progress=cb("calibrate")
-            ),
-        )
-        base = stage(
-            "calibrated",
-            spec.section("calibrated"),
-            lambda f: run_cloud(
-                dataset,
-                f,
-                calibration=calib / "calibration.yaml",
-                per_beam_poses=spec.per_beam_poses,
-                force=True,
-                progress=cb("calibrated"),
-            ),
-        )
 
-    # distorted
-    current = base
-    if spec.distortions:
-        current = stage("distorted", spec.section("distorted"), lambda f: _distort(base, f, spec.distortions))
-    uncorrected = current
+def _calibration_stages(stages: _Stages, spec: RunSpec, dataset: Path, cloud: Path, cal_opts) -> Path:
+    """The calibration estimated from the recording, and the cloud built again with it (its folder)."""
+    from eval.stages.cloud import run_cloud
 
-    suffix = f"-{variant}" if variant else ""
-    # corrected
-    corrected = None
-    if params is not None:
-        corrected = stage(
-            f"corrected{suffix}",
-            {**spec.section("corrected"), "params": params.model_dump(mode="json")},
-            lambda f: _correct(uncorrected, f, params, cb("correct")),
-        )
+    calib = stages.run(
+        "calibration",
+        spec.section("calibration"),
+        lambda f: _calibrate(
+            dataset, cloud, f, cal_opts, light=spec.evaluation == "metrics", progress=stages.progress_of("calibrate")
+        ),
+    )
+    return stages.run(
+        "calibrated",
+        spec.section("calibrated"),
+        lambda f: run_cloud(
+            dataset,
+            f,
+            calibration=calib / "calibration.yaml",
+            per_beam_poses=spec.per_beam_poses,
+            force=True,
+            progress=stages.progress_of("calibrated"),
+        ),
+    )
 
-    # eval
+
+def _correct_stage(stages: _Stages, spec: RunSpec, uncorrected: Path, params, suffix: str) -> Path:
+    """The ct-SLAM correction of the uncorrected survey with ``params``."""
+    return stages.run(
+        f"corrected{suffix}",
+        {**spec.section("corrected"), "params": params.model_dump(mode="json")},
+        lambda f: _correct(uncorrected, f, params, stages.progress_of("correct")),
+    )
+
+
+def _eval_stage(
+    stages: _Stages, spec: RunSpec, dataset: Path, uncorrected: Path, corrected: Path | None, suffix: str
+) -> tuple[Path, Path | None]:
+    """The evaluation of the corrected survey (else of the uncorrected one) against the truth,
+    with the uncorrected survey as its input when there is a correction: the evaluation's
+    folder and the recording asked for (None: none)."""
+    from eval.evaluation import EvaluateOptions, evaluate_dirs
+
     ev_section = {**spec.model_dump(mode="json"), "stage": "eval"}
     light = spec.evaluation == "metrics"
     ev_opts = EvaluateOptions(
         figures=not light, map_quality=not light, **({"surface_max_points": 100_000} if light else {})
     )
-    ev_dir = out / f"eval{suffix}"
+    ev_dir = stages.out / f"eval{suffix}"
     rrd = (ev_dir / "recording.rrd") if spec.rrd and not light else None
     estimate = corrected if corrected is not None else uncorrected
-    stage(
+    stages.run(
         f"eval{suffix}",
         ev_section,
         lambda f: evaluate_dirs(
@@ -245,22 +279,33 @@ def run_pipeline(
             force=True,
             options=ev_opts,
             title=_title(spec),
-            progress=cb("evaluate"),
+            progress=stages.progress_of("evaluate"),
         ),
     )
+    return ev_dir, rrd
+
+
+def _run_result(
+    stages: _Stages, spec: RunSpec, ev_dir: Path, rrd: Path | None, corrected: bool, suffix: str
+) -> RunResult:
+    """The run's metrics read back from the evaluation, ``run{suffix}.json`` written beside the stages."""
     metrics = read_json(ev_dir / "metrics.json")
     m_in, m_est = _strip_input(metrics)
-    if corrected is None:
+    if not corrected:
         m_in, m_est = m_est, {}
-    write_json(out / f"run{suffix}.json", {"spec": spec.model_dump(mode="json"), "stages_run": ran, "wall_s": wall})
+    out = stages.out
+    write_json(
+        out / f"run{suffix}.json",
+        {"spec": spec.model_dump(mode="json"), "stages_run": stages.ran, "wall_s": stages.wall},
+    )
     report = ev_dir / "report.md"
     return RunResult(
         out_dir=out,
         spec=spec,
         metrics_input=m_in,
         metrics_corrected=m_est,
-        stages_run=tuple(ran),
-        wall_s=wall,
+        stages_run=tuple(stages.ran),
+        wall_s=stages.wall,
         report=report if report.exists() else None,
         rrd=rrd if rrd is not None and rrd.exists() else None,
     )
