@@ -209,114 +209,171 @@ def write_recording(
     error_clouds = dict(error_clouds or {})
     error_series = dict(error_series or {})
     if t0_s is None:
-        starts = [float(scanner.trajectory.stamps_s[0])] if scanner is not None and len(scanner) else []
-        starts += [float(t.stamps_s[0]) for t in trajectories.values() if len(t)]
-        starts += [float(e.stamps_s[0]) for e in error_series.values() if len(e.stamps_s)]
-        if joints is not None and len(joints) and not starts:
-            starts.append(float(joints.stamps_s[0]) - joint_time_offset_s)
-        t0_s = min(starts) if starts else 0.0
+        t0_s = _timeline_origin(scanner, trajectories, error_series, joints, joint_time_offset_s)
     rec = rr.RecordingStream(application_id, recording_id=recording_id or f"ctbench-{out.stem}")
     rec.save(out)
-    paths: list[str] = []
-    t_end = 0.0
-
-    def static(entity: str, archetype) -> None:
-        rec.log(entity, archetype, static=True)
-        paths.append(entity)
-
-    def columns(entity: str, times_s: np.ndarray, cols) -> None:
-        nonlocal t_end
-        rel = np.asarray(times_s, dtype=float) - t0_s
-        rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=rel)], columns=cols)
-        paths.append(entity)
-        if rel.size:
-            t_end = max(t_end, float(rel.max()))
-
-    static(ENTITY_PATHS["world"], rr.ViewCoordinates.RIGHT_HAND_Z_UP)
-
+    w = _Writer(rec, t0_s)
+    w.static(ENTITY_PATHS["world"], rr.ViewCoordinates.RIGHT_HAND_Z_UP)
     if scene is not None:
-        mesh = getattr(scene, "mesh", scene)
-        refl = getattr(scene, "reflectance", None)
-        F = np.asarray(mesh.faces, dtype=np.int64)
-        V = np.asarray(mesh.vertices, dtype=np.float32)
-        # one vertex per corner so that every face keeps its own reflectance
-        tri_v = V[F].reshape(-1, 3)
-        face_grey = _grey(np.full(len(F), 0.5) if refl is None else np.asarray(refl), hi=1.0)
-        static(
-            ENTITY_PATHS["scene"],
-            rr.Mesh3D(
-                vertex_positions=tri_v,
-                triangle_indices=np.arange(len(tri_v), dtype=np.uint32).reshape(-1, 3),
-                vertex_colors=np.repeat(face_grey, 3, axis=0),
-            ),
-        )
-
+        _log_scene(w, scene)
     if arm is not None and joints is not None and len(joints):
-        t = joints.stamps_s - joint_time_offset_s
-        sel = arm_samples(t, arm_rate_hz)
-        T_links = np.asarray(arm.fk_links(joints.q_rad[sel]))  # (M, L, 4, 4) in the base = world frame
-        names = list(arm.link_names)
-        if T_links.ndim != 4 or T_links.shape[1] != len(names):
-            raise InputError(f"write_recording: fk_links gave {T_links.shape} for {len(names)} link names")
-        origins = T_links[:, :, :3, 3]
-        columns(
-            ENTITY_PATHS["arm_skeleton"],
-            t[sel],
-            rr.LineStrips3D.columns(strips=origins).partition(np.ones(len(sel), dtype=np.int64)),
-        )
-        for k, ln in enumerate(names):
-            ent = f"{ENTITY_PATHS['arm_links']}/{_name(ln)}"
-            q = se3.quat_xyzw_from_R(T_links[:, k, :3, :3])
-            columns(ent, t[sel], rr.Transform3D.columns(translation=origins[:, k], quaternion=q))
-            static(ent, rr.TransformAxes3D(0.1))
-
+        _log_arm(w, arm, joints, joint_time_offset_s, arm_rate_hz)
     if scanner is not None and len(scanner):
-        tr = scanner.trajectory
-        q = se3.quat_xyzw_from_R(tr.T_world_sensor[:, :3, :3])
-        columns(ENTITY_PATHS["scanner"], tr.stamps_s, rr.Transform3D.columns(translation=tr.positions_m, quaternion=q))
-        static(ENTITY_PATHS["scanner"], rr.TransformAxes3D(0.15))
-        stamps, ends, counts = _scanner_rays(scanner, max(1, ray_profile_step), max(1, ray_beam_step))
-        strips = np.stack([np.zeros_like(ends), ends], axis=1)
-        columns(ENTITY_PATHS["rays"], stamps, rr.LineStrips3D.columns(strips=strips).partition(counts))
+        _log_scanner(w, scanner, ray_profile_step, ray_beam_step)
+    _log_trajectories(w, trajectories)
+    _log_clouds(w, clouds, max_points)
+    _log_error_clouds(w, error_clouds, max_points, error_vmax_m)
+    _log_error_series(w, error_series)
+    rec.flush()
+    rec.disconnect()
+    uniq = tuple(dict.fromkeys(w.paths))
+    log.info("wrote %s: %d entities over %.1f s", out, len(uniq), w.t_end)
+    return RecordingInfo(path=out, entity_paths=uniq, t0_s=float(t0_s), duration_s=w.t_end)
 
+
+def _timeline_origin(
+    scanner,
+    trajectories: Mapping[str, Trajectory],
+    error_series: Mapping[str, TrajectoryErrors],
+    joints,
+    offset_s: float,
+) -> float:
+    """The first scanner, trajectory or error-series stamp; without any, the first joint stamp on
+    the laser clock; else 0."""
+    starts = [float(scanner.trajectory.stamps_s[0])] if scanner is not None and len(scanner) else []
+    starts += [float(t.stamps_s[0]) for t in trajectories.values() if len(t)]
+    starts += [float(e.stamps_s[0]) for e in error_series.values() if len(e.stamps_s)]
+    if joints is not None and len(joints) and not starts:
+        starts.append(float(joints.stamps_s[0]) - offset_s)
+    return min(starts) if starts else 0.0
+
+
+class _Writer:
+    """A recording stream being written: its timeline origin, the entity paths logged (in order)
+    and the end of the timeline so far (seconds after the origin)."""
+
+    def __init__(self, rec, t0_s: float):
+        self.rec = rec
+        self.t0_s = t0_s
+        self.paths: list[str] = []
+        self.t_end = 0.0
+
+    def static(self, entity: str, archetype) -> None:
+        self.rec.log(entity, archetype, static=True)
+        self.paths.append(entity)
+
+    def columns(self, entity: str, times_s: np.ndarray, cols) -> None:
+        """Rows of ``cols`` at absolute times ``times_s`` on the timeline."""
+        rr = _rr()
+        rel = np.asarray(times_s, dtype=float) - self.t0_s
+        self.rec.send_columns(entity, indexes=[rr.TimeColumn(TIMELINE, duration=rel)], columns=cols)
+        self.paths.append(entity)
+        if rel.size:
+            self.t_end = max(self.t_end, float(rel.max()))
+
+
+def _log_scene(w: _Writer, scene) -> None:
+    """The scene mesh, each face grey by its reflectance (mid-grey without one)."""
+    rr = _rr()
+    mesh = getattr(scene, "mesh", scene)
+    refl = getattr(scene, "reflectance", None)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    V = np.asarray(mesh.vertices, dtype=np.float32)
+    # one vertex per corner so that every face keeps its own reflectance
+    tri_v = V[F].reshape(-1, 3)
+    face_grey = _grey(np.full(len(F), 0.5) if refl is None else np.asarray(refl), hi=1.0)
+    w.static(
+        ENTITY_PATHS["scene"],
+        rr.Mesh3D(
+            vertex_positions=tri_v,
+            triangle_indices=np.arange(len(tri_v), dtype=np.uint32).reshape(-1, 3),
+            vertex_colors=np.repeat(face_grey, 3, axis=0),
+        ),
+    )
+
+
+def _log_arm(w: _Writer, arm, joints: JointStream, offset_s: float, rate_hz: float) -> None:
+    """The arm's skeleton and link frames at the joint samples of :func:`arm_samples`."""
+    rr = _rr()
+    t = joints.stamps_s - offset_s
+    sel = arm_samples(t, rate_hz)
+    T_links = np.asarray(arm.fk_links(joints.q_rad[sel]))  # (M, L, 4, 4) in the base = world frame
+    names = list(arm.link_names)
+    if T_links.ndim != 4 or T_links.shape[1] != len(names):
+        raise InputError(f"write_recording: fk_links gave {T_links.shape} for {len(names)} link names")
+    origins = T_links[:, :, :3, 3]
+    w.columns(
+        ENTITY_PATHS["arm_skeleton"],
+        t[sel],
+        rr.LineStrips3D.columns(strips=origins).partition(np.ones(len(sel), dtype=np.int64)),
+    )
+    for k, ln in enumerate(names):
+        ent = f"{ENTITY_PATHS['arm_links']}/{_name(ln)}"
+        q = se3.quat_xyzw_from_R(T_links[:, k, :3, :3])
+        w.columns(ent, t[sel], rr.Transform3D.columns(translation=origins[:, k], quaternion=q))
+        w.static(ent, rr.TransformAxes3D(0.1))
+
+
+def _log_scanner(w: _Writer, scanner, ray_profile_step: int, ray_beam_step: int) -> None:
+    """The scanner pose over time and its current profile as rays (see :func:`_scanner_rays`)."""
+    rr = _rr()
+    tr = scanner.trajectory
+    q = se3.quat_xyzw_from_R(tr.T_world_sensor[:, :3, :3])
+    w.columns(ENTITY_PATHS["scanner"], tr.stamps_s, rr.Transform3D.columns(translation=tr.positions_m, quaternion=q))
+    w.static(ENTITY_PATHS["scanner"], rr.TransformAxes3D(0.15))
+    stamps, ends, counts = _scanner_rays(scanner, max(1, ray_profile_step), max(1, ray_beam_step))
+    strips = np.stack([np.zeros_like(ends), ends], axis=1)
+    w.columns(ENTITY_PATHS["rays"], stamps, rr.LineStrips3D.columns(strips=strips).partition(counts))
+
+
+def _log_trajectories(w: _Writer, trajectories: Mapping[str, Trajectory]) -> None:
+    rr = _rr()
     for name, traj in trajectories.items():
         col = _TRAJ_COLOURS.get(name, (200, 200, 200))
-        static(
+        w.static(
             f"{ENTITY_PATHS['trajectory']}/{_name(name)}",
             rr.LineStrips3D([traj.positions_m], colors=[col], radii=[0.003]),
         )
 
+
+def _log_clouds(w: _Writer, clouds: Mapping[str, PointCloud], max_points: int | None) -> None:
+    rr = _rr()
     for name, pc in clouds.items():
         sel = subsample_indices(len(pc), max_points)
-        static(
+        w.static(
             f"{ENTITY_PATHS['cloud']}/{_name(name)}",
             rr.Points3D(pc.xyz_m[sel], colors=_grey(pc.intensity[sel]), radii=[0.004]),
         )
 
+
+def _log_error_clouds(
+    w: _Writer,
+    error_clouds: Mapping[str, tuple[PointCloud, np.ndarray]],
+    max_points: int | None,
+    vmax_m: float | None,
+) -> None:
+    rr = _rr()
     for name, (pc, err) in error_clouds.items():
         err = np.asarray(err, dtype=float)
         if err.shape != (len(pc),):
             raise InputError(f"write_recording: error cloud {name!r} has {len(pc)} points but {err.shape} errors")
         sel = subsample_indices(len(pc), max_points)
-        static(
+        w.static(
             f"{ENTITY_PATHS['error']}/{_name(name)}",
-            rr.Points3D(pc.xyz_m[sel], colors=_heat(err[sel], error_vmax_m), radii=[0.004]),
+            rr.Points3D(pc.xyz_m[sel], colors=_heat(err[sel], vmax_m), radii=[0.004]),
         )
 
+
+def _log_error_series(w: _Writer, error_series: Mapping[str, TrajectoryErrors]) -> None:
+    rr = _rr()
+    base = ENTITY_PATHS["series"]
     for name, e in error_series.items():
         n = _name(name)
-        base = ENTITY_PATHS["series"]
-        columns(f"{base}/position_m/{n}", e.stamps_s, rr.Scalars.columns(scalars=e.position_error_m))
-        columns(
+        w.columns(f"{base}/position_m/{n}", e.stamps_s, rr.Scalars.columns(scalars=e.position_error_m))
+        w.columns(
             f"{base}/orientation_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.orientation_error_rad))
         )
-        columns(f"{base}/viewing_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.viewing_angle_rad)))
-
-    rec.flush()
-    rec.disconnect()
-    uniq = tuple(dict.fromkeys(paths))
-    log.info("wrote %s: %d entities over %.1f s", out, len(uniq), t_end)
-    return RecordingInfo(path=out, entity_paths=uniq, t0_s=float(t0_s), duration_s=t_end)
+        w.columns(f"{base}/viewing_deg/{n}", e.stamps_s, rr.Scalars.columns(scalars=np.degrees(e.viewing_angle_rad)))
 
 
 def find_viewer() -> str | None:
