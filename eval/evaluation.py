@@ -331,38 +331,19 @@ def evaluate(
     if reference is None and truth is None:
         raise InputError("evaluate: give a reference survey (--reference) or a truth dataset (--truth), or both")
     report = progress or (lambda stage, frac: None)
-    wall: dict[str, float] = {}
     notes: list[str] = []
-    t = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t
-        now = time.perf_counter()
-        wall[name] = round(now - t, 3)
-        t = now
-
-    primary = "truth" if truth is not None else "reference"
+    lap = _Laps()
     est = SurveyCloud.of(estimate)
     inp = SurveyCloud.of(input_survey) if input_survey is not None else None
     ref = SurveyCloud.of(reference) if reference is not None else None
     est_pc, in_pc = est.cloud, (inp.cloud if inp is not None else None)
-    if truth is not None:
-        ref_traj, ref_ids, ref_xyz = truth.trajectory, None, truth.xyz_m
-    else:
-        assert ref is not None
-        ref_traj, ref_ids, ref_xyz = ref.trajectory, ref.profile_id, ref.cloud.xyz_m
-    if len(ref_xyz) == 0:
-        raise InputError(f"evaluate: the {primary} cloud is empty")
+    primary, ref_traj, ref_ids, ref_xyz = _primary_reference(truth, ref)
     lap("clouds")
 
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="eval-side") as pool:
         side = _side_jobs(pool, est_pc, in_pc, truth, opts)
         report("trajectory", 0.0)
-        traj_e, metrics = _trajectory_metrics(est, ref_traj, ref_ids, opts)
-        in_traj_e = None
-        if inp is not None:
-            in_traj_e, m_in = _trajectory_metrics(inp, ref_traj, ref_ids, opts, prefix="input.")
-            metrics.update(m_in)
+        traj_e, in_traj_e, metrics = _estimate_and_input_trajectories(est, inp, ref_traj, ref_ids, opts)
         lap("trajectory")
 
         tp, rows_est, rows_in = None, None, None
@@ -375,15 +356,11 @@ def evaluate(
         report("c2c", 0.0)
         c2c, c2c_kw = _c2c_metrics(est_pc, in_pc, ref_xyz, rows_est, rows_in, opts, metrics, notes, lap)
         if truth is not None and ref is not None:  # also against the reference survey, as the paper did
-            _, m_ref = _trajectory_metrics(est, ref.trajectory, ref.profile_id, opts, prefix="reference.")
-            metrics.update(m_ref)
-            metrics.update(
-                M.metrics_to_dict(cloud=M.cloud_to_cloud(est_pc.xyz_m, ref.cloud.xyz_m, **c2c_kw), prefix="reference.")
-            )
+            metrics.update(_reference_metrics(est, ref, opts, c2c_kw))
             lap("reference")
 
         report("map", 0.0)
-        ts, q = _side_results(side, metrics, notes, wall)
+        ts, q = _side_results(side, metrics, notes, lap.wall)
         lap("side_wait")
     metrics["evaluation.primary"] = primary
     metrics["evaluation.points"] = int(len(est_pc))
@@ -400,9 +377,59 @@ def evaluate(
         truth_points=tp,
         truth_surface=ts,
         quality=q,
-        wall_time_s=wall,
+        wall_time_s=lap.wall,
         notes=tuple(notes),
     )
+
+
+class _Laps:
+    """Wall times of consecutive stages: ``lap(name)`` records the time since the previous lap
+    (or since construction) under ``name``, in seconds rounded to the millisecond."""
+
+    def __init__(self):
+        self.wall: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.wall[name] = round(now - self._t, 3)
+        self._t = now
+
+
+def _primary_reference(truth: Truth | None, ref: SurveyCloud | None):
+    """The primary reference ("truth" when given, else "reference") and its trajectory, profile
+    ids (None for the truth) and cloud (P, 3); raises when that cloud is empty."""
+    primary = "truth" if truth is not None else "reference"
+    if truth is not None:
+        ref_traj, ref_ids, ref_xyz = truth.trajectory, None, truth.xyz_m
+    else:
+        assert ref is not None
+        ref_traj, ref_ids, ref_xyz = ref.trajectory, ref.profile_id, ref.cloud.xyz_m
+    if len(ref_xyz) == 0:
+        raise InputError(f"evaluate: the {primary} cloud is empty")
+    return primary, ref_traj, ref_ids, ref_xyz
+
+
+def _estimate_and_input_trajectories(
+    est: SurveyCloud, inp: SurveyCloud | None, ref_traj: Trajectory, ref_ids, opts: EvaluateOptions
+) -> tuple[M.TrajectoryErrors, M.TrajectoryErrors | None, dict]:
+    """Trajectory errors of the estimate and of the input (None without one) against the primary
+    reference, and their metrics (the input's under ``input.``)."""
+    traj_e, metrics = _trajectory_metrics(est, ref_traj, ref_ids, opts)
+    in_traj_e = None
+    if inp is not None:
+        in_traj_e, m_in = _trajectory_metrics(inp, ref_traj, ref_ids, opts, prefix="input.")
+        metrics.update(m_in)
+    return traj_e, in_traj_e, metrics
+
+
+def _reference_metrics(est: SurveyCloud, ref: SurveyCloud, opts: EvaluateOptions, c2c_kw: dict) -> dict:
+    """Trajectory and C2C metrics of the estimate against the reference survey, under ``reference.``."""
+    _, m_ref = _trajectory_metrics(est, ref.trajectory, ref.profile_id, opts, prefix="reference.")
+    m_ref.update(
+        M.metrics_to_dict(cloud=M.cloud_to_cloud(est.cloud.xyz_m, ref.cloud.xyz_m, **c2c_kw), prefix="reference.")
+    )
+    return m_ref
 
 
 @dataclass(frozen=True)
@@ -456,7 +483,6 @@ def evaluate_dirs(
     ``out_dir`` appears complete or not at all (:func:`slam.io.outdir.atomic_output_dir`);
     ``rrd`` may lie inside it (e.g. ``OUT/recording.rrd``) or elsewhere.
     """
-    from eval import report as R
     from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
 
     opts = options or EvaluateOptions()
@@ -466,19 +492,7 @@ def evaluate_dirs(
     check_output_dir(out, force)
     if rrd is not None and not force and Path(rrd).exists():
         raise InputError(f"--rrd {rrd} exists; pass --force to overwrite it")
-    t0 = time.perf_counter()
-    warm = threading.Thread(
-        target=_warm_imports, args=(opts.figures, rrd is not None), name="eval-imports", daemon=True
-    )
-    warm.start()  # while the folders are read and the metrics computed (mostly outside the GIL)
-    estimate = read_survey_cloud(estimate_dir)
-    reference = read_survey_cloud(reference_dir) if reference_dir is not None else None
-    input_survey = read_survey_cloud(input_dir) if input_dir is not None else None
-    truth, notes = (
-        load_truth(truth_dir, with_scene=opts.truth_surface or rrd is not None) if truth_dir is not None else (None, [])
-    )
-    read_s = round(time.perf_counter() - t0, 3)
-    primary_name = "truth" if truth is not None else "reference survey"
+    inputs = _read_inputs(estimate_dir, reference_dir, truth_dir, input_dir, opts, rrd is not None)
     rrd_final: Path | None = None
     with (
         atomic_output_dir(out, force) as tmp,
@@ -486,79 +500,151 @@ def evaluate_dirs(
     ):
         # the reflectance figures need no metric: drawn (matplotlib, mostly under the GIL) while
         # the metrics are computed (kd-trees and numpy, mostly outside it)
-        views = (
-            pool.submit(
-                R.draw_cloud_views,
-                tmp,
-                corrected=estimate,
-                corrected_cloud=estimate.cloud,
-                input_survey=input_survey,
-                input_cloud=input_survey.cloud if input_survey else None,
-                max_points=opts.figure_max_points,
-            )
-            if opts.figures
-            else None
-        )
+        views = _submit_views(pool, tmp, inputs, opts) if opts.figures else None
         ev = evaluate(
-            estimate, reference=reference, truth=truth, input_survey=input_survey, options=opts, progress=progress
+            inputs.estimate,
+            reference=inputs.reference,
+            truth=inputs.truth,
+            input_survey=inputs.input_survey,
+            options=opts,
+            progress=progress,
         )
-        notes = list(notes) + list(ev.notes)
-        wall = {"read": read_s, **ev.wall_time_s}
-        meta = {
-            "estimate": str(estimate_dir),
-            "reference": str(reference_dir) if reference_dir is not None else None,
-            "truth": str(truth_dir) if truth_dir is not None else None,
-            "input": str(input_dir) if input_dir is not None else None,
-            "primary reference": primary_name,
-            "profiles": len(estimate),
-            "points": len(ev.estimate_cloud),
-        }
-        if truth is not None and isinstance(truth.meta, dict):
-            for k in ("program", "robot", "seed"):
-                if k in truth.meta:
-                    meta[k] = truth.meta[k]
+        notes = list(inputs.notes) + list(ev.notes)
+        wall = {"read": inputs.read_s, **ev.wall_time_s}
+        meta = _report_meta(inputs, ev)
         report_path = None
         if views is not None:
-            t1 = time.perf_counter()
-            v = views.result()
-            wall["figures_wait"] = round(time.perf_counter() - t1, 3)
-            series = []
-            if ev.input_trajectory is not None:
-                series.append(("distorted (input)", ev.input_trajectory))
-            series.append(("corrected", ev.trajectory))
-            rep = R.write_report(
-                tmp,
-                ev.metrics,
-                corrected=estimate,
-                corrected_cloud=ev.estimate_cloud,
-                input_survey=input_survey,
-                input_cloud=ev.input_cloud,
-                point_errors_m=ev.c2c.distances_m,
-                error_label=f"C2C distance to the {primary_name} [m]",
-                trajectory_series=series,
-                title=title or "ctbench evaluation",
-                meta=meta,
-                notes=notes,
-                max_points=opts.figure_max_points,
-                views=v,
-            )
-            report_path = out / rep.markdown.name
-            wall["figures"] = round(time.perf_counter() - t1, 3)
+            report_path = out / _write_report(tmp, views, inputs, ev, meta, notes, title, opts, wall).name
         if rrd is not None:
             t1 = time.perf_counter()
-            rrd_final = _place_rrd(
-                Path(rrd), out, tmp, lambda p: _write_rrd(p, estimate, reference, truth, input_survey, ev, opts, notes)
-            )
+            rrd_final = _place_rrd(Path(rrd), out, tmp, lambda p: _write_rrd(p, inputs, ev, opts, notes))
             wall["rrd"] = round(time.perf_counter() - t1, 3)
-        doc = dict(ev.metrics)
-        doc["wall_time_s"] = wall
-        doc["evaluation.options"] = opts.model_dump(mode="json")
-        doc["evaluation.inputs"] = {k: meta[k] for k in ("estimate", "reference", "truth", "input")}
-        doc["evaluation.notes"] = notes
-        write_json(tmp / "metrics.json", doc)
+        write_json(tmp / "metrics.json", _metrics_doc(ev, wall, opts, meta, notes))
     return EvaluateDirsResult(
         out_dir=out, metrics_path=out / "metrics.json", report_path=report_path, rrd_path=rrd_final, evaluation=ev
     )
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """The folders of an evaluation as read: their paths as given (None: not given), the surveys,
+    the truth, the notes of reading it, and the time the reading took (with the imports warmed
+    meanwhile)."""
+
+    paths: dict[str, str | None]
+    estimate: SurveyCloud
+    reference: SurveyCloud | None
+    input_survey: SurveyCloud | None
+    truth: Truth | None
+    notes: list[str]
+    read_s: float
+
+    @property
+    def primary_name(self) -> str:
+        return "truth" if self.truth is not None else "reference survey"
+
+
+def _read_inputs(estimate_dir, reference_dir, truth_dir, input_dir, opts: EvaluateOptions, rrd: bool) -> _Inputs:
+    """Read the surveys and the truth (with its scene when the surface distance or the recording
+    needs it) while the figures' and the recording's imports are warmed in another thread."""
+    t0 = time.perf_counter()
+    warm = threading.Thread(target=_warm_imports, args=(opts.figures, rrd), name="eval-imports", daemon=True)
+    warm.start()  # while the folders are read and the metrics computed (mostly outside the GIL)
+    estimate = read_survey_cloud(estimate_dir)
+    reference = read_survey_cloud(reference_dir) if reference_dir is not None else None
+    input_survey = read_survey_cloud(input_dir) if input_dir is not None else None
+    truth, notes = load_truth(truth_dir, with_scene=opts.truth_surface or rrd) if truth_dir is not None else (None, [])
+    paths = {
+        "estimate": str(estimate_dir),
+        "reference": str(reference_dir) if reference_dir is not None else None,
+        "truth": str(truth_dir) if truth_dir is not None else None,
+        "input": str(input_dir) if input_dir is not None else None,
+    }
+    return _Inputs(paths, estimate, reference, input_survey, truth, notes, round(time.perf_counter() - t0, 3))
+
+
+def _submit_views(pool, tmp: Path, inputs: _Inputs, opts: EvaluateOptions):
+    """The future of the reflectance figures of the estimate and the input, drawn in ``pool``."""
+    from eval import report as R
+
+    input_survey = inputs.input_survey
+    return pool.submit(
+        R.draw_cloud_views,
+        tmp,
+        corrected=inputs.estimate,
+        corrected_cloud=inputs.estimate.cloud,
+        input_survey=input_survey,
+        input_cloud=input_survey.cloud if input_survey else None,
+        max_points=opts.figure_max_points,
+    )
+
+
+def _report_meta(inputs: _Inputs, ev: Evaluation) -> dict:
+    """The inputs, the primary reference, the counts and the simulated program of the report."""
+    meta = {
+        **inputs.paths,
+        "primary reference": inputs.primary_name,
+        "profiles": len(inputs.estimate),
+        "points": len(ev.estimate_cloud),
+    }
+    truth = inputs.truth
+    if truth is not None and isinstance(truth.meta, dict):
+        for k in ("program", "robot", "seed"):
+            if k in truth.meta:
+                meta[k] = truth.meta[k]
+    return meta
+
+
+def _write_report(
+    tmp: Path,
+    views,
+    inputs: _Inputs,
+    ev: Evaluation,
+    meta: dict,
+    notes: list[str],
+    title: str | None,
+    opts: EvaluateOptions,
+    wall: dict,
+) -> Path:
+    """report.md and its figures into ``tmp``, once the figures of ``views`` are drawn: the
+    report's path. The time spent waiting for the figures and writing goes into ``wall``."""
+    from eval import report as R
+
+    t1 = time.perf_counter()
+    v = views.result()
+    wall["figures_wait"] = round(time.perf_counter() - t1, 3)
+    series = []
+    if ev.input_trajectory is not None:
+        series.append(("distorted (input)", ev.input_trajectory))
+    series.append(("corrected", ev.trajectory))
+    rep = R.write_report(
+        tmp,
+        ev.metrics,
+        corrected=inputs.estimate,
+        corrected_cloud=ev.estimate_cloud,
+        input_survey=inputs.input_survey,
+        input_cloud=ev.input_cloud,
+        point_errors_m=ev.c2c.distances_m,
+        error_label=f"C2C distance to the {inputs.primary_name} [m]",
+        trajectory_series=series,
+        title=title or "ctbench evaluation",
+        meta=meta,
+        notes=notes,
+        max_points=opts.figure_max_points,
+        views=v,
+    )
+    wall["figures"] = round(time.perf_counter() - t1, 3)
+    return rep.markdown
+
+
+def _metrics_doc(ev: Evaluation, wall: dict, opts: EvaluateOptions, meta: dict, notes: list[str]) -> dict:
+    """The content of metrics.json: the metrics, then the wall times, options, inputs and notes."""
+    doc = dict(ev.metrics)
+    doc["wall_time_s"] = wall
+    doc["evaluation.options"] = opts.model_dump(mode="json")
+    doc["evaluation.inputs"] = {k: meta[k] for k in ("estimate", "reference", "truth", "input")}
+    doc["evaluation.notes"] = notes
+    return doc
 
 
 def _warm_imports(figures: bool, rrd: bool) -> None:
@@ -612,25 +698,19 @@ def _bag_joints(bag: Path, robot: str, offset_s: float, rate_hz: float):
     return arm, JointStream(t_all[keep], q, tuple(arm.joint_names))
 
 
-def _write_rrd(
-    path: Path,
-    estimate: SurveyCloud,
-    reference: SurveyCloud | None,
-    truth: Truth | None,
-    input_survey: SurveyCloud | None,
-    ev: Evaluation,
-    opts: EvaluateOptions,
-    notes: list[str],
-) -> None:
+def _write_rrd(path: Path, inputs: _Inputs, ev: Evaluation, opts: EvaluateOptions, notes: list[str]) -> None:
+    """The rerun recording of an evaluation: the truth's scene and arm, the estimate's scanner,
+    every trajectory, the clouds and the estimate's C2C errors (a note when the arm is left out)."""
     from eval import viz
 
+    estimate, truth = inputs.estimate, inputs.truth
     trajs: dict[str, Trajectory] = {}
     if truth is not None:
         trajs["truth"] = truth.trajectory
-    if reference is not None:
-        trajs["reference"] = reference.trajectory
-    if input_survey is not None:
-        trajs["distorted"] = input_survey.trajectory
+    if inputs.reference is not None:
+        trajs["reference"] = inputs.reference.trajectory
+    if inputs.input_survey is not None:
+        trajs["distorted"] = inputs.input_survey.trajectory
     trajs["corrected"] = estimate.trajectory
     clouds = {"corrected": ev.estimate_cloud}
     if ev.input_cloud is not None:
@@ -638,19 +718,7 @@ def _write_rrd(
     series = {"corrected": ev.trajectory}
     if ev.input_trajectory is not None:
         series["distorted"] = ev.input_trajectory
-    arm = joints = None
-    offset = 0.0
-    if truth is not None and truth.path is not None and (truth.path / "recording.bag").is_file():
-        try:  # the arm is a bonus: a dataset without a readable bag still gets a recording
-            robot = truth.meta.get("robot", "kr16") if isinstance(truth.meta, dict) else "kr16"
-            tm = truth.meta.get("truth", {}) if isinstance(truth.meta, dict) else {}
-            offset = float(
-                tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0))
-            )
-            arm, joints = _bag_joints(truth.path / "recording.bag", str(robot), offset, ARM_RATE_HZ)
-        except Exception as e:
-            notes.append(f"rerun: arm not shown ({e})")
-            arm = joints = None
+    arm, joints, offset = _truth_arm(truth, notes)
     viz.write_recording(
         path,
         scene=truth.scene if truth is not None else None,
@@ -665,3 +733,23 @@ def _write_rrd(
         max_points=opts.rrd_max_points,
         arm_rate_hz=ARM_RATE_HZ,
     )
+
+
+def _truth_arm(truth: Truth | None, notes: list[str]):
+    """The arm and the joint samples the recording draws, from the truth dataset's bag, and the
+    arm's delay behind the laser (s). The arm is a bonus: without a readable bag there is none
+    (and a note says why)."""
+    arm = joints = None
+    offset = 0.0
+    if truth is not None and truth.path is not None and (truth.path / "recording.bag").is_file():
+        try:
+            robot = truth.meta.get("robot", "kr16") if isinstance(truth.meta, dict) else "kr16"
+            tm = truth.meta.get("truth", {}) if isinstance(truth.meta, dict) else {}
+            offset = float(
+                tm.get("arm_behind_laser_s", tm.get("rsi_delay_s", 0.0) - tm.get("laser_clock_offset_s", 0.0))
+            )
+            arm, joints = _bag_joints(truth.path / "recording.bag", str(robot), offset, ARM_RATE_HZ)
+        except Exception as e:
+            notes.append(f"rerun: arm not shown ({e})")
+            arm = joints = None
+    return arm, joints, offset
