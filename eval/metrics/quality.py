@@ -111,65 +111,17 @@ def map_quality(
         raise InputError("map_quality: empty cloud")
     qi = subsample_indices(len(xyz), max_query_points)
     ci = subsample_indices(len(xyz), max_cloud_points)
-    cloud = xyz[ci]
+    cloud = _SampledCloud(xyz[ci], radius_m)
     q_all = xyz[qi]
     cstride = int(ci[1] - ci[0]) if len(ci) > 1 else 1
-    trees: dict[int, cKDTree] = {}
-
-    def tree_of(stride: int) -> cKDTree:  # the tree of every stride-th cloud point, built once
-        if stride not in trees:
-            trees[stride] = cKDTree(cloud[::stride], balanced_tree=False, compact_nodes=False)
-        return trees[stride]
-
-    def counts(stride: int, q: np.ndarray) -> np.ndarray:
-        return np.asarray(tree_of(stride).query_ball_point(q, radius_m, return_length=True, workers=-1), np.int64)
-
-    step = 1
-    p = max(1, len(cloud) // PROBE_POINTS)
-    if cloud_step is not None:
-        step = max(1, int(round(cloud_step / cstride)))
-    elif target_neighbors:
-        est = counts(p, q_all) * p
-        med = float(np.median(est[est > min_neighbors])) if np.any(est > min_neighbors) else 0.0
-        step = max(1, int(med // target_neighbors))
-    # every neighbourhood from about target_neighbors points: a dense one from a sparser sample
-    lev = np.zeros(len(qi), np.int64)
-    if target_neighbors and ADAPTIVE_LEVELS > 1:
-        top = ADAPTIVE_LEVELS - 1
-        n_top = counts(step << top, q_all)
-        for j in range(1, ADAPTIVE_LEVELS):
-            lev[n_top * (1 << (top - j)) >= target_neighbors] = j
-    n_sub = np.empty(len(qi), np.int64)
-    cov = np.empty((len(qi), 3, 3))
-    for j in np.unique(lev):
-        stride = step << int(j)
-        sel = np.flatnonzero(lev == j)
-        for s in range(0, len(sel), chunk):
-            sl = sel[s : s + chunk]
-            n_sub[sl], cov[sl] = _local_covariances(q_all[sl], tree_of(stride), cloud[::stride], radius_m)
+    p = max(1, len(cloud.xyz) // PROBE_POINTS)
+    step = _covariance_step(cloud, q_all, p, cstride, cloud_step, target_neighbors, min_neighbors)
+    lev = _levels(cloud, q_all, step, target_neighbors)
+    n_sub, cov = _leveled_covariances(cloud, q_all, lev, step, chunk)
     dense = n_sub > min_neighbors
     if step > 1:
-        # a sample holds no more points than the whole cloud: only the queries it leaves at or
-        # below min_neighbors are counted again, on the probe's sample first, then on the cloud
-        open_ = np.flatnonzero(~dense)
-        for stride in ([p] if 1 < p < step else []) + [1]:
-            if len(open_) == 0:
-                break
-            dense[open_] = counts(stride, q_all[open_]) > min_neighbors
-            open_ = open_[~dense[open_]]
-        redo = np.flatnonzero(dense & (n_sub < 10))
-        if len(redo):
-            _, cov[redo] = _local_covariances(q_all[redo], tree_of(1), cloud, radius_m)
-    ent = np.full(len(qi), np.nan)
-    pv = np.full(len(qi), np.nan)
-    ok = np.flatnonzero(dense)
-    if len(ok):
-        c = cov[ok]
-        sign, logdet = np.linalg.slogdet(2.0 * math.pi * math.e * c)
-        good = sign > 0
-        lam = np.linalg.eigvalsh(c)[:, 0]
-        ent[ok] = np.where(good, 0.5 * logdet, np.nan)
-        pv[ok] = np.where(good, np.maximum(lam, 0.0), np.nan)
+        _recount_sparse(cloud, q_all, dense, cov, n_sub, p, step, min_neighbors)
+    ent, pv = _entropy_and_plane_variance(cov, dense)
     used = np.isfinite(ent)
     return MapQuality(
         mean_map_entropy=float(ent[used].mean()) if np.any(used) else float("nan"),
@@ -182,3 +134,115 @@ def map_quality(
         query_step=int(qi[1] - qi[0]) if len(qi) > 1 else 1,
         cloud_step=int(step * cstride),
     )
+
+
+class _SampledCloud:
+    """The cloud (C, 3) of :func:`map_quality` and the kd-trees of its every stride-th point,
+    each built once, searched within ``radius_m``."""
+
+    def __init__(self, xyz: np.ndarray, radius_m: float):
+        self.xyz = xyz
+        self.radius_m = radius_m
+        self._trees: dict[int, cKDTree] = {}
+
+    def tree(self, stride: int) -> cKDTree:
+        if stride not in self._trees:
+            self._trees[stride] = cKDTree(self.xyz[::stride], balanced_tree=False, compact_nodes=False)
+        return self._trees[stride]
+
+    def counts(self, stride: int, q: np.ndarray) -> np.ndarray:
+        """Points of every stride-th point within the radius of each of q (m, 3)."""
+        return np.asarray(
+            self.tree(stride).query_ball_point(q, self.radius_m, return_length=True, workers=-1), np.int64
+        )
+
+
+def _covariance_step(
+    cloud: _SampledCloud,
+    q_all: np.ndarray,
+    p: int,
+    cstride: int,
+    cloud_step: int | None,
+    target_neighbors: int | None,
+    min_neighbors: int,
+) -> int:
+    """The stride over the cloud whose median neighbourhood holds about ``target_neighbors``
+    points (the median count taken on every p-th point), or the one of ``cloud_step`` (a stride
+    over the input points, the cloud being every cstride-th)."""
+    step = 1
+    if cloud_step is not None:
+        step = max(1, int(round(cloud_step / cstride)))
+    elif target_neighbors:
+        est = cloud.counts(p, q_all) * p
+        med = float(np.median(est[est > min_neighbors])) if np.any(est > min_neighbors) else 0.0
+        step = max(1, int(med // target_neighbors))
+    return step
+
+
+def _levels(cloud: _SampledCloud, q_all: np.ndarray, step: int, target_neighbors: int | None) -> np.ndarray:
+    """Level j (Q,) of each query: its neighbourhood from every (step << j)-th point, the sparsest
+    sample that still holds about target_neighbors points (:data:`ADAPTIVE_LEVELS`)."""
+    lev = np.zeros(len(q_all), np.int64)
+    if target_neighbors and ADAPTIVE_LEVELS > 1:
+        top = ADAPTIVE_LEVELS - 1
+        n_top = cloud.counts(step << top, q_all)
+        for j in range(1, ADAPTIVE_LEVELS):
+            lev[n_top * (1 << (top - j)) >= target_neighbors] = j
+    return lev
+
+
+def _leveled_covariances(
+    cloud: _SampledCloud, q_all: np.ndarray, lev: np.ndarray, step: int, chunk: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Neighbour count (Q,) and covariance (Q, 3, 3) of each query from its level's sample, in
+    chunks of ``chunk`` queries."""
+    n_sub = np.empty(len(q_all), np.int64)
+    cov = np.empty((len(q_all), 3, 3))
+    for j in np.unique(lev):
+        stride = step << int(j)
+        sel = np.flatnonzero(lev == j)
+        for s in range(0, len(sel), chunk):
+            sl = sel[s : s + chunk]
+            n_sub[sl], cov[sl] = _local_covariances(q_all[sl], cloud.tree(stride), cloud.xyz[::stride], cloud.radius_m)
+    return n_sub, cov
+
+
+def _recount_sparse(
+    cloud: _SampledCloud,
+    q_all: np.ndarray,
+    dense: np.ndarray,
+    cov: np.ndarray,
+    n_sub: np.ndarray,
+    p: int,
+    step: int,
+    min_neighbors: int,
+) -> None:
+    """In place: ``dense`` of the queries a sample left at or below min_neighbors, and ``cov`` of
+    the dense ones left with fewer than 10 sampled points, from the whole cloud."""
+    # a sample holds no more points than the whole cloud: only the queries it leaves at or
+    # below min_neighbors are counted again, on the probe's sample first, then on the cloud
+    open_ = np.flatnonzero(~dense)
+    for stride in ([p] if 1 < p < step else []) + [1]:
+        if len(open_) == 0:
+            break
+        dense[open_] = cloud.counts(stride, q_all[open_]) > min_neighbors
+        open_ = open_[~dense[open_]]
+    redo = np.flatnonzero(dense & (n_sub < 10))
+    if len(redo):
+        _, cov[redo] = _local_covariances(q_all[redo], cloud.tree(1), cloud.xyz, cloud.radius_m)
+
+
+def _entropy_and_plane_variance(cov: np.ndarray, dense: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entropy 0.5 ln det(2 pi e Sigma) and smallest eigenvalue (Q,) of the dense queries'
+    covariances; NaN for the others and for a covariance that is not positive definite."""
+    ent = np.full(len(cov), np.nan)
+    pv = np.full(len(cov), np.nan)
+    ok = np.flatnonzero(dense)
+    if len(ok):
+        c = cov[ok]
+        sign, logdet = np.linalg.slogdet(2.0 * math.pi * math.e * c)
+        good = sign > 0
+        lam = np.linalg.eigvalsh(c)[:, 0]
+        ent[ok] = np.where(good, 0.5 * logdet, np.nan)
+        pv[ok] = np.where(good, np.maximum(lam, 0.0), np.nan)
+    return ent, pv
