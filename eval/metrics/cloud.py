@@ -204,24 +204,9 @@ def cloud_to_cloud(
     large, never too small) at a bounded cost each (see the module docstring), else exactly too;
     ``far_tolerance=None``: exact everywhere.
     """
-    q = np.asarray(compared_xyz_m, dtype=float).reshape(-1, 3)
-    step = 1
-    if max_points is not None:
-        if max_points < 1:
-            raise InputError(f"cloud_to_cloud: max_points must be >= 1, got {max_points}")
-        step = max(1, -(-len(q) // int(max_points)))
-        q = q[::step]
+    q, step = _compared_points(compared_xyz_m, max_points)
     ref = np.asarray(reference_xyz_m, dtype=float).reshape(-1, 3)
-    if len(ref) == 0:
-        raise InputError("cloud_to_cloud: the reference cloud is empty")
-    if local_model not in ("none", "plane"):
-        raise InputError(f"cloud_to_cloud: local_model must be 'none' or 'plane', got {local_model!r}")
-    if local_model == "plane" and (k < 3 or k > len(ref)):
-        raise InputError(f"cloud_to_cloud: the plane model needs 3 <= k <= {len(ref)} neighbours, got k={k}")
-    if far_tolerance is not None and not far_tolerance > 0:
-        raise InputError(f"cloud_to_cloud: far_tolerance must be positive or None, got {far_tolerance}")
-    if not 0 < near_m <= far_exact_m:
-        raise InputError(f"cloud_to_cloud: need 0 < near_m <= far_exact_m, got {near_m} and {far_exact_m}")
+    _check_c2c_options(len(ref), local_model, k, far_tolerance, near_m, far_exact_m)
     tree = reference_tree if reference_tree is not None else build_reference_tree(ref)
     ub = np.inf if max_distance_m is None else float(max_distance_m)
     if order is None:
@@ -229,11 +214,7 @@ def cloud_to_cloud(
     elif len(order) != len(q):
         raise InputError(f"cloud_to_cloud: order has {len(order)} entries for {len(q)} compared points")
     qs = q[order]
-    dist_s = np.empty(len(q))
-    nn_s = np.empty(len(q), np.int64)
-    for s in range(0, len(q), chunk):
-        sl = slice(s, min(s + chunk, len(q)))
-        dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=min(near_m, ub))
+    dist_s, nn_s = _near_pass(tree, qs, min(near_m, ub), chunk)
     far = np.flatnonzero(~np.isfinite(dist_s))
     n_approx = 0
     if ub > near_m and len(far):
@@ -241,11 +222,7 @@ def cloud_to_cloud(
             tree, ref, qs, far, dist_s, nn_s, ub, far_exact_m, far_tolerance, far_exact_max_points, chunk
         )
     if local_model == "plane":
-        ok = np.flatnonzero(np.isfinite(dist_s))
-        for s in range(0, len(ok), chunk):
-            sl = ok[s : s + chunk]
-            _, nb = tree.query(ref[nn_s[sl]], k=k, workers=-1)
-            dist_s[sl] = np.minimum(dist_s[sl], _plane_distance(qs[sl], ref[nb]))
+        _plane_pass(tree, ref, qs, dist_s, nn_s, k, chunk)
     dist = np.empty(len(q))
     dist[order] = dist_s
     beyond = ~np.isfinite(dist)
@@ -264,3 +241,54 @@ def cloud_to_cloud(
         far_tolerance=far_tolerance if n_approx else None,
         far_exact_m=None if far_tolerance is None else float(far_exact_m),
     )
+
+
+def _compared_points(compared_xyz_m: np.ndarray, max_points: int | None) -> tuple[np.ndarray, int]:
+    """The compared points (P', 3) to measure, every n-th for at most ``max_points``, and n."""
+    q = np.asarray(compared_xyz_m, dtype=float).reshape(-1, 3)
+    step = 1
+    if max_points is not None:
+        if max_points < 1:
+            raise InputError(f"cloud_to_cloud: max_points must be >= 1, got {max_points}")
+        step = max(1, -(-len(q) // int(max_points)))
+        q = q[::step]
+    return q, step
+
+
+def _check_c2c_options(
+    n_ref: int, local_model: str, k: int, far_tolerance: float | None, near_m: float, far_exact_m: float
+) -> None:
+    """Raise for an empty reference (of ``n_ref`` points) or an option :func:`cloud_to_cloud` cannot use."""
+    if n_ref == 0:
+        raise InputError("cloud_to_cloud: the reference cloud is empty")
+    if local_model not in ("none", "plane"):
+        raise InputError(f"cloud_to_cloud: local_model must be 'none' or 'plane', got {local_model!r}")
+    if local_model == "plane" and (k < 3 or k > n_ref):
+        raise InputError(f"cloud_to_cloud: the plane model needs 3 <= k <= {n_ref} neighbours, got k={k}")
+    if far_tolerance is not None and not far_tolerance > 0:
+        raise InputError(f"cloud_to_cloud: far_tolerance must be positive or None, got {far_tolerance}")
+    if not 0 < near_m <= far_exact_m:
+        raise InputError(f"cloud_to_cloud: need 0 < near_m <= far_exact_m, got {near_m} and {far_exact_m}")
+
+
+def _near_pass(tree: cKDTree, qs: np.ndarray, bound: float, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (Q,) and nearest reference row (Q,) of the queries qs within ``bound`` (inf and
+    the tree's size beyond it), in chunks of ``chunk`` queries."""
+    dist_s = np.empty(len(qs))
+    nn_s = np.empty(len(qs), np.int64)
+    for s in range(0, len(qs), chunk):
+        sl = slice(s, min(s + chunk, len(qs)))
+        dist_s[sl], nn_s[sl] = tree.query(qs[sl], k=1, workers=-1, distance_upper_bound=bound)
+    return dist_s, nn_s
+
+
+def _plane_pass(
+    tree: cKDTree, ref: np.ndarray, qs: np.ndarray, dist_s: np.ndarray, nn_s: np.ndarray, k: int, chunk: int
+) -> None:
+    """In place: the distance of every measured query, the smaller of its nearest-point distance
+    and its distance to the plane through the k nearest references of its nearest reference."""
+    ok = np.flatnonzero(np.isfinite(dist_s))
+    for s in range(0, len(ok), chunk):
+        sl = ok[s : s + chunk]
+        _, nb = tree.query(ref[nn_s[sl]], k=k, workers=-1)
+        dist_s[sl] = np.minimum(dist_s[sl], _plane_distance(qs[sl], ref[nb]))
