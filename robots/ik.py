@@ -15,6 +15,9 @@ from its interpolated seed (a branch change) is re-solved sequentially from its 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from functools import partial
+from typing import NoReturn
 
 import numpy as np
 import pinocchio as pin
@@ -300,6 +303,30 @@ def solve_path(
         ``pose at sample k (t=...) not reachable: residual ...`` when the flange cannot reach a
         pose, or a limit / speed message from :func:`check_joint_trajectory`.
     """
+    T, st, q0 = _checked_path(arm, T_base_flange, q_seed_rad, stamps_s)
+    solver = _PoseSolver(arm)
+    fail = partial(_raise_unreachable, arm, st)
+    # 1. sequential pass over the knots, each seeded by the previous knot's solution.
+    knots = _knots(T)
+    qk = _solve_knots(solver, T, knots, q0, fail)
+    log.debug("solve_path: %d samples, %d knots", len(T), len(knots))
+    # 2. interpolate between knots (per joint, in sample index) and refine all samples at once.
+    seed = np.stack([np.interp(np.arange(len(T)), knots, qk[:, j]) for j in range(arm.n_joints)], axis=1)
+    q, active = _refine_between_knots(arm, T, knots, seed)
+    # 3. re-solve sequentially what did not converge or strayed to another branch.
+    stray = np.max(np.abs(q - seed), axis=1) > _STRAY_RAD
+    _resolve_sequentially(solver, T, q, np.flatnonzero(active | stray), q0, fail)
+
+    _choose_turns(arm, q)
+    check_joint_trajectory(arm, st, q, speed_margin=speed_margin)
+    return q
+
+
+def _checked_path(
+    arm: Arm, T_base_flange: np.ndarray, q_seed_rad: np.ndarray, stamps_s: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The path (M, 4, 4), its stamps (M,) or None and the seed (J,) as float arrays; raises
+    :class:`RobotError` for a shape that does not fit or a pose that is not finite."""
     T = np.asarray(T_base_flange, dtype=float)
     if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0:
         raise RobotError(f"solve_path: T_base_flange must be (M, 4, 4), got {T.shape}")
@@ -311,19 +338,23 @@ def solve_path(
     q0 = np.asarray(q_seed_rad, dtype=float)
     if q0.shape != (arm.n_joints,):
         raise RobotError(f"solve_path: q_seed_rad must be ({arm.n_joints},), got {q0.shape}")
+    return T, st, q0
 
-    M = len(T)
-    solver = _PoseSolver(arm)
 
-    def fail(k: int, e: np.ndarray):
-        raise RobotError(
-            f"pose at sample {k}{'' if st is None else f' (t={st[k]:.3f} s)'} not reachable "
-            f"by arm {arm.name}: {_residual_text(e)}"
-        )
+def _raise_unreachable(arm: Arm, st: np.ndarray | None, k: int, e: np.ndarray) -> NoReturn:
+    """Raise the error of a pose (sample k, pose error e (6,)) the arm cannot reach."""
+    raise RobotError(
+        f"pose at sample {k}{'' if st is None else f' (t={st[k]:.3f} s)'} not reachable "
+        f"by arm {arm.name}: {_residual_text(e)}"
+    )
 
-    # 1. sequential pass over the knots, each seeded by the previous knot's solution.
-    knots = _knots(T)
-    qk = np.empty((len(knots), arm.n_joints))
+
+def _solve_knots(
+    solver: _PoseSolver, T: np.ndarray, knots: np.ndarray, q0: np.ndarray, fail: Callable[[int, np.ndarray], NoReturn]
+) -> np.ndarray:
+    """Joint angles (K, J) at the knots, each solved from the previous knot's (the first from
+    q0); a knot that cannot be solved so is reached sample by sample from the previous one."""
+    qk = np.empty((len(knots), len(q0)))
     prev_q, prev_i = q0, None
     for n, i in enumerate(knots):
         q, e, ok = solver.solve(T[i], prev_q)
@@ -338,22 +369,24 @@ def solve_path(
             fail(i, e)
         qk[n] = q
         prev_q, prev_i = q, i
-    log.debug("solve_path: %d samples, %d knots", M, len(knots))
+    return qk
 
-    # 2. interpolate between knots (per joint, in sample index) and refine all samples at once.
-    idx = np.arange(M)
-    seed = np.stack([np.interp(idx, knots, qk[:, j]) for j in range(arm.n_joints)], axis=1)
+
+def _refine_between_knots(
+    arm: Arm, T: np.ndarray, knots: np.ndarray, seed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Joint angles (M, J) of every sample refined from the seed by batched damped least squares
+    (at most 8 steps), and (M,) the samples that did not converge (the knots are left as they are)."""
+    M = len(T)
     q = seed.copy()
     active = np.ones(M, dtype=bool)
     active[knots] = False
-    e_all = np.zeros((M, 6))
     for _ in range(8):
         ia = np.flatnonzero(active)
         if len(ia) == 0:
             break
         Tc, jac = arm.fk_jacobian(q[ia])
         e = pose_error(T[ia], Tc)
-        e_all[ia] = e
         done = (np.linalg.norm(e[:, :3], axis=1) < TOL_POS_M) & (np.linalg.norm(e[:, 3:], axis=1) < TOL_ROT_RAD)
         active[ia[done]] = False
         nd = ~done
@@ -363,9 +396,19 @@ def solve_path(
         big = np.max(np.abs(dq), axis=1, keepdims=True)
         dq *= np.minimum(1.0, _MAX_STEP_RAD / np.maximum(big, 1e-300))
         q[ia[nd]] += dq
-    # 3. re-solve sequentially what did not converge or strayed to another branch.
-    stray = np.max(np.abs(q - seed), axis=1) > _STRAY_RAD
-    redo = np.flatnonzero(active | stray)
+    return q, active
+
+
+def _resolve_sequentially(
+    solver: _PoseSolver,
+    T: np.ndarray,
+    q: np.ndarray,
+    redo: np.ndarray,
+    q0: np.ndarray,
+    fail: Callable[[int, np.ndarray], NoReturn],
+) -> None:
+    """In place: the samples ``redo`` of q solved one by one, each from the sample before it (the
+    first sample from q0)."""
     if len(redo):
         log.debug("solve_path: re-solving %d samples sequentially", len(redo))
     for k in redo:
@@ -374,10 +417,6 @@ def solve_path(
         if not ok:
             fail(k, e)
         q[k] = qs
-
-    _choose_turns(arm, q)
-    check_joint_trajectory(arm, st, q, speed_margin=speed_margin)
-    return q
 
 
 def _choose_turns(arm: Arm, q: np.ndarray) -> None:
