@@ -187,72 +187,134 @@ def find_pairs(
     searched from the projected point). The residual is still the measured query's.
     """
     cls = samples.block % 4
-    members = [np.nonzero(cls == c)[0] for c in range(4)]
-    trees = [cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None for m in members]
-    k_own = max(6, neighbours // 2)  # the own surface only checks the query and moves it along its beam
-
-    def hood(c: int, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Neighbourhoods (in class c, local indices) of the class-c samples at local ``rows``."""
-        if cache is None:
-            return _neighbours(trees[c], P[members[c]][rows], k, plane_radius_m)
-        if c not in cache:
-            cache[c] = _neighbours(trees[c], P[members[c]], neighbours, plane_radius_m)
-        nb, ok = cache[c]
-        return nb[rows, :k], ok[rows, :k]
-
-    cos_max = float(np.cos(np.radians(normal_max_angle_deg)))
-    es, Js, bs, rbs, qs, ns = [], [], [], [], [], []
+    hoods = _ClassNeighbourhoods(P, cls, neighbours, plane_radius_m, cache)
+    rule = _PairRule(
+        hit_radius_m=hit_radius_m,
+        neighbours=neighbours,
+        # the own surface only checks the query and moves it along its beam
+        own_neighbours=max(6, neighbours // 2),
+        plane_ratio=plane_ratio,
+        cos_max=float(np.cos(np.radians(normal_max_angle_deg))),
+    )
+    parts = []
     nq = 0
     for c in range(4):
-        ref = members[c]
         cq = (c + 2) % 4
         qry = np.nonzero(query_mask & (cls == cq))[0]
         nq += len(qry)
-        if trees[c] is None or trees[cq] is None or not len(qry):
+        if hoods.trees[c] is None or hoods.trees[cq] is None or not len(qry):
             continue
-        Pr = P[ref]
-        # the query's own surface (its neighbours in its own class, from nearby times)
-        mq, nq_own, planar_q, _ = _planes(
-            P[members[cq]], *hood(cq, np.searchsorted(members[cq], qry), k_own), plane_ratio
-        )
-        where = mq
-        if J is not None:
-            # back along the query's beam onto its own surface (see the docstring)
-            wq = -J[qry, :, 7]
-            wq /= np.maximum(np.linalg.norm(wq, axis=1, keepdims=True), 1e-12)
-            cw = np.einsum("qi,qi->q", nq_own, wq)
-            steep = np.abs(cw) > 0.2
-            lam = np.einsum("qi,qi->q", nq_own, P[qry] - mq) / np.where(steep, cw, 1.0)
-            where = np.where(steep[:, None], P[qry] - lam[:, None] * wq, mq)
-        qry, where, nq_own = qry[planar_q], where[planar_q], nq_own[planar_q]
-        d, h = trees[c].query(where, k=1, distance_upper_bound=hit_radius_m, workers=-1)
-        hit = np.isfinite(d)
-        qry, h = qry[hit], h[hit]
-        if not len(qry):
-            continue
-        uh, inv = np.unique(h, return_inverse=True)
-        m, n, planar, A = _planes(Pr, *hood(c, uh, neighbours), plane_ratio)
-        good = planar[inv]
-        good &= np.abs(np.einsum("qi,qi->q", nq_own[hit], n[inv])) >= cos_max
-        qry, h, iu = qry[good], h[good], inv[good]
-        e = np.einsum("qi,qi->q", n[iu], P[qry] - m[iu])
-        es.append(e)
-        bs.append(samples.block[qry])
-        rbs.append(samples.block[ref[h]])
-        qs.append(qry)
-        ns.append(n[iu])
-        if J is not None:
-            # mean derivative of each plane's samples
-            Jm = (A @ J[ref].reshape(len(ref), 24)).reshape(len(uh), 3, 8)
-            Js.append(np.einsum("qi,qij->qj", n[iu], J[qry] - Jm[iu]))
-    if not es:
+        part = _class_pairs(P, J, samples, hoods, c, qry, rule)
+        if part is not None:
+            parts.append(part)
+    return _joined_pairs(parts, nq, J is not None)
+
+
+@dataclass(frozen=True)
+class _PairRule:
+    """What makes a pair (see :func:`find_pairs`): the reference sample within ``hit_radius_m``,
+    planes from ``neighbours`` references and ``own_neighbours`` of the query's own class, planar
+    by ``plane_ratio``, normals agreeing to ``cos_max``."""
+
+    hit_radius_m: float
+    neighbours: int
+    own_neighbours: int
+    plane_ratio: float
+    cos_max: float
+
+
+class _ClassNeighbourhoods:
+    """The samples of each of the four classes, the kd-tree of each (None for a class of fewer than
+    ``neighbours`` samples) and neighbourhoods within ``radius_m`` in a sample's own class
+    (with ``cache``, found once for every sample and kept there: see :func:`find_pairs`)."""
+
+    def __init__(self, P: np.ndarray, cls: np.ndarray, neighbours: int, radius_m: float, cache: dict | None):
+        self.P = P
+        self.members = [np.nonzero(cls == c)[0] for c in range(4)]
+        self.trees = [
+            cKDTree(P[m], balanced_tree=False, compact_nodes=False) if len(m) >= neighbours else None
+            for m in self.members
+        ]
+        self.neighbours = neighbours
+        self.radius_m = radius_m
+        self.cache = cache
+
+    def hood(self, c: int, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbourhoods (in class c, local indices) of the class-c samples at local ``rows``."""
+        cache = self.cache
+        if cache is None:
+            return _neighbours(self.trees[c], self.P[self.members[c]][rows], k, self.radius_m)
+        if c not in cache:
+            cache[c] = _neighbours(self.trees[c], self.P[self.members[c]], self.neighbours, self.radius_m)
+        nb, ok = cache[c]
+        return nb[rows, :k], ok[rows, :k]
+
+
+def _class_pairs(
+    P: np.ndarray,
+    J: np.ndarray | None,
+    samples: Samples,
+    hoods: _ClassNeighbourhoods,
+    c: int,
+    qry: np.ndarray,
+    rule: _PairRule,
+):
+    """The pairs of the queries ``qry`` (of class c + 2) with the planes of class c: residuals,
+    their derivatives (None without J), the query and reference blocks, the queries and the
+    normals; None when no query hits a reference."""
+    ref = hoods.members[c]
+    cq = (c + 2) % 4
+    Pr = P[ref]
+    # the query's own surface (its neighbours in its own class, from nearby times)
+    mq, nq_own, planar_q, _ = _planes(
+        P[hoods.members[cq]],
+        *hoods.hood(cq, np.searchsorted(hoods.members[cq], qry), rule.own_neighbours),
+        rule.plane_ratio,
+    )
+    where = mq if J is None else _onto_own_surface(P[qry], J[qry, :, 7], mq, nq_own)
+    qry, where, nq_own = qry[planar_q], where[planar_q], nq_own[planar_q]
+    d, h = hoods.trees[c].query(where, k=1, distance_upper_bound=rule.hit_radius_m, workers=-1)
+    hit = np.isfinite(d)
+    qry, h = qry[hit], h[hit]
+    if not len(qry):
+        return None
+    uh, inv = np.unique(h, return_inverse=True)
+    m, n, planar, A = _planes(Pr, *hoods.hood(c, uh, rule.neighbours), rule.plane_ratio)
+    good = planar[inv]
+    good &= np.abs(np.einsum("qi,qi->q", nq_own[hit], n[inv])) >= rule.cos_max
+    qry, h, iu = qry[good], h[good], inv[good]
+    e = np.einsum("qi,qi->q", n[iu], P[qry] - m[iu])
+    de = None
+    if J is not None:
+        # mean derivative of each plane's samples
+        Jm = (A @ J[ref].reshape(len(ref), 24)).reshape(len(uh), 3, 8)
+        de = np.einsum("qi,qij->qj", n[iu], J[qry] - Jm[iu])
+    return e, de, samples.block[qry], samples.block[ref[h]], qry, n[iu]
+
+
+def _onto_own_surface(Pq: np.ndarray, dP_drange: np.ndarray, mq: np.ndarray, nq_own: np.ndarray) -> np.ndarray:
+    """The queries Pq (Q, 3) moved back along their beams (the derivative by the range offset,
+    (Q, 3)) onto their own surfaces (mean mq, normal nq_own); the surface's mean for a beam that
+    grazes it (see :func:`find_pairs`)."""
+    wq = -dP_drange
+    wq /= np.maximum(np.linalg.norm(wq, axis=1, keepdims=True), 1e-12)
+    cw = np.einsum("qi,qi->q", nq_own, wq)
+    steep = np.abs(cw) > 0.2
+    lam = np.einsum("qi,qi->q", nq_own, Pq - mq) / np.where(steep, cw, 1.0)
+    return np.where(steep[:, None], Pq - lam[:, None] * wq, mq)
+
+
+def _joined_pairs(parts: list, nq: int, with_J: bool) -> Pairs:
+    """The pairs of every class in one :class:`Pairs` (``nq`` queries tried)."""
+    if not parts:
         z = np.zeros(0)
         return Pairs(
             z, np.zeros((0, 8)), z.astype(np.int64), z.astype(np.int64), z.astype(np.int64), nq, np.zeros((0, 3))
         )
+    es, Js, bs, rbs, qs, ns = zip(*parts)
     return Pairs(
         np.concatenate(es),
-        np.concatenate(Js) if J is not None else np.zeros((0, 8)),
+        np.concatenate(Js) if with_J else np.zeros((0, 8)),
         np.concatenate(bs),
         np.concatenate(rbs),
         np.concatenate(qs),
