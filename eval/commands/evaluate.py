@@ -47,9 +47,7 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="Overwrite an existing output folder / recording."),
     ) -> None:
         """Compare a survey with a reference survey and/or the simulated truth."""
-        from pydantic import ValidationError
-
-        from eval.evaluation import EvaluateOptions, evaluate_dirs
+        from eval.evaluation import evaluate_dirs
         from eval.viz import spawn_viewer
 
         if reference is None and truth is None:
@@ -58,13 +56,7 @@ def register(app: typer.Typer) -> None:
             rrd = out / "recording.rrd"
         if rrd is not None and not force and rrd.exists():
             raise InputError(f"--rrd {rrd} exists; pass --force to overwrite it")
-        try:
-            opts = EvaluateOptions(
-                c2c_local_model=c2c_model, c2c_max_distance_m=max_distance, ape_align=align, figures=not no_figures
-            )
-        except ValidationError as e:
-            first = e.errors()[0]
-            raise InputError(f"invalid evaluate option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        opts = _options(c2c_model, max_distance, align, no_figures)
         with stage_progress() as cb:
             res = evaluate_dirs(
                 estimate,
@@ -77,38 +69,63 @@ def register(app: typer.Typer) -> None:
                 options=opts,
                 progress=cb,
             )
-        m = res.evaluation.metrics
-        echo(
-            f"evaluated {m.get('evaluation.profiles')} profiles, {m.get('evaluation.points')} points "
-            f"against the {res.evaluation.primary}"
+        for line in _summary(res):
+            echo(line)
+        if res.rrd_path is not None and spawn:
+            echo("  " + spawn_viewer(res.rrd_path).message)
+
+
+def _options(c2c_model: str, max_distance: float | None, align: bool, no_figures: bool):
+    """The :class:`eval.evaluation.EvaluateOptions` of the command line; errors name the option."""
+    from pydantic import ValidationError
+
+    from eval.evaluation import EvaluateOptions
+
+    try:
+        return EvaluateOptions(
+            c2c_local_model=c2c_model, c2c_max_distance_m=max_distance, ape_align=align, figures=not no_figures
         )
-        echo(
-            f"  trajectory: max {_fmt(m.get('trajectory.position_error_max_m'), 'm')}, "
-            f"mean {_fmt(m.get('trajectory.position_error_mean_m'), 'm')}, "
-            f"orientation max {_fmt(m.get('trajectory.orientation_error_max_deg'), 'deg')}"
+    except ValidationError as e:
+        first = e.errors()[0]
+        raise InputError(f"invalid evaluate option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
+def _summary(res) -> list[str]:
+    """The lines the command prints about an :class:`eval.evaluation.EvaluateDirsResult`: the
+    main metrics and the files written."""
+    m = res.evaluation.metrics
+    lines = [
+        f"evaluated {m.get('evaluation.profiles')} profiles, {m.get('evaluation.points')} points "
+        f"against the {res.evaluation.primary}",
+        f"  trajectory: max {_fmt(m.get('trajectory.position_error_max_m'), 'm')}, "
+        f"mean {_fmt(m.get('trajectory.position_error_mean_m'), 'm')}, "
+        f"orientation max {_fmt(m.get('trajectory.orientation_error_max_deg'), 'deg')}",
+        f"  cloud C2C: mean {_fmt(m.get('cloud.c2c_mean_m'), 'm')}, p95 {_fmt(m.get('cloud.c2c_p95_m'), 'm')}, "
+        f"max {_fmt(m.get('cloud.c2c_max_m'), 'm')}",
+    ]
+    if "truth.point_error_mean_m" in m:
+        lines += _truth_summary(m)
+    lines.append(f"  {res.metrics_path}" + (f", {res.report_path}" if res.report_path else ""))
+    if res.rrd_path is not None:
+        lines.append(f"  rerun recording: {res.rrd_path}")
+    return lines
+
+
+def _truth_summary(m) -> list[str]:
+    """The lines about the per-point errors against the truth, the mixed pixels and the dropouts."""
+    left_out = "mixed pixels left out" if m.get("truth.mixed_pixel_share") is not None else "every point"
+    lines = [
+        f"  truth: point error ({left_out}) mean {_fmt(m.get('truth.point_error_mean_m'), 'm')}, "
+        f"median {_fmt(m.get('truth.point_error_median_m'), 'm')}, "
+        f"p95 {_fmt(m.get('truth.point_error_p95_m'), 'm')}; every point: mean "
+        f"{_fmt(m.get('truth.point_error_all_mean_m'), 'm')}, max {_fmt(m.get('truth.point_error_all_max_m'), 'm')}"
+    ]
+    share = m.get("truth.mixed_pixel_share")
+    drop = m.get("truth.dropout_share")
+    if share is not None or drop is not None:
+        pct = lambda v, d: "—" if v is None else f"{100 * v:.{d}f} %"
+        lines.append(
+            f"  truth: mixed pixels {pct(share, 1)} of the points, dropouts {pct(drop, 2)} of the beams "
+            f"hitting the scene"
         )
-        echo(
-            f"  cloud C2C: mean {_fmt(m.get('cloud.c2c_mean_m'), 'm')}, p95 {_fmt(m.get('cloud.c2c_p95_m'), 'm')}, "
-            f"max {_fmt(m.get('cloud.c2c_max_m'), 'm')}"
-        )
-        if "truth.point_error_mean_m" in m:
-            left_out = "mixed pixels left out" if m.get("truth.mixed_pixel_share") is not None else "every point"
-            echo(
-                f"  truth: point error ({left_out}) mean {_fmt(m.get('truth.point_error_mean_m'), 'm')}, "
-                f"median {_fmt(m.get('truth.point_error_median_m'), 'm')}, "
-                f"p95 {_fmt(m.get('truth.point_error_p95_m'), 'm')}; every point: mean "
-                f"{_fmt(m.get('truth.point_error_all_mean_m'), 'm')}, max {_fmt(m.get('truth.point_error_all_max_m'), 'm')}"
-            )
-            share = m.get("truth.mixed_pixel_share")
-            drop = m.get("truth.dropout_share")
-            if share is not None or drop is not None:
-                pct = lambda v, d: "—" if v is None else f"{100 * v:.{d}f} %"
-                echo(
-                    f"  truth: mixed pixels {pct(share, 1)} of the points, dropouts {pct(drop, 2)} of the beams "
-                    f"hitting the scene"
-                )
-        echo(f"  {res.metrics_path}" + (f", {res.report_path}" if res.report_path else ""))
-        if res.rrd_path is not None:
-            echo(f"  rerun recording: {res.rrd_path}")
-            if spawn:
-                echo("  " + spawn_viewer(res.rrd_path).message)
+    return lines
