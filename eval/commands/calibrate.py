@@ -26,7 +26,7 @@ import typer
 
 from eval.commands import _common as rec_opt
 from eval.commands._common import echo, stage_progress
-from eval.stages.calibrate import SHOW, build_calibrate_options, run_calibrate, show_value
+from eval.stages.calibrate import SHOW, CalibrateRun, build_calibrate_options, run_calibrate, show_value
 
 
 def register(app: typer.Typer) -> None:
@@ -81,38 +81,46 @@ def register(app: typer.Typer) -> None:
                 command=command,
                 progress=cb,
             )
-        res = run.result
-        from slam.calibrate import COMPONENTS
-
-        echo(
-            f"calibrate: {res.counts['profiles_moving']} moving profiles, {res.counts['pairs']} pairs; "
-            + (
-                "converged"
-                if res.converged
-                else "DID NOT CONVERGE: the outputs are written for inspection; "
-                "neither the estimate nor its sigma can be used"
-            )
-        )
-        init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
-        for i, c in enumerate(COMPONENTS):
-            if c not in res.estimated:
-                continue
-            unit = SHOW[c][0]
-            val = show_value(c, init[i] + res.correction[i])
-            tail = (
-                f"+- {show_value(c, res.sigma[c])} {unit}"
-                if res.determined[c]
-                else f"{unit} (not determined, initial value kept)"
-            )
-            echo(f"  {c:6s} {val:>10s} {tail}")
-        if run.quality_before and run.quality_after:
-            echo(
-                f"  map entropy {run.quality_before['mean_map_entropy']:.4f} -> {run.quality_after['mean_map_entropy']:.4f}, "
-                f"plane variance {run.quality_before['mean_plane_variance_m2'] * 1e6:.3f} -> "
-                f"{run.quality_after['mean_plane_variance_m2'] * 1e6:.3f} mm^2"
-            )
-        for w in list(run.recording_meta.get("warnings", [])) + list(res.warnings):
-            echo(f"  warning: {w}")
-        echo(f"  {run.out_dir}/ (calibration.yaml, report.md, calibration.json)")
-        if not res.converged:
+        for line in _summary(run):
+            echo(line)
+        if not run.result.converged:
             raise typer.Exit(1)
+
+
+def _summary(run: CalibrateRun) -> list[str]:
+    """The lines the command prints about a calibration: convergence, each estimated component
+    with its standard deviation, the map quality before and after, the warnings and the files."""
+    from slam.calibrate import COMPONENTS
+
+    res = run.result
+    lines = [
+        f"calibrate: {res.counts['profiles_moving']} moving profiles, {res.counts['pairs']} pairs; "
+        + (
+            "converged"
+            if res.converged
+            else "DID NOT CONVERGE: the outputs are written for inspection; "
+            "neither the estimate nor its sigma can be used"
+        )
+    ]
+    init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
+    for i, c in enumerate(COMPONENTS):
+        if c not in res.estimated:
+            continue
+        unit = SHOW[c][0]
+        val = show_value(c, init[i] + res.correction[i])
+        tail = (
+            f"+- {show_value(c, res.sigma[c])} {unit}"
+            if res.determined[c]
+            else f"{unit} (not determined, initial value kept)"
+        )
+        lines.append(f"  {c:6s} {val:>10s} {tail}")
+    if run.quality_before and run.quality_after:
+        lines.append(
+            f"  map entropy {run.quality_before['mean_map_entropy']:.4f} -> {run.quality_after['mean_map_entropy']:.4f}, "
+            f"plane variance {run.quality_before['mean_plane_variance_m2'] * 1e6:.3f} -> "
+            f"{run.quality_after['mean_plane_variance_m2'] * 1e6:.3f} mm^2"
+        )
+    for w in list(run.recording_meta.get("warnings", [])) + list(res.warnings):
+        lines.append(f"  warning: {w}")
+    lines.append(f"  {run.out_dir}/ (calibration.yaml, report.md, calibration.json)")
+    return lines
