@@ -204,24 +204,29 @@ def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
     return -_batched_lstsq(H[None], g[None])[0]
 
 
-def sequential_pass(
-    scans: list[Metascan],
-    E: np.ndarray,
-    td: float,
-    d_max: float,
-    window_s: float,
-    n_query: int,
-    min_pairs: int,
-    min_overlap: float,
-    iterations: int,
-    workers: int,
-    stats: list[LumStats],
-    conv_m: float,
-    trim: float = 0.0,
-    metric: str = "point",
-    normal_cos: float = 0.0,
-) -> None:
-    """Register every metascan against the earlier ones (within ``window_s``), in time order,
+@dataclass(frozen=True)
+class SequentialOptions:
+    """What the sequential pass takes from the parameters (see :func:`sequential_pass`):
+    td and d_max (s, m), the window of earlier metascans (s), queries per metascan, the overlap
+    an edge needs (pairs, fraction of the queries), ICP iterations and their convergence (m),
+    kd-tree workers, the pair trimming, the metric and the cosine the normals must agree to."""
+
+    td: float
+    d_max: float
+    window_s: float
+    n_query: int
+    min_pairs: int
+    min_overlap: float
+    iterations: int
+    workers: int
+    conv_m: float
+    trim: float = 0.0
+    metric: str = "point"
+    normal_cos: float = 0.0
+
+
+def sequential_pass(scans: list[Metascan], E: np.ndarray, opts: SequentialOptions, stats: list[LumStats]) -> None:
+    """Register every metascan against the earlier ones (within ``opts.window_s``), in time order,
     each starting from the previous metascan's correction (updates scans and E in place).
 
     A drift that grows slowly in time is then never more than one metascan step away from the
@@ -229,73 +234,92 @@ def sequential_pass(
     ones is too small (fewer than ``min_pairs`` pairs or the fraction ``min_overlap`` of its query
     points), or whose ICP wanders further than d_max, keeps the carried-forward correction.
     """
-    M = len(scans)
-    for a in range(1, M):
+    for a in range(1, len(scans)):
         t0 = time.perf_counter()
-        # carry the previous correction forward
-        step = E[a - 1] @ np.linalg.inv(E[a])
-        if not np.allclose(step, np.eye(4)):
-            _move(scans[a], step)
-            E[a] = step @ E[a]
-        start_E = E[a].copy()
-        start_xyz = scans[a].xyz.copy()
-        # the target: earlier points at least td before metascan a's first point (one cut for the
-        # whole set: a per-pair time filter would bias every pair towards the allowed side)
-        cut = (scans[a].t_s.min() if len(scans[a].t_s) else np.inf) - td
-        parts = [b for b in range(a) if scans[a].t_rep_s - scans[b].t_rep_s <= window_s]
-        tsel = [_targets(scans[b], metric) for b in parts]
-        tsel = [i[scans[b].t_s[i] <= cut] for b, i in zip(parts, tsel)]
-        txyz = [scans[b].xyz[i] for b, i in zip(parts, tsel)]
-        tnrm = [scans[b].normals[i] for b, i in zip(parts, tsel)] if metric == "plane" else None
-        status = "no target"
-        n_pairs = 0
-        if txyz and sum(len(x) for x in txyz) and len(scans[a].xyz):
-            txyz_all = np.concatenate(txyz)
-            tnrm_all = np.concatenate(tnrm) if tnrm is not None else None
-            tree = cKDTree(txyz_all, leafsize=16, balanced_tree=False, compact_nodes=False)
-            qidx = _query_indices(len(scans[a].xyz), n_query)
-            status = "converged"
-            for _ in range(iterations):
-                q = scans[a].xyz[qidx]
-                qi, ti, dd = _pairs(tree, q, d_max, workers)
-                if tnrm_all is not None and normal_cos > 0 and len(qi):
-                    keep = np.abs(np.einsum("pi,pi->p", tnrm_all[ti], scans[a].normals[qidx[qi]])) >= normal_cos
-                    qi, ti, dd = qi[keep], ti[keep], dd[keep]
-                if len(qi) < max(min_pairs, min_overlap * len(qidx)):
-                    status = "too little overlap"
-                    break
-                if trim > 0:
-                    keep = dd <= trim * np.median(dd)
-                    qi, ti = qi[keep], ti[keep]
-                n_pairs = len(qi)
-                # residual target - query: the query metascan a moves by -delta of that edge
-                S = _edge_sums(metric, txyz_all[ti], q[qi], tnrm_all[ti] if tnrm_all is not None else None)
-                H, g, _ = geo.to_normal(metric, S[None])
-                delta = -_solve6(H[0], g[0])
-                G = geo.motion_matrix(delta)
-                _move(scans[a], G)
-                E[a] = G @ E[a]
-                c = scans[a].xyz.mean(axis=0)
-                if np.linalg.norm(delta[:3] + geo.cross(delta[3:], c)) < conv_m:
-                    break
-            if status != "converged" or np.abs(scans[a].xyz - start_xyz).max() > d_max:
-                if status == "converged":
-                    status = "moved more than d_max"
-                _move(scans[a], start_E @ np.linalg.inv(E[a]))
-                E[a] = start_E
+        _carry_forward(scans[a], E, a)
+        n_parts, target = _earlier_targets(scans, a, opts)
+        status, n_pairs = _register_one(scans[a], E, a, target, opts)
+        moved = float(np.linalg.norm(E[a][:3, 3] - E[a - 1][:3, 3]))
         stats.append(
             LumStats(
-                f"sequential ({status})",
-                a,
-                d_max,
-                len(parts),
-                n_pairs,
-                float(np.linalg.norm(E[a][:3, 3] - E[a - 1][:3, 3])),
-                0.0,
-                time.perf_counter() - t0,
-                0.0,
+                f"sequential ({status})", a, opts.d_max, n_parts, n_pairs, moved, 0.0, time.perf_counter() - t0, 0.0
             )
         )
+
+
+def _carry_forward(scan: Metascan, E: np.ndarray, a: int) -> None:
+    """Start metascan a from the previous metascan's correction."""
+    step = E[a - 1] @ np.linalg.inv(E[a])
+    if not np.allclose(step, np.eye(4)):
+        _move(scan, step)
+        E[a] = step @ E[a]
+
+
+def _earlier_targets(scans: list[Metascan], a: int, opts: SequentialOptions):
+    """The targets of metascan a: the points of the metascans of the window before it, at least td
+    before its first point (one cut for the whole set: a per-pair time filter would bias every
+    pair towards the allowed side). Returns the number of metascans in the window and (kd-tree,
+    points (T, 3), normals (T, 3) or None), or None if there is nothing to register against."""
+    cut = (scans[a].t_s.min() if len(scans[a].t_s) else np.inf) - opts.td
+    parts = [b for b in range(a) if scans[a].t_rep_s - scans[b].t_rep_s <= opts.window_s]
+    tsel = [_targets(scans[b], opts.metric) for b in parts]
+    tsel = [i[scans[b].t_s[i] <= cut] for b, i in zip(parts, tsel)]
+    txyz = [scans[b].xyz[i] for b, i in zip(parts, tsel)]
+    tnrm = [scans[b].normals[i] for b, i in zip(parts, tsel)] if opts.metric == "plane" else None
+    if not (txyz and sum(len(x) for x in txyz) and len(scans[a].xyz)):
+        return len(parts), None
+    txyz_all = np.concatenate(txyz)
+    tnrm_all = np.concatenate(tnrm) if tnrm is not None else None
+    tree = cKDTree(txyz_all, leafsize=16, balanced_tree=False, compact_nodes=False)
+    return len(parts), (tree, txyz_all, tnrm_all)
+
+
+def _register_one(scan: Metascan, E: np.ndarray, a: int, target, opts: SequentialOptions) -> tuple[str, int]:
+    """ICP of metascan a against its targets; a registration that fails or moves a point more than
+    d_max is undone. Returns the status and the last iteration's pair count."""
+    if target is None:
+        return "no target", 0
+    start_E = E[a].copy()
+    start_xyz = scan.xyz.copy()
+    status, n_pairs = _icp(scan, E, a, target, opts)
+    if status != "converged" or np.abs(scan.xyz - start_xyz).max() > opts.d_max:
+        if status == "converged":
+            status = "moved more than d_max"
+        _move(scan, start_E @ np.linalg.inv(E[a]))
+        E[a] = start_E
+    return status, n_pairs
+
+
+def _icp(scan: Metascan, E: np.ndarray, a: int, target, opts: SequentialOptions) -> tuple[str, int]:
+    """Point-to-point or point-to-plane ICP of the metascan (moved in place, E[a] updated) against
+    the target (kd-tree, points, normals); returns "converged" or "too little overlap" and the
+    last iteration's pair count."""
+    tree, txyz_all, tnrm_all = target
+    qidx = _query_indices(len(scan.xyz), opts.n_query)
+    n_pairs = 0
+    for _ in range(opts.iterations):
+        q = scan.xyz[qidx]
+        qi, ti, dd = _pairs(tree, q, opts.d_max, opts.workers)
+        if tnrm_all is not None and opts.normal_cos > 0 and len(qi):
+            keep = np.abs(np.einsum("pi,pi->p", tnrm_all[ti], scan.normals[qidx[qi]])) >= opts.normal_cos
+            qi, ti, dd = qi[keep], ti[keep], dd[keep]
+        if len(qi) < max(opts.min_pairs, opts.min_overlap * len(qidx)):
+            return "too little overlap", n_pairs
+        if opts.trim > 0:
+            keep = dd <= opts.trim * np.median(dd)
+            qi, ti = qi[keep], ti[keep]
+        n_pairs = len(qi)
+        # residual target - query: the query metascan moves by -delta of that edge
+        S = _edge_sums(opts.metric, txyz_all[ti], q[qi], tnrm_all[ti] if tnrm_all is not None else None)
+        H, g, _ = geo.to_normal(opts.metric, S[None])
+        delta = -_solve6(H[0], g[0])
+        G = geo.motion_matrix(delta)
+        _move(scan, G)
+        E[a] = G @ E[a]
+        c = scan.xyz.mean(axis=0)
+        if np.linalg.norm(delta[:3] + geo.cross(delta[3:], c)) < opts.conv_m:
+            break
+    return "converged", n_pairs
 
 
 def lum_iteration(
@@ -416,27 +440,51 @@ def register_metascans(
     reg = MetascanRegistration(E)
     if M < 2:
         return reg
+    if sequential:
+        sequential_pass(scans, E, _sequential_options(params), reg.stats)
+    edges = _lum_stages(scans, E, T_rep, t_rep_s, params, factors, progress, cut, reg.stats)
+    if edges is not None:
+        _mark_unplaced(reg, edges, M)
+    return reg
+
+
+def _sequential_options(params: SlamParams) -> SequentialOptions:
+    """The sequential pass's options from the SLAM parameters (10 ICP iterations per metascan)."""
+    return SequentialOptions(
+        params.pairs.td_s,
+        params.pairs.d_max_m,
+        params.metascans.sequential_window_s,
+        params.metascans.queries,
+        params.metascans.min_pairs,
+        params.metascans.min_overlap,
+        10,
+        params.workers,
+        params.metascans.convergence_m,
+        params.pairs.trim,
+        params.pairs.metric,
+        float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
+    )
+
+
+def _lum_stages(
+    scans: list[Metascan],
+    E: np.ndarray,
+    T_rep: np.ndarray,
+    t_rep_s: np.ndarray,
+    params: SlamParams,
+    factors: tuple[float, ...],
+    progress,
+    cut: np.ndarray | None,
+    stats: list[LumStats],
+) -> EdgeSet | None:
+    """LUM over the coarse-to-fine d_max schedule (``factors`` times pairs.d_max_m), each stage
+    until its mean metascan motion falls below the convergence thresholds or
+    ``metascans.iterations`` is spent; updates scans and E in place. Returns the last edges."""
+    M = len(scans)
     td, d_max = params.pairs.td_s, params.pairs.d_max_m
     sig_m = params.metascans.smooth_sigma_m or params.prior.vel_sigma_m
     sig_rad = params.metascans.smooth_sigma_rad or params.prior.vel_sigma_rad
-    if sequential:
-        sequential_pass(
-            scans,
-            E,
-            td,
-            d_max,
-            params.metascans.sequential_window_s,
-            params.metascans.queries,
-            params.metascans.min_pairs,
-            params.metascans.min_overlap,
-            10,
-            params.workers,
-            reg.stats,
-            params.metascans.convergence_m,
-            params.pairs.trim,
-            params.pairs.metric,
-            float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
-        )
+    normal_cos = float(np.cos(np.deg2rad(params.normals.max_angle_deg)))
     total = max(1, len(factors) * params.metascans.iterations)
     done = 0
     edges = None
@@ -455,7 +503,7 @@ def register_metascans(
                 trim=params.pairs.trim,
                 metric=params.pairs.metric,
                 candidates=graph,
-                normal_cos=float(np.cos(np.deg2rad(params.normals.max_angle_deg))),
+                normal_cos=normal_cos,
             )
             if graph is None:
                 graph = edges.ab
@@ -470,27 +518,28 @@ def register_metascans(
             tsolve = time.perf_counter() - t1
             cent = np.array([s.xyz.mean(axis=0) if len(s.xyz) else np.zeros(3) for s in scans])
             dt_m, dr = _centroid_motion(delta, cent)
-            reg.stats.append(
-                LumStats("lum", it, d_max * f, len(edges.ab), int(edges.m.sum()), dt_m, dr, tpairs, tsolve)
-            )
+            stats.append(LumStats("lum", it, d_max * f, len(edges.ab), int(edges.m.sum()), dt_m, dr, tpairs, tsolve))
             done += 1
             if progress is not None:
                 progress(done, total, "metascans")
             if dt_m < params.metascans.convergence_m and dr < params.metascans.convergence_rad:
                 break
-    if edges is not None:
-        ok = connected_to_anchor(M, edges.ab) if len(edges.ab) else np.arange(M) == 0
-        reg.unplaced = [int(i) for i in np.nonzero(~ok)[0]]
-        reg.edges_final = len(edges.ab)
-        if reg.unplaced:
-            log.warning(
-                "ct-SLAM: %d of %d metascans have no closest-point pairs linking them to the first "
-                "(metascans %s); they keep their neighbours' correction",
-                len(reg.unplaced),
-                M,
-                _ranges(reg.unplaced),
-            )
-    return reg
+    return edges
+
+
+def _mark_unplaced(reg: MetascanRegistration, edges: EdgeSet, M: int) -> None:
+    """Record (and log) the metascans that the last edges do not connect to the first."""
+    ok = connected_to_anchor(M, edges.ab) if len(edges.ab) else np.arange(M) == 0
+    reg.unplaced = [int(i) for i in np.nonzero(~ok)[0]]
+    reg.edges_final = len(edges.ab)
+    if reg.unplaced:
+        log.warning(
+            "ct-SLAM: %d of %d metascans have no closest-point pairs linking them to the first "
+            "(metascans %s); they keep their neighbours' correction",
+            len(reg.unplaced),
+            M,
+            _ranges(reg.unplaced),
+        )
 
 
 def _ranges(idx: list[int]) -> str:
