@@ -133,13 +133,55 @@ def run_cloud(
     The output folder appears complete or not at all (:func:`slam.io.outdir.atomic_output_dir`).
     """
     from slam.assemble import assemble
-    from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
+    from slam.io.outdir import check_output_dir
 
+    frames = _check_cloud_args(fmt, joint_topic, pose_topic, tf_frames)
+    offset_ms, range_offset_m, cal_notes = _calibration_offsets(calibration, offset_ms, no_sync)
+    opts = build_options(
+        robot=robot,
+        offset_ms=offset_ms,
+        no_sync=no_sync,
+        per_beam_poses=per_beam_poses,
+        keep_all=keep_all,
+        range_offset_m=range_offset_m,
+    )
+    out = Path(out)
+    check_output_dir(out, force)  # fail before reading a large bag, not after
+
+    rec, config, report = read_source(inp, scan_topic, joint_topic, pose_topic, frames, robot, calibration, progress)
+    res = assemble(rec, opts, progress=report)
+    config = {
+        **config,
+        "format": fmt,
+        "assemble": opts.model_dump(mode="json"),
+        "robot": res.meta.get("robot"),
+        "T_flange_sensor": res.meta.get("T_flange_sensor"),
+    }
+    report("write", 0.0)
+    _write_cloud(out, force, fmt, res, _sync_entries(res, rec, cal_notes), config)
+    report("write", 1.0)
+    n_points = int(res.meta["counts"]["valid_points"])
+    meta = dict(rec.meta)
+    meta["warnings"] = list(meta.get("warnings", [])) + cal_notes
+    return CloudRun(out_dir=out, result=res, n_points=n_points, recording_meta=meta)
+
+
+def _check_cloud_args(
+    fmt: str, joint_topic: str | None, pose_topic: str | None, tf_frames: str | tuple[str, str] | None
+) -> tuple[str, str] | None:
+    """Check the format and the pose source of :func:`run_cloud`; return the /tf frames, if any."""
     if fmt not in ("ply", "uos"):
         raise InputError(f"--format {fmt!r}: choose 'ply' or 'uos'")
     if joint_topic is not None and pose_topic is not None:
         raise InputError("give either --joint-topic or --pose-topic, not both")
-    frames = parse_tf_frames(tf_frames) if isinstance(tf_frames, str) or tf_frames is None else tuple(tf_frames)
+    return parse_tf_frames(tf_frames) if isinstance(tf_frames, str) or tf_frames is None else tuple(tf_frames)
+
+
+def _calibration_offsets(
+    calibration: Path | str | None, offset_ms: float | None, no_sync: bool
+) -> tuple[float | None, float, list[str]]:
+    """The time offset (ms) and range offset (m) to assemble with, taking the calibration file's
+    where no option overrides them, and the notes on what of the file is not used."""
     cal_notes: list[str] = []
     range_offset_m = 0.0
     if calibration is not None:
@@ -156,28 +198,22 @@ def run_cloud(
                     + " given"
                 )
         range_offset_m = cal.range_offset_m or 0.0
-    opts = build_options(
-        robot=robot,
-        offset_ms=offset_ms,
-        no_sync=no_sync,
-        per_beam_poses=per_beam_poses,
-        keep_all=keep_all,
-        range_offset_m=range_offset_m,
-    )
-    out = Path(out)
-    check_output_dir(out, force)  # fail before reading a large bag, not after
+    return offset_ms, range_offset_m, cal_notes
 
-    rec, config, report = read_source(inp, scan_topic, joint_topic, pose_topic, frames, robot, calibration, progress)
-    res = assemble(rec, opts, progress=report)
+
+def _sync_entries(res, rec, cal_notes: list[str]) -> dict:
+    """The content of sync.json: the offset found (or none), the assembly counts, all warnings."""
+    sync = res.sync.to_dict() if res.sync is not None else {"method": "none", "rsi_delay_s": 0.0}
+    sync["assemble"] = res.meta["counts"]
+    sync["warnings"] = list(rec.meta.get("warnings", [])) + cal_notes + list(res.meta.get("warnings", []))
+    return sync
+
+
+def _write_cloud(out: Path, force: bool, fmt: str, res, sync: dict, config: dict) -> None:
+    """Write the survey (PLY or 3DTK), sync.json and config.json into ``out``, atomically."""
+    from slam.io.outdir import atomic_output_dir, write_json
+
     survey = res.survey
-    config = {
-        **config,
-        "format": fmt,
-        "assemble": opts.model_dump(mode="json"),
-        "robot": res.meta.get("robot"),
-        "T_flange_sensor": res.meta.get("T_flange_sensor"),
-    }
-    report("write", 0.0)
     with atomic_output_dir(out, force) as tmp:
         if fmt == "uos":
             from slam.io.tum import write_tum
@@ -196,13 +232,5 @@ def run_cloud(
                     "rsi_delay_s": res.sync.rsi_delay_s if res.sync else 0.0,
                 },
             )
-        sync = res.sync.to_dict() if res.sync is not None else {"method": "none", "rsi_delay_s": 0.0}
-        sync["assemble"] = res.meta["counts"]
-        sync["warnings"] = list(rec.meta.get("warnings", [])) + cal_notes + list(res.meta.get("warnings", []))
         write_json(tmp / "sync.json", sync)
         write_json(tmp / "config.json", config)
-    report("write", 1.0)
-    n_points = int(res.meta["counts"]["valid_points"])
-    meta = dict(rec.meta)
-    meta["warnings"] = list(meta.get("warnings", [])) + cal_notes
-    return CloudRun(out_dir=out, result=res, n_points=n_points, recording_meta=meta)
