@@ -132,8 +132,8 @@ def run_calibrate(
     """
     from eval.stages.cloud import parse_tf_frames, read_source
     from slam.calibrate import CalibrateOptions, calibrate
-    from slam.io.calib import read_calibration_file, write_calibration
-    from slam.io.outdir import atomic_output_dir, check_output_dir, write_json
+    from slam.io.calib import read_calibration_file
+    from slam.io.outdir import check_output_dir
 
     o = options or CalibrateOptions()
     if joint_topic is not None and pose_topic is not None:
@@ -144,36 +144,13 @@ def run_calibrate(
     out = Path(out)
     check_output_dir(out, force)
     cal = read_calibration_file(calibration) if calibration is not None else None
-    t0 = (
-        offset_ms / 1e3
-        if offset_ms is not None
-        else cal.time_offset_s
-        if cal is not None and cal.time_offset_s is not None
-        else 0.0
-    )
-    b0 = cal.range_offset_m if cal is not None and cal.range_offset_m is not None else 0.0
+    t0, b0 = _initial_offsets(cal, offset_ms)
 
     rec, source, report = read_source(inp, scan_topic, joint_topic, pose_topic, frames, robot, calibration, progress)
     res = calibrate(rec, o, time_offset_s=t0, range_offset_m=b0, robot=robot, progress=report)
     q_before = q_after = None
     if map_quality:
-        report("map", 0.0)
-        q_before, step = _map_quality(
-            rec,
-            res.T_flange_sensor_initial,
-            res.time_offset_initial_s,
-            res.range_offset_initial_m,
-            map_max_points,
-            None,
-        )
-        report("map", 0.5)
-        q_after, _ = _map_quality(rec, res.T_flange_sensor, res.time_offset_s, res.range_offset_m, map_max_points, step)
-        report("map", 1.0)
-    sigma = {FILE_KEYS[c][0]: res.sigma[c] * FILE_KEYS[c][1] for c in res.estimated if math.isfinite(res.sigma[c])}
-    determined = {FILE_KEYS[c][0]: res.determined[c] for c in res.estimated}
-    # an offset that was neither estimated nor given stays out of the file (cloud then syncs)
-    give_time = "time" in res.estimated or offset_ms is not None or (cal is not None and cal.time_offset_s is not None)
-    give_range = "range" in res.estimated or (cal is not None and cal.range_offset_m is not None)
+        q_before, q_after = _quality_before_after(rec, res, map_max_points, report)
     config = {
         **source,
         "offset_ms": offset_ms,
@@ -187,6 +164,66 @@ def run_calibrate(
         "map_quality_after": q_after,
         "recording_warnings": list(rec.meta.get("warnings", [])),
     }
+    _write_calibration_dir(out, force, res, cal, offset_ms, config, whole, q_before, q_after, str(inp), command)
+    return CalibrateRun(
+        out_dir=out, result=res, quality_before=q_before, quality_after=q_after, recording_meta=dict(rec.meta)
+    )
+
+
+def _initial_offsets(cal, offset_ms: float | None) -> tuple[float, float]:
+    """The initial time offset (s; ``offset_ms``, else the calibration file's, else 0) and range
+    offset (m; the calibration file's, else 0)."""
+    t0 = (
+        offset_ms / 1e3
+        if offset_ms is not None
+        else cal.time_offset_s
+        if cal is not None and cal.time_offset_s is not None
+        else 0.0
+    )
+    b0 = cal.range_offset_m if cal is not None and cal.range_offset_m is not None else 0.0
+    return t0, b0
+
+
+def _quality_before_after(rec, res, map_max_points: int, report) -> tuple[dict, dict]:
+    """The map quality with the initial guess and with the estimate, on the same profiles."""
+    report("map", 0.0)
+    q_before, step = _map_quality(
+        rec,
+        res.T_flange_sensor_initial,
+        res.time_offset_initial_s,
+        res.range_offset_initial_m,
+        map_max_points,
+        None,
+    )
+    report("map", 0.5)
+    q_after, _ = _map_quality(rec, res.T_flange_sensor, res.time_offset_s, res.range_offset_m, map_max_points, step)
+    report("map", 1.0)
+    return q_before, q_after
+
+
+def _write_calibration_dir(
+    out: Path,
+    force: bool,
+    res,
+    cal,
+    offset_ms: float | None,
+    config: dict,
+    whole: dict,
+    q_before: dict | None,
+    q_after: dict | None,
+    source: str,
+    command: str | None,
+) -> None:
+    """Write calibration.yaml, calibration.json, config.json, residuals.png and report.md into
+    ``out``, atomically. An offset that was neither estimated nor given stays out of the YAML file."""
+    from slam.io.calib import write_calibration
+    from slam.io.outdir import atomic_output_dir, write_json
+
+    sigma = {FILE_KEYS[c][0]: res.sigma[c] * FILE_KEYS[c][1] for c in res.estimated if math.isfinite(res.sigma[c])}
+    determined = {FILE_KEYS[c][0]: res.determined[c] for c in res.estimated}
+    # an offset that was neither estimated nor given stays out of the file (cloud then syncs)
+    give_time = "time" in res.estimated or offset_ms is not None or (cal is not None and cal.time_offset_s is not None)
+    give_range = "range" in res.estimated or (cal is not None and cal.range_offset_m is not None)
     with atomic_output_dir(out, force) as tmp:
         write_calibration(
             tmp / "calibration.yaml",
@@ -200,10 +237,7 @@ def run_calibrate(
         write_json(tmp / "calibration.json", whole)
         write_json(tmp / "config.json", config)
         _figure(tmp / "residuals.png", res)
-        (tmp / "report.md").write_text(report_markdown(res, q_before, q_after, str(inp), command))
-    return CalibrateRun(
-        out_dir=out, result=res, quality_before=q_before, quality_after=q_after, recording_meta=dict(rec.meta)
-    )
+        (tmp / "report.md").write_text(report_markdown(res, q_before, q_after, source, command))
 
 
 def _figure(path: Path, res) -> None:
@@ -246,10 +280,26 @@ def show_value(c: str, v: float | None, digits: int = 4) -> str:
 
 def report_markdown(res, q_before: dict | None, q_after: dict | None, source: str, command: str | None) -> str:
     """The report of a calibration (Markdown)."""
-    from slam.calibrate import COMPONENTS
+    lines = _intro_lines(res, source, command)
+    lines += _component_lines(res)
+    lines += _quality_lines(q_before, q_after)
+    lines += _residual_lines(res)
+    lines += _iteration_lines(res)
+    lines += [
+        "",
+        "## Counts and timings",
+        "",
+        "- " + ", ".join(f"{k}: {v}" for k, v in res.counts.items()),
+        "- " + ", ".join(f"{k}: {v:.1f} s" for k, v in res.timings_s.items()),
+        "",
+    ]
+    if res.warnings:
+        lines += ["## Warnings", ""] + [f"- {w}" for w in res.warnings] + [""]
+    return "\n".join(lines)
 
-    init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
-    final = init + res.correction
+
+def _intro_lines(res, source: str, command: str | None) -> list[str]:
+    """The report's title, command, what is estimated and whether the solve converged."""
     lines = [f"# Calibration of {source}", ""]
     if command:
         lines += [f"`{command}`", ""]
@@ -265,7 +315,17 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
         else (f"**did not converge**: {res.message}. Neither the estimate nor its σ below can be used")
     )
     lines += [f"Status: {status}.", ""]
-    lines += [
+    return lines
+
+
+def _component_lines(res) -> list[str]:
+    """The table of the components (initial, estimate, correction, σ, determined) and the
+    estimated T_flange_sensor."""
+    from slam.calibrate import COMPONENTS
+
+    init = np.concatenate([np.zeros(6), [res.time_offset_initial_s, res.range_offset_initial_m]])
+    final = init + res.correction
+    lines = [
         "| component | unit | initial | estimate | correction | σ (jackknife) | σ formal | determined |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -288,24 +348,34 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
     lines += ["T_flange_sensor (estimate):", "", "```"]
     lines += ["  ".join(f"{v: .9f}" for v in row) for row in np.asarray(res.T_flange_sensor)]
     lines += ["```", ""]
-    if q_before is not None and q_after is not None:
-        lines += [
-            "## Map quality (no truth needed)",
-            "",
-            "| | initial guess | estimate |",
-            "|---|---|---|",
-            f"| mean map entropy | {q_before['mean_map_entropy']:.4f} | {q_after['mean_map_entropy']:.4f} |",
-            f"| mean plane variance (mm²) | {q_before['mean_plane_variance_m2'] * 1e6:.3f} | "
-            f"{q_after['mean_plane_variance_m2'] * 1e6:.3f} |",
-            "",
-            f"(Razlaw et al. 2015, radius 0.3 m, {q_after['points_evaluated']} points evaluated, every "
-            f"{q_after['profile_step']}-th profile, about 256 neighbours per covariance; lower is crisper; "
-            "compare with other clouds evaluated the same way only.)",
-            "",
-        ]
+    return lines
+
+
+def _quality_lines(q_before: dict | None, q_after: dict | None) -> list[str]:
+    """The map quality section (none without both the before and the after values)."""
+    if q_before is None or q_after is None:
+        return []
+    return [
+        "## Map quality (no truth needed)",
+        "",
+        "| | initial guess | estimate |",
+        "|---|---|---|",
+        f"| mean map entropy | {q_before['mean_map_entropy']:.4f} | {q_after['mean_map_entropy']:.4f} |",
+        f"| mean plane variance (mm²) | {q_before['mean_plane_variance_m2'] * 1e6:.3f} | "
+        f"{q_after['mean_plane_variance_m2'] * 1e6:.3f} |",
+        "",
+        f"(Razlaw et al. 2015, radius 0.3 m, {q_after['points_evaluated']} points evaluated, every "
+        f"{q_after['profile_step']}-th profile, about 256 neighbours per covariance; lower is crisper; "
+        "compare with other clouds evaluated the same way only.)",
+        "",
+    ]
+
+
+def _residual_lines(res) -> list[str]:
+    """The robust σ of the residuals before and after, and the histogram figure."""
     sb = 1.4826 * float(np.median(np.abs(res.residuals_before_m))) if len(res.residuals_before_m) else float("nan")
     sa = 1.4826 * float(np.median(np.abs(res.residuals_after_m))) if len(res.residuals_after_m) else float("nan")
-    lines += [
+    return [
         "## Residuals",
         "",
         f"Robust σ of the point-to-plane residuals: {sb * 1e3:.2f} mm with the initial guess, "
@@ -315,7 +385,13 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
         "![residuals](residuals.png)",
         "",
     ]
-    lines += ["## Iterations", "", "| # | stage | pairs | robust σ (mm) | largest step |", "|---|---|---|---|---|"]
+
+
+def _iteration_lines(res) -> list[str]:
+    """The table of the iterations: stage, pairs, robust σ and the largest step's component."""
+    from slam.calibrate import COMPONENTS
+
+    lines = ["## Iterations", "", "| # | stage | pairs | robust σ (mm) | largest step |", "|---|---|---|---|---|"]
     for k, it in enumerate(res.iterations):
         st = np.array(it["step"])
         big = max(range(8), key=lambda i: abs(st[i]) / _scale_of(COMPONENTS[i]))
@@ -323,17 +399,7 @@ def report_markdown(res, q_before: dict | None, q_after: dict | None, source: st
             f"| {k + 1} | {it['stage']} | {it['pairs']} | {it['scale_m'] * 1e3:.2f} | "
             f"{COMPONENTS[big]} {show_value(COMPONENTS[big], st[big], 5)} {SHOW[COMPONENTS[big]][0]} |"
         )
-    lines += [
-        "",
-        "## Counts and timings",
-        "",
-        "- " + ", ".join(f"{k}: {v}" for k, v in res.counts.items()),
-        "- " + ", ".join(f"{k}: {v:.1f} s" for k, v in res.timings_s.items()),
-        "",
-    ]
-    if res.warnings:
-        lines += ["## Warnings", ""] + [f"- {w}" for w in res.warnings] + [""]
-    return "\n".join(lines)
+    return lines
 
 
 def _scale_of(c: str) -> float:
