@@ -43,18 +43,7 @@ def metrics_to_dict(
     """
     out: dict[str, Any] = {}
     if trajectory is not None:
-        t = trajectory
-        _put_stats(out, "trajectory.position_error", t.position, "m")
-        _put_stats(out, "trajectory.orientation_error", t.orientation, "deg", _DEG)
-        _put_stats(out, "trajectory.viewing_angle", t.viewing, "deg", _DEG)
-        for key, st in t.axes.items():
-            name, unit = key.rsplit("_", 1)
-            if unit == "rad":
-                _put_stats(out, f"trajectory.{name}_error", st, "deg", _DEG)
-            else:
-                _put_stats(out, f"trajectory.{name}_error", st, unit)
-        out["trajectory.matched_by"] = t.matched_by
-        out["trajectory.profiles"] = int(len(t.stamps_s))
+        _put_trajectory(out, trajectory)
     if ape_result is not None:
         _put_stats(out, "ape.translation", ape_result.translation, "m")
         _put_stats(out, "ape.rotation", ape_result.rotation, "deg", _DEG)
@@ -66,44 +55,75 @@ def metrics_to_dict(
         out["rpe.delta_unit"] = rpe_result.delta_unit
         out["rpe.all_pairs"] = bool(rpe_result.all_pairs)
     if cloud is not None:
-        _put_stats(out, "cloud.c2c", cloud.stats, "m", count="points")
-        out["cloud.c2c_beyond_max_points"] = cloud.n_beyond
-        out["cloud.c2c_max_distance_m"] = cloud.max_distance_m
-        out["cloud.c2c_local_model"] = cloud.local_model
-        out["cloud.c2c_subsample_step"] = cloud.step
-        out["cloud.c2c_far_points"] = cloud.n_far
-        out["cloud.c2c_approximate_points"] = cloud.n_approximate
-        # the approximation, when there is one: those points' distances are too large by at most
-        # this fraction of themselves (they are farther than far_exact_m; the others are exact)
-        out["cloud.c2c_approximate_tolerance"] = cloud.far_tolerance if cloud.n_approximate else None
-        out["cloud.c2c_exact_within_m"] = cloud.far_exact_m
+        _put_cloud(out, cloud)
     if truth_points is not None:
-        tp = truth_points
-        _put_stats(out, "truth.point_error", tp.stats, "m", count="points")
-        _put_stats(
-            out, "truth.point_error_all", tp.stats_all if tp.stats_all is not None else tp.stats, "m", count="points"
-        )
-        out["truth.point_error_unmatched_points"] = tp.n_unmatched
-        matched = len(tp.errors_m) - tp.n_unmatched
-        out["truth.point_error_excludes"] = (
-            "mixed pixels" if tp.flagged is not None else "nothing (no flags in the truth)"
-        )
-        out["truth.mixed_pixel_points"] = tp.n_flagged if tp.flagged is not None else None
-        out["truth.mixed_pixel_share"] = (
-            (tp.n_flagged / matched if matched else None) if tp.flagged is not None else None
-        )
+        _put_truth_points(out, truth_points)
     if truth_surface is not None:
         _put_stats(out, "truth.surface_distance", truth_surface.stats, "m", count="points")
         out["truth.surface_distance_subsampled"] = bool(truth_surface.subsampled)
     if quality is not None:
-        out["map.mean_map_entropy"] = quality.mean_map_entropy
-        out["map.mean_plane_variance_m2"] = quality.mean_plane_variance_m2
-        out["map.radius_m"] = quality.radius_m
-        out["map.min_neighbors"] = quality.min_neighbors
-        out["map.points_evaluated"] = quality.n_evaluated
-        out["map.points_solitary"] = quality.n_solitary
-        out["map.query_step"] = quality.query_step
-        out["map.cloud_step"] = quality.cloud_step
+        _put_quality(out, quality)
+    return _json_values(out, prefix)
+
+
+def _put_trajectory(out: dict, t: TrajectoryErrors) -> None:
+    """The ``trajectory.`` keys: position, orientation, viewing angle and per-axis errors."""
+    _put_stats(out, "trajectory.position_error", t.position, "m")
+    _put_stats(out, "trajectory.orientation_error", t.orientation, "deg", _DEG)
+    _put_stats(out, "trajectory.viewing_angle", t.viewing, "deg", _DEG)
+    for key, st in t.axes.items():
+        name, unit = key.rsplit("_", 1)
+        if unit == "rad":
+            _put_stats(out, f"trajectory.{name}_error", st, "deg", _DEG)
+        else:
+            _put_stats(out, f"trajectory.{name}_error", st, unit)
+    out["trajectory.matched_by"] = t.matched_by
+    out["trajectory.profiles"] = int(len(t.stamps_s))
+
+
+def _put_cloud(out: dict, cloud: C2CResult) -> None:
+    """The ``cloud.c2c_`` keys: the distance statistics and how they were computed."""
+    _put_stats(out, "cloud.c2c", cloud.stats, "m", count="points")
+    out["cloud.c2c_beyond_max_points"] = cloud.n_beyond
+    out["cloud.c2c_max_distance_m"] = cloud.max_distance_m
+    out["cloud.c2c_local_model"] = cloud.local_model
+    out["cloud.c2c_subsample_step"] = cloud.step
+    out["cloud.c2c_far_points"] = cloud.n_far
+    out["cloud.c2c_approximate_points"] = cloud.n_approximate
+    # the approximation, when there is one: those points' distances are too large by at most
+    # this fraction of themselves (they are farther than far_exact_m; the others are exact)
+    out["cloud.c2c_approximate_tolerance"] = cloud.far_tolerance if cloud.n_approximate else None
+    out["cloud.c2c_exact_within_m"] = cloud.far_exact_m
+
+
+def _put_truth_points(out: dict, tp: TruthPointErrors) -> None:
+    """The ``truth.point_error`` and ``truth.mixed_pixel`` keys."""
+    _put_stats(out, "truth.point_error", tp.stats, "m", count="points")
+    _put_stats(
+        out, "truth.point_error_all", tp.stats_all if tp.stats_all is not None else tp.stats, "m", count="points"
+    )
+    out["truth.point_error_unmatched_points"] = tp.n_unmatched
+    matched = len(tp.errors_m) - tp.n_unmatched
+    out["truth.point_error_excludes"] = "mixed pixels" if tp.flagged is not None else "nothing (no flags in the truth)"
+    out["truth.mixed_pixel_points"] = tp.n_flagged if tp.flagged is not None else None
+    out["truth.mixed_pixel_share"] = (tp.n_flagged / matched if matched else None) if tp.flagged is not None else None
+
+
+def _put_quality(out: dict, quality: MapQuality) -> None:
+    """The ``map.`` keys: map entropy, plane variance and the evaluation's settings."""
+    out["map.mean_map_entropy"] = quality.mean_map_entropy
+    out["map.mean_plane_variance_m2"] = quality.mean_plane_variance_m2
+    out["map.radius_m"] = quality.radius_m
+    out["map.min_neighbors"] = quality.min_neighbors
+    out["map.points_evaluated"] = quality.n_evaluated
+    out["map.points_solitary"] = quality.n_solitary
+    out["map.query_step"] = quality.query_step
+    out["map.cloud_step"] = quality.cloud_step
+
+
+def _json_values(out: dict, prefix: str) -> dict[str, Any]:
+    """``out`` with ``prefix`` before every key, numpy scalars as Python numbers and non-finite
+    floats as None."""
     clean: dict[str, Any] = {}
     for k, v in out.items():
         if isinstance(v, (float, np.floating)) and not math.isfinite(float(v)):
