@@ -117,79 +117,16 @@ def plot_sweep(out: Path | str) -> list[Path]:
     rows = [r for r in read_results(out / "results.csv") if r.get("status") == "ok"]
     written: list[Path] = []
     if rows and "rsi_delay_ms" in rows[0]:
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        groups: dict[tuple[str, str], list[tuple[float, float]]] = {}
-        for r in rows:
-            v, d = _value(r), _num(r.get("rsi_delay_ms"))
-            if v is not None and d is not None:
-                groups.setdefault((r.get("program", "?"), _mode(r)), []).append((d, v))
-        for (prog, mode), pts in sorted(groups.items()):
-            d, e = np.array(sorted(pts)).T
-            ax.plot(d, e * 1000, marker="o", label=f"{prog}: {mode}")
-        ax.set_xlabel("RSI delay [ms]")
-        ax.set_ylabel("map error: mean C2C distance to the truth [mm]")
-        ax.set_title("Map error vs RSI delay")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        p = out / "error_vs_rsi_delay.png"
-        fig.tight_layout()
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        written.append(_plot_delay(plt, out / "error_vs_rsi_delay.png", rows))
     calib = [k for k in CALIB_KEYS if rows and k in rows[0]]
     if calib:
-        fig, axes = plt.subplots(1, len(calib), figsize=(3.2 * len(calib), 3.6), squeeze=False)
-        for ax, key in zip(axes[0], calib):
-            alone = [r for r in rows if all(_num(r.get(k)) in (None, 0.0) for k in calib if k != key)]
-            pts = sorted(
-                (
-                    (_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")))
-                    for r in alone
-                    if not _calibrated(r)
-                ),
-                key=lambda p: p[0],
-            )
-            x = np.array([p[0] for p in pts])
-            for idx, label in ((1, "before"), (2, "after ct-SLAM")):
-                y = np.array([np.nan if p[idx] is None else p[idx] for p in pts], float)
-                if np.isfinite(y).any():
-                    ax.plot(x, y * 1000, marker="o", label=label)
-            cal = sorted((_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before"))) for r in alone if _calibrated(r))
-            cal = [p for p in cal if p[1] is not None]
-            if cal:
-                ax.plot([p[0] for p in cal], [p[1] * 1000 for p in cal], marker="s", label="after calibration")
-            ax.set_xlabel(key)
-            ax.set_ylabel("map error [mm]")
-            ax.grid(alpha=0.3)
-        axes[0][0].legend(fontsize=8)
-        fig.suptitle("Map error vs mount calibration error, per component")
-        fig.tight_layout()
-        p = out / "error_vs_calibration.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        written.append(_plot_calibration(plt, out / "error_vs_calibration.png", rows, calib))
     pairs = [
         (_num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")), r.get("program", "?")) for r in rows
     ]
     pairs = [p for p in pairs if p[0] is not None and p[1] is not None]
     if pairs:
-        fig, ax = plt.subplots(figsize=(4.8, 4.5))
-        for prog in sorted({p[2] for p in pairs}):
-            b = np.array([p[0] for p in pairs if p[2] == prog]) * 1000
-            a = np.array([p[1] for p in pairs if p[2] == prog]) * 1000
-            ax.scatter(b, a, label=prog, s=18)
-        lim = max(max(p[0], p[1]) for p in pairs) * 1000 * 1.05
-        ax.plot([0, lim], [0, lim], "k--", lw=0.8, label="no change")
-        ax.set_xlabel("map error before correction [mm]")
-        ax.set_ylabel("map error after correction [mm]")
-        ax.set_title("Before vs after ct-SLAM")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        p = out / "before_vs_after.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        written.append(_plot_before_after(plt, out / "before_vs_after.png", pairs))
     summary = out / "summary.md"
     summary.write_text(
         "# Sweep summary\n\n"
@@ -200,3 +137,79 @@ def plot_sweep(out: Path | str) -> list[Path]:
     )
     written.append(summary)
     return written
+
+
+def _plot_delay(plt, p: Path, rows: list[dict]) -> Path:
+    """The map error against the RSI delay, one line per program and mode."""
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    groups: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for r in rows:
+        v, d = _value(r), _num(r.get("rsi_delay_ms"))
+        if v is not None and d is not None:
+            groups.setdefault((r.get("program", "?"), _mode(r)), []).append((d, v))
+    for (prog, mode), pts in sorted(groups.items()):
+        d, e = np.array(sorted(pts)).T
+        ax.plot(d, e * 1000, marker="o", label=f"{prog}: {mode}")
+    ax.set_xlabel("RSI delay [ms]")
+    ax.set_ylabel("map error: mean C2C distance to the truth [mm]")
+    ax.set_title("Map error vs RSI delay")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def _plot_calibration(plt, p: Path, rows: list[dict], calib: list[str]) -> Path:
+    """The map error against each mount error component alone: before and after ct-SLAM, and
+    after the self-calibration where a cell ran it."""
+    fig, axes = plt.subplots(1, len(calib), figsize=(3.2 * len(calib), 3.6), squeeze=False)
+    for ax, key in zip(axes[0], calib):
+        alone = [r for r in rows if all(_num(r.get(k)) in (None, 0.0) for k in calib if k != key)]
+        pts = sorted(
+            (
+                (_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before")), _num(r.get(f"{MAP_ERROR}_after")))
+                for r in alone
+                if not _calibrated(r)
+            ),
+            key=lambda p: p[0],
+        )
+        x = np.array([p[0] for p in pts])
+        for idx, label in ((1, "before"), (2, "after ct-SLAM")):
+            y = np.array([np.nan if p[idx] is None else p[idx] for p in pts], float)
+            if np.isfinite(y).any():
+                ax.plot(x, y * 1000, marker="o", label=label)
+        cal = sorted((_num(r.get(key)) or 0.0, _num(r.get(f"{MAP_ERROR}_before"))) for r in alone if _calibrated(r))
+        cal = [p for p in cal if p[1] is not None]
+        if cal:
+            ax.plot([p[0] for p in cal], [p[1] * 1000 for p in cal], marker="s", label="after calibration")
+        ax.set_xlabel(key)
+        ax.set_ylabel("map error [mm]")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("Map error vs mount calibration error, per component")
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def _plot_before_after(plt, p: Path, pairs: list[tuple[float, float, str]]) -> Path:
+    """The map error after correction against before, one colour per program."""
+    fig, ax = plt.subplots(figsize=(4.8, 4.5))
+    for prog in sorted({q[2] for q in pairs}):
+        b = np.array([q[0] for q in pairs if q[2] == prog]) * 1000
+        a = np.array([q[1] for q in pairs if q[2] == prog]) * 1000
+        ax.scatter(b, a, label=prog, s=18)
+    lim = max(max(q[0], q[1]) for q in pairs) * 1000 * 1.05
+    ax.plot([0, lim], [0, lim], "k--", lw=0.8, label="no change")
+    ax.set_xlabel("map error before correction [mm]")
+    ax.set_ylabel("map error after correction [mm]")
+    ax.set_title("Before vs after ct-SLAM")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
