@@ -219,6 +219,25 @@ def plot_cloud_views(
     and error of one cloud): the views are rasterised once.
     """
     plt = _mpl()
+    lo, hi, norm, cm = _colour_scale(plt, values, vmin, vmax, cmap, background)
+    n_pts = int(np.isfinite(np.asarray(values, dtype=float)).sum())
+    width_px = int(np.clip(1.5 * math.sqrt(max(n_pts, 1) / 2.0), 120, width_px))
+    side = histogram is not None or colorbar_label is not None
+    ratios = [1.0, 1.0, 1.0] + ([0.06, 0.35] if side else [])
+    fig = plt.figure(figsize=(16.0 if side else 14.0, 4.6), dpi=110)
+    gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.3)
+    im = _draw_views(fig, gs, xyz_m, values, ray_dirs, bounds_m, width_px, raster_cache, cm, norm)
+    if side and im is not None:
+        _draw_colour_side(fig, gs, im, cm, norm, lo, hi, colorbar_label, histogram, n_above)
+    fig.suptitle(title)
+    fig.savefig(path, metadata=_PNG_META)
+    plt.close(fig)
+    return Path(path)
+
+
+def _colour_scale(plt, values, vmin: float | None, vmax: float | None, cmap: str, background):
+    """The value range (lo, hi; the finite values' range where not given), its normalisation and
+    the colour map with ``background`` for pixels without a point."""
     from matplotlib import colors as mcolors
 
     finite = np.asarray(values, dtype=float)
@@ -229,12 +248,13 @@ def plot_cloud_views(
         hi = lo + 1e-9
     norm = mcolors.Normalize(vmin=lo, vmax=hi, clip=True)
     cm = plt.get_cmap(cmap).with_extremes(bad=(*background, 1.0))
-    n_pts = int(np.isfinite(np.asarray(values, dtype=float)).sum())
-    width_px = int(np.clip(1.5 * math.sqrt(max(n_pts, 1) / 2.0), 120, width_px))
-    side = histogram is not None or colorbar_label is not None
-    ratios = [1.0, 1.0, 1.0] + ([0.06, 0.35] if side else [])
-    fig = plt.figure(figsize=(16.0 if side else 14.0, 4.6), dpi=110)
-    gs = fig.add_gridspec(1, len(ratios), width_ratios=ratios, wspace=0.3)
+    return lo, hi, norm, cm
+
+
+def _draw_views(fig, gs, xyz_m, values, ray_dirs, bounds_m, width_px: int, raster_cache: dict | None, cm, norm):
+    """The top, front and side views in the first three cells of ``gs``; returns the last image
+    (None without views). Rasters are taken from and added to ``raster_cache`` when every point
+    is drawn."""
     im = None
     xyz = np.asarray(xyz_m, dtype=float).reshape(-1, 3)
     val = np.asarray(values, dtype=float).ravel()
@@ -252,27 +272,30 @@ def plot_cloud_views(
         ax.set_xlabel(xl)
         ax.set_ylabel(yl)
         ax.set_aspect("equal")
-    if side and im is not None:
-        cax = fig.add_subplot(gs[0, 3])
-        cb = fig.colorbar(im, cax=cax, extend="max" if n_above else "neither")
-        # ticks and label on the left: the histogram sits on the right of the colour scale
-        cax.yaxis.set_ticks_position("left")
-        cax.yaxis.set_label_position("left")
-        if colorbar_label:
-            cb.set_label(colorbar_label)
-        if histogram is not None:
-            hax = fig.add_subplot(gs[0, 4], sharey=cax)
-            e, c = histogram.edges, histogram.counts
-            centres = 0.5 * (e[:-1] + e[1:])
-            hax.barh(centres, c, height=np.diff(e), color=cm(norm(centres)), edgecolor="none")
-            hax.set_ylim(lo, hi)
-            hax.set_xlabel("points")
-            hax.tick_params(labelleft=False)
-            hax.set_title("histogram" + (f"\n({n_above} above)" if n_above else ""), fontsize=9)
-    fig.suptitle(title)
-    fig.savefig(path, metadata=_PNG_META)
-    plt.close(fig)
-    return Path(path)
+    return im
+
+
+def _draw_colour_side(
+    fig, gs, im, cm, norm, lo: float, hi: float, colorbar_label: str | None, histogram: Histogram | None, n_above: int
+) -> None:
+    """The colour bar in cell 3 of ``gs`` and, with ``histogram``, the histogram beside it on the
+    colour bar's value axis."""
+    cax = fig.add_subplot(gs[0, 3])
+    cb = fig.colorbar(im, cax=cax, extend="max" if n_above else "neither")
+    # ticks and label on the left: the histogram sits on the right of the colour scale
+    cax.yaxis.set_ticks_position("left")
+    cax.yaxis.set_label_position("left")
+    if colorbar_label:
+        cb.set_label(colorbar_label)
+    if histogram is not None:
+        hax = fig.add_subplot(gs[0, 4], sharey=cax)
+        e, c = histogram.edges, histogram.counts
+        centres = 0.5 * (e[:-1] + e[1:])
+        hax.barh(centres, c, height=np.diff(e), color=cm(norm(centres)), edgecolor="none")
+        hax.set_ylim(lo, hi)
+        hax.set_xlabel("points")
+        hax.tick_params(labelleft=False)
+        hax.set_title("histogram" + (f"\n({n_above} above)" if n_above else ""), fontsize=9)
 
 
 def plot_trajectory_errors(
@@ -527,35 +550,49 @@ def write_report(
         )
     figures = dict(views.figures)
     if point_errors_m is not None and views.corrected_xyz is not None:
-        sel, xyz = views.corrected_sel, views.corrected_xyz
-        err = np.asarray(point_errors_m, dtype=float)
         n_pts = len(corrected_cloud) if corrected_cloud is not None else len(corrected.points_world())
-        if err.shape != (n_pts,):
-            raise InputError(f"write_report: point_errors_m has shape {err.shape}, need ({n_pts},)")
-        fin = err[np.isfinite(err)]
-        top = float(error_vmax_m) if error_vmax_m is not None else (float(np.percentile(fin, 99)) if fin.size else 1.0)
-        top = top if top > 0 else (float(fin.max()) if fin.size and fin.max() > 0 else 1.0)
-        h = Histogram.of(err, bins=64, upper=top)
-        n_above = int((fin > top).sum())
-        figures["error"] = plot_cloud_views(
-            out / FIGURE_NAMES["error"],
-            xyz,
-            err[sel],
-            title="Error of the corrected cloud",
-            ray_dirs=views.corrected_rays,
-            bounds_m=views.bounds,
-            cmap="turbo",
-            vmin=0.0,
-            vmax=top,
-            colorbar_label=error_label,
-            histogram=h,
-            n_above=n_above,
-            width_px=width_px,
-            background=(1.0, 1.0, 1.0),
-            raster_cache=views.corrected_cache,
-        )
+        figures["error"] = _error_figure(out, views, point_errors_m, n_pts, error_vmax_m, error_label, width_px)
     if trajectory_series:
         figures["trajectory"] = plot_trajectory_errors(out / FIGURE_NAMES["trajectory"], list(trajectory_series))
     md = out / "report.md"
     md.write_text(_markdown(title, metrics, figures, dict(meta or {}), list(notes)))
     return Report(markdown=md, figures=figures)
+
+
+def _error_figure(
+    out: Path,
+    views: CloudViews,
+    point_errors_m: np.ndarray,
+    n_pts: int,
+    error_vmax_m: float | None,
+    error_label: str,
+    width_px: int,
+) -> Path:
+    """The error heat map of the corrected cloud (``n_pts`` points) on the views of its
+    reflectance figure, the colour scale topped at ``error_vmax_m`` (default: the 99th percentile)."""
+    sel, xyz = views.corrected_sel, views.corrected_xyz
+    err = np.asarray(point_errors_m, dtype=float)
+    if err.shape != (n_pts,):
+        raise InputError(f"write_report: point_errors_m has shape {err.shape}, need ({n_pts},)")
+    fin = err[np.isfinite(err)]
+    top = float(error_vmax_m) if error_vmax_m is not None else (float(np.percentile(fin, 99)) if fin.size else 1.0)
+    top = top if top > 0 else (float(fin.max()) if fin.size and fin.max() > 0 else 1.0)
+    h = Histogram.of(err, bins=64, upper=top)
+    n_above = int((fin > top).sum())
+    return plot_cloud_views(
+        out / FIGURE_NAMES["error"],
+        xyz,
+        err[sel],
+        title="Error of the corrected cloud",
+        ray_dirs=views.corrected_rays,
+        bounds_m=views.bounds,
+        cmap="turbo",
+        vmin=0.0,
+        vmax=top,
+        colorbar_label=error_label,
+        histogram=h,
+        n_above=n_above,
+        width_px=width_px,
+        background=(1.0, 1.0, 1.0),
+        raster_cache=views.corrected_cache,
+    )
