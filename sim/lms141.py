@@ -507,6 +507,53 @@ class ScanBatch:
         return np.isfinite(self.ranges_m)
 
 
+def _checked_rays(origins_m: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and directions of :meth:`Lms141Model.measure` as float64 arrays of one (N, B, 3)
+    shape (origins broadcast to the directions); raises on wrong shapes or non-unit directions."""
+    o = np.asarray(origins_m, dtype=np.float64)
+    d = np.asarray(dirs, dtype=np.float64)
+    if d.ndim != 3 or d.shape[2] != 3:
+        raise ScannerError(f"Lms141Model.measure: dirs have shape {d.shape}, need (N, B, 3)")
+    if o.shape != d.shape:
+        try:
+            o = np.broadcast_to(o, d.shape)
+        except ValueError:
+            raise ScannerError(f"Lms141Model.measure: origins {o.shape} do not match dirs {d.shape}") from None
+    probe = d.reshape(-1, 3)[::97]
+    if len(probe) and np.max(np.abs(np.einsum("ij,ij->i", probe, probe) - 1.0)) > 1e-6:
+        raise ScannerError("Lms141Model.measure: beam directions must be unit vectors")
+    return o, d
+
+
+def _empty_batch(N: int, B: int) -> ScanBatch:
+    """A :class:`ScanBatch` of N profiles of B beams to be filled (flags all False)."""
+    return ScanBatch(
+        np.empty((N, B), np.float32),
+        np.empty((N, B), np.float32),
+        np.empty((N, B), np.float64),
+        np.empty((N, B), np.int64),
+        np.zeros((N, B), bool),
+        np.zeros((N, B), bool),
+    )
+
+
+def _cast_and_finish(chunks: list[slice], cast, finish, overlap: bool) -> None:
+    """``finish(sl, *cast(sl))`` for every chunk in order; with ``overlap`` (and more than one
+    chunk) chunk k+1 is cast in a worker thread while chunk k is finished here. The random
+    streams are only used by ``finish``, in this thread and in chunk order: the same output."""
+    if overlap and len(chunks) > 1:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="embree") as pool:
+            nxt = pool.submit(cast, chunks[0])
+            for k, sl in enumerate(chunks):
+                cur = nxt.result()
+                if k + 1 < len(chunks):
+                    nxt = pool.submit(cast, chunks[k + 1])
+                finish(sl, *cur)
+    else:
+        for sl in chunks:
+            finish(sl, *cast(sl))
+
+
 @dataclass(frozen=True)
 class Lms141Model:
     """The LMS141 measurement model.
@@ -580,28 +627,11 @@ class Lms141Model:
                 "Lms141Model: the systematic bias is on but not drawn; use "
                 "Lms141Model.from_rng(noise, rng) or model.with_bias(model.sample_bias_m(rng))"
             )
-        o = np.asarray(origins_m, dtype=np.float64)
-        d = np.asarray(dirs, dtype=np.float64)
-        if d.ndim != 3 or d.shape[2] != 3:
-            raise ScannerError(f"Lms141Model.measure: dirs have shape {d.shape}, need (N, B, 3)")
-        if o.shape != d.shape:
-            try:
-                o = np.broadcast_to(o, d.shape)
-            except ValueError:
-                raise ScannerError(f"Lms141Model.measure: origins {o.shape} do not match dirs {d.shape}") from None
+        o, d = _checked_rays(origins_m, dirs)
         N, B = d.shape[:2]
-        probe = d.reshape(-1, 3)[::97]
-        if len(probe) and np.max(np.abs(np.einsum("ij,ij->i", probe, probe) - 1.0)) > 1e-6:
-            raise ScannerError("Lms141Model.measure: beam directions must be unit vectors")
         seeds = rng.integers(0, 2**63 - 1, size=4)
-        g_mix, g_drop, g_range, g_int = (np.random.default_rng(int(s)) for s in seeds)
-
-        ranges = np.empty((N, B), np.float32)
-        intens = np.empty((N, B), np.float32)
-        truth = np.empty((N, B), np.float64)
-        face_out = np.empty((N, B), np.int64)
-        mixed_out = np.zeros((N, B), bool)
-        drop_out = np.zeros((N, B), bool)
+        streams = tuple(np.random.default_rng(int(s)) for s in seeds)  # mix, drop, range, intensity
+        out = _empty_batch(N, B)
         chunks = profile_chunks(N, B)
         if hits is not None and len(hits) != len(chunks):
             raise ScannerError(f"Lms141Model.measure: {len(hits)} cast chunks for {len(chunks)} profile chunks")
@@ -610,43 +640,39 @@ class Lms141Model:
             return caster._cast_rows(o, d, sl)
 
         def finish(sl: slice, oc, dc, res) -> None:
-            n = sl.stop - sl.start
-            t, face, cos, refl = caster._refine(oc, dc, res)
-            face_out[sl] = face.reshape(n, B)
-            self._profiles(
-                caster,
-                t.reshape(n, B),
-                face.reshape(n, B),
-                cos.reshape(n, B),
-                refl.reshape(n, B),
-                g_mix,
-                g_drop,
-                g_range,
-                g_int,
-                ranges[sl],
-                intens[sl],
-                truth[sl],
-                mixed_out[sl],
-                drop_out[sl],
-            )
+            self._finish_chunk(caster, out, sl, streams, oc, dc, res)
 
         if hits is not None:
             for sl, h in zip(chunks, hits):
                 finish(sl, *h)
-        elif caster.overlap and len(chunks) > 1:
-            # cast chunk k+1 in a worker thread while chunk k becomes measurements here; the
-            # random streams are only used in this thread, in chunk order: same output
-            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="embree") as pool:
-                nxt = pool.submit(cast, chunks[0])
-                for k, sl in enumerate(chunks):
-                    cur = nxt.result()
-                    if k + 1 < len(chunks):
-                        nxt = pool.submit(cast, chunks[k + 1])
-                    finish(sl, *cur)
         else:
-            for sl in chunks:
-                finish(sl, *cast(sl))
-        return ScanBatch(ranges, intens, truth, face_out, mixed_out, drop_out)
+            _cast_and_finish(chunks, cast, finish, overlap=caster.overlap)
+        return out
+
+    def _finish_chunk(self, caster: RayCaster, out: ScanBatch, sl: slice, streams: tuple, oc, dc, res) -> None:
+        """Refine embree's hits of the profiles ``sl`` and write their measurements into ``out``
+        (``streams``: the mixed-pixel, dropout, range and intensity generators, in that order)."""
+        n = sl.stop - sl.start
+        B = out.face.shape[1]
+        g_mix, g_drop, g_range, g_int = streams
+        t, face, cos, refl = caster._refine(oc, dc, res)
+        out.face[sl] = face.reshape(n, B)
+        self._profiles(
+            caster,
+            t.reshape(n, B),
+            face.reshape(n, B),
+            cos.reshape(n, B),
+            refl.reshape(n, B),
+            g_mix,
+            g_drop,
+            g_range,
+            g_int,
+            out.ranges_m[sl],
+            out.intensities[sl],
+            out.true_ranges_m[sl],
+            out.mixed[sl],
+            out.dropped[sl],
+        )
 
     def _profiles(
         self, caster, t, face, cos, refl, g_mix, g_drop, g_range, g_int, ranges, intens, truth, mixed_out, drop_out
