@@ -350,91 +350,128 @@ def _scan(
     while this thread turns the current one into measurements (numpy and embreex release the
     GIL); the random streams are used here only, in chunk order: the same output either way.
     """
-    t_truth = run.stamps_s
-    n_truth = len(t_truth)
-    t0, dt = float(t_truth[0]), float(t_truth[1] - t_truth[0])
-    d_s = lms141.beam_directions_sensor()
-    B = len(d_s)
-    N = len(t_first)
-    ranges = np.empty((N, B), np.float32)
-    intens = np.empty((N, B), np.float32)
-    T_first = np.empty((N, 4, 4))
-    pts_chunks, prof_chunks, beam_chunks, mix_chunks = [], [], [], []
-    n_hit = n_dropped = 0
-    starts = list(range(0, N, cfg.chunk_profiles))
-    chunk_seeds = rng_noise.integers(0, 2**63 - 1, size=len(starts))
-    d_tile = np.tile(d_s, (cfg.chunk_profiles, 1))
-    beam_offsets = np.arange(B)[None, :] * lms141.BEAM_DT_S
-    threaded = caster.overlap and len(starts) > 1
-
-    def geometry(c: int):
-        """The truth window of chunk c (waiting for the arm if needed) and its beams' intervals."""
-        n0 = starts[c]
-        n1 = min(N, n0 + cfg.chunk_profiles)
-        tb = (t_first[n0:n1, None] + beam_offsets).ravel()
-        x = (tb - t0) / dt  # the interval of every beam as _PoseTrack.index finds it on the whole truth
-        k = np.clip(np.floor(x).astype(np.int64), 0, n_truth - 2)
-        a = np.clip(x - k, 0.0, 1.0)
-        k0, k1 = int(k.min()), int(k.max()) + 2
-        clock.lap("scan")
-        q = run.rows(k1)[k0:k1]
-        clock.lap("arm_wait")
-        win = _TrackWindow(t_truth[k0:k1], arm.fk(q) @ T_fs_true, k0, n_truth, t0, dt)
-        T_first[n0:n1] = win.poses(t_first[n0:n1])
-        return n0, n1, win, k, a
+    beams = _ChunkBeams(cfg.chunk_profiles, arm, run, T_fs_true, t_first, clock)
+    parts = _ScanParts(beams.N, beams.B)
+    chunk_seeds = rng_noise.integers(0, 2**63 - 1, size=len(beams.starts))
+    threaded = caster.overlap and len(beams.starts) > 1
 
     def cast(g):
-        """Origins and directions of every beam of a chunk (and embree's hits when threaded)."""
+        return beams.rays(g, caster if threaded else None)
+
+    def finish(c: int, n0: int, n1: int, o: np.ndarray, d: np.ndarray, hits) -> None:
+        batch = model.measure(caster, o, d, np.random.default_rng(int(chunk_seeds[c])), hits=hits)
+        parts.add(batch, n0, n1, o, d)
+        report("scan", n1 / beams.N)
+
+    n_chunks = len(beams.starts)
+    if threaded:
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rays") as pool:
+            nxt = pool.submit(cast, beams.window(0))
+            for c in range(n_chunks):
+                cur = nxt.result()
+                if c + 1 < n_chunks:
+                    nxt = pool.submit(cast, beams.window(c + 1))
+                finish(c, *cur)
+    else:
+        for c in range(n_chunks):
+            finish(c, *cast(beams.window(c)))
+    return parts.result(beams.T_first)
+
+
+class _ChunkBeams:
+    """The chunks of ``rows`` profiles of :func:`_scan`: the truth window of each (waiting for the
+    arm if needed), the first-beam poses ``T_first`` (N, 4, 4) filled in as windows are taken, and
+    the rays of every beam at its own time."""
+
+    def __init__(self, rows: int, arm, run, T_fs_true: np.ndarray, t_first: np.ndarray, clock: _Timer) -> None:
+        self._arm, self._run, self._T_fs, self._t_first, self._clock = arm, run, T_fs_true, t_first, clock
+        self._t_truth = run.stamps_s
+        self._n_truth = len(self._t_truth)
+        self._t0, self._dt = float(self._t_truth[0]), float(self._t_truth[1] - self._t_truth[0])
+        d_s = lms141.beam_directions_sensor()
+        self.B = len(d_s)
+        self.N = len(t_first)
+        self.T_first = np.empty((self.N, 4, 4))
+        self._rows = rows
+        self.starts = list(range(0, self.N, rows))
+        self._d_tile = np.tile(d_s, (rows, 1))
+        self._beam_offsets = np.arange(self.B)[None, :] * lms141.BEAM_DT_S
+
+    def window(self, c: int):
+        """The truth window of chunk c and its beams' intervals: (n0, n1, window, k, a)."""
+        n0 = self.starts[c]
+        n1 = min(self.N, n0 + self._rows)
+        tb = (self._t_first[n0:n1, None] + self._beam_offsets).ravel()
+        x = (tb - self._t0) / self._dt  # the interval of every beam as _PoseTrack.index finds it on the whole truth
+        k = np.clip(np.floor(x).astype(np.int64), 0, self._n_truth - 2)
+        a = np.clip(x - k, 0.0, 1.0)
+        k0, k1 = int(k.min()), int(k.max()) + 2
+        self._clock.lap("scan")
+        q = self._run.rows(k1)[k0:k1]
+        self._clock.lap("arm_wait")
+        win = _TrackWindow(self._t_truth[k0:k1], self._arm.fk(q) @ self._T_fs, k0, self._n_truth, self._t0, self._dt)
+        self.T_first[n0:n1] = win.poses(self._t_first[n0:n1])
+        return n0, n1, win, k, a
+
+    def rays(self, g, caster: lms141.RayCaster | None):
+        """Origins and directions (n, B, 3) of every beam of the chunk ``g`` (from :meth:`window`),
+        and embree's hits when ``caster`` is given: (n0, n1, o, d, hits or None)."""
         n0, n1, win, k, a = g
+        B = self.B
         m = (n1 - n0) * B
         o, d = np.empty((m, 3)), np.empty((m, 3))
         for s0 in range(0, m, RAYS_BLOCK):  # blocks whose temporaries stay in the cache
             sl = slice(s0, min(m, s0 + RAYS_BLOCK))
-            o[sl], d[sl] = win.rays(k[sl], a[sl], d_tile[sl])
+            o[sl], d[sl] = win.rays(k[sl], a[sl], self._d_tile[sl])
         o, d = o.reshape(n1 - n0, B, 3), d.reshape(n1 - n0, B, 3)
-        return n0, n1, o, d, caster.cast_profiles(o, d) if threaded else None
+        return n0, n1, o, d, caster.cast_profiles(o, d) if caster is not None else None
 
-    def finish(c: int, n0: int, n1: int, o: np.ndarray, d: np.ndarray, hits) -> None:
-        nonlocal n_hit, n_dropped
-        batch = model.measure(caster, o, d, np.random.default_rng(int(chunk_seeds[c])), hits=hits)
-        n_hit += int(np.count_nonzero(batch.face >= 0))
-        n_dropped += int(np.count_nonzero(batch.dropped))
-        ranges[n0:n1] = batch.ranges_m
-        intens[n0:n1] = batch.intensities
+
+class _ScanParts:
+    """The measurements of :func:`_scan` as the chunks are finished: ranges and intensities
+    (N, B), and per chunk the truth points of the valid beams with their profile, beam and
+    mixed-pixel flag."""
+
+    def __init__(self, N: int, B: int) -> None:
+        self.B = B
+        self.ranges = np.empty((N, B), np.float32)
+        self.intens = np.empty((N, B), np.float32)
+        self.pts: list[np.ndarray] = []
+        self.prof: list[np.ndarray] = []
+        self.beam: list[np.ndarray] = []
+        self.mix: list[np.ndarray] = []
+        self.n_hit = self.n_dropped = 0
+
+    def add(self, batch: lms141.ScanBatch, n0: int, n1: int, o: np.ndarray, d: np.ndarray) -> None:
+        """Store the measurements of profiles [n0, n1) from their rays ``o``, ``d`` (n, B, 3)."""
+        self.n_hit += int(np.count_nonzero(batch.face >= 0))
+        self.n_dropped += int(np.count_nonzero(batch.dropped))
+        self.ranges[n0:n1] = batch.ranges_m
+        self.intens[n0:n1] = batch.intensities
         r_true = batch.true_ranges_m.ravel()
         ok = np.flatnonzero(np.isfinite(r_true))
         o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-        pts_chunks.append(np.take(o, ok, axis=0) + np.take(d, ok, axis=0) * np.take(r_true, ok)[:, None])
-        nn, bb = np.divmod(ok, B)
-        prof_chunks.append((nn + n0).astype(np.int32))
-        beam_chunks.append(bb.astype(np.int32))
-        mix_chunks.append(np.take(batch.mixed.ravel(), ok))
-        report("scan", n1 / N)
+        self.pts.append(np.take(o, ok, axis=0) + np.take(d, ok, axis=0) * np.take(r_true, ok)[:, None])
+        nn, bb = np.divmod(ok, self.B)
+        self.prof.append((nn + n0).astype(np.int32))
+        self.beam.append(bb.astype(np.int32))
+        self.mix.append(np.take(batch.mixed.ravel(), ok))
 
-    if threaded:
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="rays") as pool:
-            nxt = pool.submit(cast, geometry(0))
-            for c in range(len(starts)):
-                cur = nxt.result()
-                if c + 1 < len(starts):
-                    nxt = pool.submit(cast, geometry(c + 1))
-                finish(c, *cur)
-    else:
-        for c in range(len(starts)):
-            finish(c, *cast(geometry(c)))
-    cat = lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype)
-    pts = np.concatenate(pts_chunks) if pts_chunks else np.empty((0, 3))
-    return _Scan(
-        ranges,
-        intens,
-        T_first,
-        pts,
-        cat(prof_chunks, np.int32),
-        cat(beam_chunks, np.int32),
-        cat(mix_chunks, bool),
-        n_hit,
-        n_dropped,
-    )
+    def result(self, T_first: np.ndarray) -> _Scan:
+        """The whole scan, the chunks' truth points concatenated."""
+        cat = lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype)
+        pts = np.concatenate(self.pts) if self.pts else np.empty((0, 3))
+        return _Scan(
+            self.ranges,
+            self.intens,
+            T_first,
+            pts,
+            cat(self.prof, np.int32),
+            cat(self.beam, np.int32),
+            cat(self.mix, bool),
+            self.n_hit,
+            self.n_dropped,
+        )
 
 
 def write_truth(path: Path, data: SimData) -> None:
