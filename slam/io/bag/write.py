@@ -133,27 +133,15 @@ def write_ros1_bag(
     profiles: Profiles | None,
     joints: JointStream | None,
     tool_poses: PoseStream | None,
-    scan_topic: str = "/scan",
-    joint_topic: str = "/rsi/joint_states",
-    pose_topic: str = "/rsi/tool_pose",
-    frame_id: str = "laser",
     *,
-    pose_frame_id: str = "base_link",
     overwrite: bool = False,
+    **layout: str,
 ) -> None:
-    """Write a ROS1 bag (uncompressed, version 2.0): :func:`write_bag` with ``ros=1``.
-
-    The same inputs give byte-identical files.
+    """Write a ROS1 bag (uncompressed, version 2.0): :func:`write_bag` with ``ros=1``; ``layout``
+    takes the :class:`BagLayout` fields by name (``scan_topic``, ``joint_topic``, ``pose_topic``,
+    ``frame_id``, ``pose_frame_id``). The same inputs give byte-identical files.
     """
-    write_bag(
-        path,
-        profiles,
-        joints,
-        tool_poses,
-        ros=1,
-        overwrite=overwrite,
-        layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id),
-    )
+    write_bag(path, profiles, joints, tool_poses, ros=1, overwrite=overwrite, layout=BagLayout(**layout))
 
 
 def write_ros2_bag(
@@ -161,26 +149,14 @@ def write_ros2_bag(
     profiles: Profiles | None,
     joints: JointStream | None,
     tool_poses: PoseStream | None,
-    scan_topic: str = "/scan",
-    joint_topic: str = "/rsi/joint_states",
-    pose_topic: str = "/rsi/tool_pose",
-    frame_id: str = "laser",
     *,
     storage: str = "sqlite3",
-    pose_frame_id: str = "base_link",
     overwrite: bool = False,
+    **layout: str,
 ) -> None:
-    """Write a ROS2 bag folder (``storage`` "sqlite3" or "mcap"): :func:`write_bag` with ``ros=2``.
-
-    The same inputs give byte-identical folders.
+    """Write a ROS2 bag folder (``storage`` "sqlite3" or "mcap"): :func:`write_bag` with
+    ``ros=2``, ``layout`` as in :func:`write_ros1_bag`. The same inputs give byte-identical folders.
     """
     write_bag(
-        path,
-        profiles,
-        joints,
-        tool_poses,
-        ros=2,
-        storage=storage,
-        overwrite=overwrite,
-        layout=BagLayout(scan_topic, joint_topic, pose_topic, frame_id, pose_frame_id),
+        path, profiles, joints, tool_poses, ros=2, storage=storage, overwrite=overwrite, layout=BagLayout(**layout)
     )
