@@ -361,7 +361,7 @@ def query_past_by_orientation(
     workers: int = -1,
     tangents_w: np.ndarray | None = None,
     sin_tangent: float = 0.0,
-    line_all: bool = False,
+    tangent_all_targets: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest allowed-past target of every query, searched among horizontal and among other
     surfaces separately; of the two candidates the nearer one whose normal agrees with the query's.
@@ -384,7 +384,7 @@ def query_past_by_orientation(
         many profiles and is wrong where the trajectory is (a floor seen by a scanner that moves up
         and down fast looks tilted), its scan line is not. By default only for horizontal targets:
         a line along x on the floor also lies in every wall facing y, and walls are near floors.
-    line_all : the scan-line test for the other targets too (walls, where a rotation about the
+    tangent_all_targets : the scan-line test for the other targets too (walls, where a rotation about the
         scan plane's normal tilts the walls' many-profile normals). A scan line that lies in
         both a floor's and a wall's plane (parallel to their edge) is matched to the nearer one.
 
@@ -407,7 +407,7 @@ def query_past_by_orientation(
         jj = np.where(found, sub[np.maximum(j, 0)], -1)
         n_t = normals_w[np.maximum(jj, 0)]
         ok = (found & (np.abs(np.einsum("pi,pi->p", normals_w[q_idx], n_t)) >= cos_max)).astype(np.int8) * 2
-        if tangents_w is not None and (by_line or line_all):
+        if tangents_w is not None and (by_line or tangent_all_targets):
             with np.errstate(invalid="ignore"):
                 in_plane = np.abs(np.einsum("pi,pi->p", tangents_w[q_idx], n_t)) <= sin_tangent
             ok = np.maximum(ok, (found & in_plane).astype(np.int8))

@@ -161,7 +161,7 @@ def test_orientation_search_finds_the_floor_behind_a_nearer_wall():
 
 
 def test_scan_line_test_for_every_target_class():
-    """With ``line_all`` a wall is accepted by the query's scan line as the floor is; without it the
+    """With ``tangent_all_targets`` a wall is accepted by the query's scan line as the floor is; without it the
     scan line speaks for horizontal targets only."""
     tgt, n_t = _floor_and_wall()
     # 0.25 m above the floor, 0.15 m from the wall, a normal that agrees with neither; C's scan line
@@ -177,7 +177,7 @@ def test_scan_line_test_for_every_target_class():
     d, j, agree = query_past_by_orientation(*args)
     assert agree[0] == 0 and xyz[j[0], 0] == 0.0  # C: nothing agrees, the nearest (the wall) unaccepted
     assert agree[1] == 1 and xyz[j[1], 2] == 0.0  # D: the floor, by its scan line, although the wall is nearer
-    d, j, agree = query_past_by_orientation(*args, line_all=True)
+    d, j, agree = query_past_by_orientation(*args, tangent_all_targets=True)
     assert agree[0] == 1 and xyz[j[0], 0] == 0.0 and np.isclose(d[0], 0.15, atol=2e-3)  # C: the wall, by its scan line
     assert agree[1] == 1 and xyz[j[1], 0] == 0.0  # D: both by the line, the nearer one
 
