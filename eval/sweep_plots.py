@@ -139,6 +139,14 @@ def plot_sweep(out: Path | str) -> list[Path]:
     return written
 
 
+def _save(plt, fig, p: Path) -> Path:
+    """Lay the figure out, write it to p (110 dpi) and close it; returns p."""
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
 def _plot_delay(plt, p: Path, rows: list[dict]) -> Path:
     """The map error against the RSI delay, one line per program and mode."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -155,10 +163,7 @@ def _plot_delay(plt, p: Path, rows: list[dict]) -> Path:
     ax.set_title("Map error vs RSI delay")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return _save(plt, fig, p)
 
 
 def _plot_calibration(plt, p: Path, rows: list[dict], calib: list[str]) -> Path:
@@ -189,10 +194,7 @@ def _plot_calibration(plt, p: Path, rows: list[dict], calib: list[str]) -> Path:
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle("Map error vs mount calibration error, per component")
-    fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return _save(plt, fig, p)
 
 
 def _plot_before_after(plt, p: Path, pairs: list[tuple[float, float, str]]) -> Path:
@@ -209,7 +211,4 @@ def _plot_before_after(plt, p: Path, pairs: list[tuple[float, float, str]]) -> P
     ax.set_title("Before vs after ct-SLAM")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    return p
+    return _save(plt, fig, p)
