@@ -689,8 +689,8 @@ class _System:
 
     Attributes
     ----------
-    A : (6(N-1), 6(N-1)) sparse SPD matrix; b : (6(N-1),) right-hand side.
-    parts : its blocks (:class:`SystemParts`; the preconditioner's).
+    parts : its blocks (:class:`SystemParts`): :func:`assemble` makes the (6(N-1), 6(N-1))
+        sparse SPD matrix and the right-hand side of them, :meth:`KnotMap.reduce` the knots'.
     Xq, Xt : (n, 3) world positions of the pairs' queries and targets (or their neighbourhood
         means), m.
     nq : (n, 3) world normals at the targets (point-to-plane), or None.
@@ -699,8 +699,6 @@ class _System:
     offset : the range offset's terms (C (N, 6), h, e: :func:`range_offset_terms`), or None.
     """
 
-    A: Any
-    b: np.ndarray
     parts: SystemParts
     Xq: np.ndarray
     Xt: np.ndarray
@@ -1042,8 +1040,7 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
     if params.solver.damping_m > 0:
         diag = diag + _damping(T, params.solver)
     parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
-    A, b = assemble(parts)
-    return _System(A, b, parts, Xq, Xt, nq, sigma, int(len(off_ij)), offset)
+    return _System(parts, Xq, Xt, nq, sigma, int(len(off_ij)), offset)
 
 
 def _damping(T: np.ndarray, solver: SolverOptions) -> np.ndarray:
@@ -1072,10 +1069,10 @@ def _solve(
     knots, solver = fx.knots, params.solver
     if knots is not None:
         # the unknowns are the knots' steps; every profile's step is interpolated between them
-        A_s, b_s, parts_s = knots.reduce(system.A, system.b)
+        A_s, b_s, parts_s = knots.reduce(system.parts)
         coarse_s = max(2, int(round(solver.coarse_profiles / knots.per_knot))) if solver.coarse_profiles else 0
     else:
-        A_s, b_s, parts_s, coarse_s = system.A, system.b, system.parts, solver.coarse_profiles
+        (A_s, b_s), parts_s, coarse_s = assemble(system.parts), system.parts, solver.coarse_profiles
     probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
     if system.offset is not None:
         # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
@@ -1084,7 +1081,7 @@ def _solve(
         prior = 1.0 / params.range_offset.prior_m**2
         damp = 1.0 / solver.damping_m**2 if solver.damping_m > 0 else 0.0
         Cf = C_b[1:].ravel()
-        Cf_s = Cf if knots is None else knots.P.T @ Cf
+        Cf_s = Cf if knots is None else knots.project(Cf)
         rhs = np.column_stack([b_s, Cf_s, probes])
         tols = np.array([solver.cg_tol, solver.cg_tol] + [params.prior.probe_tol] * nprobe)
         xy, sinfo = solve_system(

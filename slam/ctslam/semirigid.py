@@ -574,11 +574,14 @@ class KnotMap:
 
     P : (6 (N-1), 6 (K-1)) sparse map from the free knots' steps to the free profiles' steps.
     K : number of knots. per_knot : mean profiles per knot interval.
+    k0 : (N,) the knot before each profile; c : (N, 2) the weights of knots k0 and k0 + 1.
     """
 
     P: sp.csr_matrix
     K: int
     per_knot: float
+    k0: np.ndarray
+    c: np.ndarray
 
     @classmethod
     def build(cls, stamps_s: np.ndarray, knot_s: float) -> KnotMap:
@@ -598,27 +601,70 @@ class KnotMap:
         P = sp.csr_matrix(
             (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(6 * (N - 1), 6 * (K - 1))
         )
-        return cls(P, K, (N - 1) / max(K - 1, 1))
+        c = np.stack([1.0 - a, a], axis=1)
+        return cls(P, K, (N - 1) / max(K - 1, 1), k0, c)
 
-    def reduce(self, A: sp.spmatrix, b: np.ndarray) -> tuple[sp.bsr_matrix, np.ndarray, SystemParts]:
-        """The knot system P^T A P, P^T b (b (n,) or (n, m)) and its band blocks for the preconditioner
-        (a SystemParts whose entry 0 stands for the fixed knot)."""
-        Ak = (self.P.T @ (A.tocsr() @ self.P)).tobsr(blocksize=(6, 6))
-        Ak.sort_indices()
+    def reduce(self, parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray, SystemParts]:
+        """The knot system P^T A P and P^T b of the profile system ``parts`` (:func:`assemble`'s
+        A and b), and its band blocks for the preconditioner (a SystemParts whose entry 0 stands
+        for the fixed knot).
+
+        Built from the blocks: a profile block B at (i, j) adds c_i c_j B at (k_i, k_j) for each
+        of the two knots k_i, k_j of profiles i and j with their interpolation weights c, without
+        the profile matrix (a sparse product of it with P costs several times more).
+        """
+        N = len(parts.diag)
         n = self.K - 1
-        rows = np.repeat(np.arange(n), np.diff(Ak.indptr))
-        cols = Ak.indices
+        idx = np.arange(N)
+        # the lower blocks of the profile matrix (diagonal, band, pairs), each once
+        lo_i = [idx[1:], idx[2:]] if parts.sub2 is not None and len(parts.sub2) else [idx[1:]]
+        lo_j = [idx[:-1], idx[:-2]] if len(lo_i) == 2 else [idx[:-1]]
+        lo_v = [parts.sub, parts.sub2] if len(lo_i) == 2 else [parts.sub]
+        if len(parts.off_ij):
+            lo_i.append(parts.off_ij[:, 0])
+            lo_j.append(parts.off_ij[:, 1])
+            lo_v.append(-parts.off_H)
+        li, lj = np.concatenate(lo_i), np.concatenate(lo_j)
+        lower = np.concatenate(lo_v).reshape(-1, 36)
+        # a lower block and its transpose (the upper one) both reach the knot system
+        blocks = np.concatenate(
+            [parts.diag.reshape(-1, 36), lower, np.swapaxes(lower.reshape(-1, 6, 6), 1, 2).reshape(-1, 36)]
+        )
+        bi = np.concatenate([idx, li, lj])
+        bj = np.concatenate([idx, lj, li])
+        src = np.arange(len(blocks))
+        rows, cols, wts, srcs = [], [], [], []
+        for s in (0, 1):  # the two knots of the row's profile ...
+            for r in (0, 1):  # ... and of the column's
+                ki, kj = self.k0[bi] + s, self.k0[bj] + r
+                w = self.c[bi, s] * self.c[bj, r]
+                keep = (ki > 0) & (kj > 0) & (w != 0.0)  # knot 0 is fixed
+                rows.append(ki[keep] - 1)
+                cols.append(kj[keep] - 1)
+                wts.append(w[keep])
+                srcs.append(src[keep])
+        key = np.concatenate(rows) * n + np.concatenate(cols)
+        uk, inv = np.unique(key, return_inverse=True)
+        M = sp.csr_matrix((np.concatenate(wts), (inv, np.concatenate(srcs))), shape=(len(uk), len(blocks)))
+        data = np.asarray(M @ blocks).reshape(-1, 6, 6)
+        kr, kc = uk // n, uk % n
+        indptr = np.searchsorted(kr, np.arange(n + 1))
+        Ak = sp.bsr_matrix((data, kc.astype(np.int32), indptr.astype(np.int32)), shape=(6 * n, 6 * n))
         diag = np.zeros((self.K, 6, 6))
         sub = np.zeros((self.K - 1, 6, 6))
         sub2 = np.zeros((max(self.K - 2, 0), 6, 6))
         for off, out in ((0, diag), (1, sub), (2, sub2)):
-            sel = np.nonzero(rows - cols == off)[0]
+            sel = np.nonzero(kr - kc == off)[0]
             # free knot f is entry f + 1; block (f, f - off) goes to out[f - off + 1] (sub: (i+1, i) at i)
-            out[cols[sel] + 1] = Ak.data[sel]
-        parts = SystemParts(
+            out[kc[sel] + 1] = data[sel]
+        kparts = SystemParts(
             diag, sub, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 6, 6)), np.zeros((self.K, 6)), sub2
         )
-        return Ak, self.P.T @ b, parts
+        return Ak, self.P.T @ parts.rhs[1:].ravel(), kparts
+
+    def project(self, b: np.ndarray) -> np.ndarray:
+        """P^T b: a right-hand side (6 (N-1),) or (6 (N-1), m) of the profiles on the knots."""
+        return self.P.T @ b
 
     def expand(self, x: np.ndarray) -> np.ndarray:
         """Profile steps (6 (N-1),) or (6 (N-1), m) from knot steps."""

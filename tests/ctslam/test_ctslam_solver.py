@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam import se3
 from slam.ctslam import geometry as geo
@@ -121,21 +122,24 @@ def test_block_cg_solves_every_column_like_one_solve_each():
     assert its2[1] < its2[0]
 
 
-def test_knot_system_is_the_projection_of_the_profile_system():
+@pytest.mark.parametrize("accel", [(0.01, 0.003), None])
+def test_knot_system_is_the_projection_of_the_profile_system(accel):
     from slam.ctslam.semirigid import KnotMap
 
     N = 57
-    A, b, parts = _system(N=N, P=600, accel=(0.01, 0.003))
+    A, b, parts = _system(N=N, P=600, accel=accel)
     stamps = 0.02 * np.arange(N)
     km = KnotMap.build(stamps, 0.1)
     assert km.K == 13 and km.P.shape == (6 * (N - 1), 6 * (km.K - 1))
-    Ak, bk, kparts = km.reduce(A, b)
+    Ak, bk, kparts = km.reduce(parts)
     P = km.P.toarray()
     np.testing.assert_allclose(Ak.toarray(), P.T @ A.toarray() @ P, atol=1e-9 * np.abs(A.toarray()).max())
     np.testing.assert_allclose(bk, P.T @ b, atol=1e-12 * np.abs(b).max())
     # the band of the knot system, as the preconditioner takes it (entry 0 = the fixed knot)
-    D = _banded_dense(kparts.diag[1:], kparts.sub[1:], kparts.sub2[1:])
-    band = np.abs(np.subtract.outer(np.arange(6 * (km.K - 1)) // 6, np.arange(6 * (km.K - 1)) // 6)) <= 2
+    D = _banded_dense(kparts.diag[1:], kparts.sub[1:], kparts.sub2[1:] if accel else None)
+    band = np.abs(np.subtract.outer(np.arange(6 * (km.K - 1)) // 6, np.arange(6 * (km.K - 1)) // 6)) <= (
+        2 if accel else 1
+    )
     np.testing.assert_allclose(D, np.where(band, Ak.toarray(), 0.0), atol=1e-9 * np.abs(D).max())
     # every profile's step is the linear interpolation in time of its two knots' steps
     xk = np.random.default_rng(0).normal(size=6 * (km.K - 1))
