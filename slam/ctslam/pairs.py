@@ -256,6 +256,7 @@ class TimeForest:
         while self.base**self.levels <= self.n_blocks:
             self.levels += 1
         self._trees: dict[tuple[int, int], cKDTree | None] = {}
+        self._whole: cKDTree | None = None  # every target, for the first pass of query_past
 
     def _tree(self, level: int, m: int) -> cKDTree | None:
         key = (level, m)
@@ -286,9 +287,22 @@ class TimeForest:
             best_i[qi[better]] = i[better] + base
 
     def query_past(
-        self, q: np.ndarray, qt: np.ndarray, td: float, d_max: float, workers: int = -1, k_partial: int = 8
+        self,
+        q: np.ndarray,
+        qt: np.ndarray,
+        td: float,
+        d_max: float,
+        workers: int = -1,
+        k_partial: int = 8,
+        k_first: int = 8,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target within ``d_max`` with time ``<= qt - td`` for every query (Q, 3).
+
+        First the ``k_first`` nearest of all targets (one tree): where one of them is allowed the
+        first allowed one is the answer (every nearer target is among them), and where fewer than
+        ``k_first`` lie within ``d_max`` with none allowed there is none. Only the other queries (their
+        ``k_first`` nearest all too recent; most of a slow scanner's near targets are) search the
+        trees of the allowed past. ``k_first=0``: the trees for every query.
 
         Returns (distance (Q,), index into the targets as given (Q,)), inf / -1 where none.
         """
@@ -297,6 +311,41 @@ class TimeForest:
         best_i = np.full(Q, -1, dtype=np.int64)
         if Q == 0 or self.n_blocks == 0:
             return best_d, best_i
+        rest = np.arange(Q)
+        if k_first > 0:
+            rest = self._query_first(q, qt, td, d_max, workers, k_first, best_d, best_i)
+        if len(rest):
+            d, i = self._query_forest(q[rest], qt[rest], td, d_max, workers, k_partial)
+            best_d[rest], best_i[rest] = d, i
+        found = best_i >= 0
+        best_i[found] = self.order[best_i[found]]
+        return best_d, best_i
+
+    def _query_first(self, q, qt, td, d_max, workers, k, best_d, best_i) -> np.ndarray:
+        """The first pass of :meth:`query_past` into ``best_d`` / ``best_i`` (rows of the sorted
+        targets); returns the queries it leaves to the trees."""
+        if self._whole is None:
+            self._whole = _tree(self.xyz)
+        kk = min(k, len(self.xyz))
+        d, i = self._whole.query(q, k=kk, distance_upper_bound=d_max, workers=query_workers(len(q), workers))
+        if kk == 1:
+            d, i = d[:, None], i[:, None]
+        within = np.isfinite(d)
+        allowed = within & (self.t[np.where(within, i, 0)] <= (qt - td)[:, None])
+        has = allowed.any(axis=1)
+        first = np.argmax(allowed, axis=1)
+        rows = np.nonzero(has)[0]
+        best_d[rows] = d[rows, first[rows]]
+        best_i[rows] = i[rows, first[rows]]
+        # all kk within d_max and none allowed: an allowed one may lie farther
+        return np.nonzero(~has & within[:, -1])[0] if kk < len(self.xyz) else np.zeros(0, dtype=np.int64)
+
+    def _query_forest(self, q, qt, td, d_max, workers, k_partial) -> tuple[np.ndarray, np.ndarray]:
+        """The trees of the allowed past (the class doc) for every query: (Q,) distances and rows
+        of the sorted targets, inf / -1 where none."""
+        Q = len(q)
+        best_d = np.full(Q, np.inf)
+        best_i = np.full(Q, -1, dtype=np.int64)
         c = qt - td  # latest allowed target time
         bc = np.floor((c - self.t0) / self.block_s).astype(np.int64)
         usable = bc >= 0
@@ -339,8 +388,6 @@ class TimeForest:
                 better = d < best_d[qi]
                 best_d[qi[better]] = d[better]
                 best_i[qi[better]] = i[better] + base
-        found = best_i >= 0
-        best_i[found] = self.order[best_i[found]]
         return best_d, best_i
 
 

@@ -30,21 +30,23 @@ def _brute_past(x, t, q, qt, td, d_max):
     return d, np.where(np.isfinite(d), i, -1)
 
 
+@pytest.mark.parametrize("k_first", [0, 1, 8])
 @pytest.mark.parametrize("base, block", [(2, 0.37), (8, 0.5), (16, 2.0)])
-def test_time_forest_matches_brute_force(base, block):
+def test_time_forest_matches_brute_force(base, block, k_first):
     rng = np.random.default_rng(base)
     x = rng.uniform(0, 2, (6000, 3))
     t = rng.uniform(0, 60, 6000)  # unsorted on purpose
     q = rng.uniform(0, 2, (800, 3))
     qt = rng.uniform(-5, 70, 800)
     f = TimeForest(x, t, block, base=base)
-    d, i = f.query_past(q, qt, 4.0, 0.3, k_partial=64)
+    # the first pass (k_first nearest of all targets) and the trees give the same exact answer
+    d, i = f.query_past(q, qt, 4.0, 0.3, k_partial=64, k_first=k_first)
     bd, bi = _brute_past(x, t, q, qt, 4.0, 0.3)
     np.testing.assert_array_equal(i, bi)
     ok = bi >= 0
     np.testing.assert_allclose(d[ok], bd[ok])
     # never a pair closer in time than td, whatever k_partial
-    d, i = f.query_past(q, qt, 4.0, 0.3, k_partial=1)
+    d, i = f.query_past(q, qt, 4.0, 0.3, k_partial=1, k_first=k_first)
     assert np.all(t[i[i >= 0]] <= qt[i >= 0] - 4.0)
 
 
