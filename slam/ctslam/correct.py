@@ -63,6 +63,7 @@ from slam.ctslam.pairs import (
     profile_tangents,
     query_past_by_orientation,
     reduce_points,
+    sensor_origins,
     world_points,
 )
 from slam.ctslam.params import (
@@ -605,7 +606,6 @@ class _SemiRigid:
     ps0 : the points (P of them) with their measured ranges, sensor frame.
     xyz0 : (P, 3) their sensor-frame coordinates, m.
     unit : (P, 3) their unit rays (the range offset moves them along these).
-    origins : the sensor origins of the points (zero coordinates; world rays from them).
     tgt_idx, q_idx : indices into ``ps0`` of the pair targets and the queries.
     tangents : (P, 3) scan-line tangents in the sensor frame, or None (:class:`_Points`).
     T_input : (N, 4, 4) the input trajectory re-centred, T_world_sensor (the smoothness prior's).
@@ -624,7 +624,6 @@ class _SemiRigid:
     ps0: PointSet
     xyz0: np.ndarray
     unit: np.ndarray
-    origins: PointSet
     tgt_idx: np.ndarray
     q_idx: np.ndarray
     tangents: np.ndarray | None
@@ -760,7 +759,6 @@ def _semi_rigid_setup(
         ps0=ps,
         xyz0=xyz0,
         unit=xyz0 / np.linalg.norm(xyz0, axis=1)[:, None],
-        origins=PointSet(np.zeros_like(xyz0), ps.profile, ps.alpha, ps.t_s, ps.beam),
         tgt_idx=pts.tgt_idx,
         q_idx=pts.q_idx,
         tangents=pts.tangents,
@@ -1026,7 +1024,7 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
     if params.range_offset.estimate:
         # unit rays, sensor origin to point, of the pairs' two points
         pq = np.concatenate([qi, tj])
-        Dr = X[pq] - world_points(T, fx.origins.subset(pq))
+        Dr = X[pq] - sensor_origins(T, fx.ps0.profile[pq], fx.ps0.alpha[pq])
         Dr /= np.linalg.norm(Dr, axis=1)[:, None]
         offset = range_offset_terms(Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w, N, params.pairs.metric, nq)
     diag_s, sub, rhs_s, _ = smoothness_terms(T, fx.T_input, fx.stamps_rel, s.sig["vel_m"], s.sig["vel_rad"], fx.jumps)

@@ -153,6 +153,14 @@ def _small_rotate(w: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v + wv + 0.5 * se3.cross(w, wv)
 
 
+def sensor_origins(T: np.ndarray, profile: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(P, 3) world positions of the sensor when it measured each point (profile rows (P,) and
+    fractions ``alpha`` (P,) towards the next pose, :class:`PointSet`) with poses T (N, 4, 4):
+    the origin of each point's ray, by the interpolation :func:`world_points` places points with."""
+    nxt = np.minimum(profile + 1, len(T) - 1)
+    return T[profile, :3, 3] * (1 - alpha)[:, None] + T[nxt, :3, 3] * alpha[:, None]
+
+
 def world_points(T: np.ndarray, ps: PointSet) -> np.ndarray:
     """(P, 3) world coordinates of the points with poses T (N, 4, 4).
 
