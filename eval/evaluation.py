@@ -550,10 +550,19 @@ def _read_inputs(estimate_dir, reference_dir, truth_dir, input_dir, opts: Evalua
     t0 = time.perf_counter()
     warm = threading.Thread(target=_warm_imports, args=(opts.figures, rrd), name="eval-imports", daemon=True)
     warm.start()  # while the folders are read and the metrics computed (mostly outside the GIL)
-    estimate = read_survey_cloud(estimate_dir)
-    reference = read_survey_cloud(reference_dir) if reference_dir is not None else None
-    input_survey = read_survey_cloud(input_dir) if input_dir is not None else None
-    truth, notes = load_truth(truth_dir, with_scene=opts.truth_surface or rrd) if truth_dir is not None else (None, [])
+    # the folders read side by side: most of a read is copying columns out of the mapped files,
+    # which numpy does outside the GIL (the demo's three: 2.7 -> 1.5 s with a warm page cache)
+    with ThreadPoolExecutor(max_workers=4, thread_name_prefix="eval-read") as pool:
+        jobs = [
+            pool.submit(read_survey_cloud, d) if d is not None else None
+            for d in (estimate_dir, reference_dir, input_dir)
+        ]
+        truth_job = (
+            pool.submit(load_truth, truth_dir, with_scene=opts.truth_surface or rrd) if truth_dir is not None else None
+        )
+        # results in a fixed order: of several bad inputs the error names the estimate's first
+        estimate, reference, input_survey = (j.result() if j is not None else None for j in jobs)
+        truth, notes = truth_job.result() if truth_job is not None else (None, [])
     paths = {
         "estimate": str(estimate_dir),
         "reference": str(reference_dir) if reference_dir is not None else None,
