@@ -16,6 +16,7 @@ from slam.ctslam.pairs import (
     profile_tangents,
     query_past_by_orientation,
     reduce_points,
+    sensor_origins,
     world_points,
 )
 from slam.types import Profiles, Survey, Trajectory
@@ -102,6 +103,23 @@ def test_world_points_match_survey(per_beam, smooth):
     np.testing.assert_allclose(ps.t_s + s.profiles.stamps_s[0], cloud.stamp_s, atol=1e-9)
     if not per_beam:  # one pose per profile: the same points as the survey's
         np.testing.assert_allclose(X, cloud.xyz_m, atol=1e-7)
+
+
+@pytest.mark.parametrize("per_beam", [False, True])
+def test_sensor_origins_are_the_interpolated_sensor_positions(per_beam):
+    """Each ray starts where the sensor was when its beam was measured: the beam's pose
+    (slam.se3.interpolate_poses, independent of ct-SLAM's point model) applied to the origin."""
+    s = _survey(per_beam, smooth=True)
+    ps = reduce_points(s.profiles, 1e-6, per_beam)
+    T = s.trajectory.T_world_sensor
+    # per-beam poses: the beam's own time; one pose per profile: the profile's
+    t = ps.t_s + s.profiles.stamps_s[0] if per_beam else s.profiles.stamps_s[ps.profile]
+    T_beam = se3.interpolate_poses(s.trajectory.stamps_s, T, np.minimum(t, s.trajectory.stamps_s[-1]))
+    o = sensor_origins(T, ps.profile, ps.alpha)
+    np.testing.assert_allclose(o, T_beam[:, :3, 3], atol=1e-12)
+    # the rays from them reach the points: |point - origin| is the measured range
+    rng_m = np.linalg.norm(world_points(T, ps) - o, axis=1)
+    np.testing.assert_allclose(rng_m, np.linalg.norm(ps.xyz_sensor_m, axis=1), atol=1e-7)
 
 
 def test_reduction_and_subsets():
