@@ -335,28 +335,43 @@ def accel_terms(
     return diag, sub, sub2, rhs, s
 
 
-def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
-    """The free system (profiles 1..N-1) as a (6(N-1), 6(N-1)) BSR matrix and its rhs."""
+def matrix_blocks(parts: SystemParts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every block of the symmetric profile matrix of ``parts``: block rows (B,), block columns
+    (B,) and the (B, 6, 6) blocks, profile 0 included; the diagonal, then the lower blocks
+    (band, second band, pairs), then their transposes at the upper positions."""
     N = len(parts.diag)
     idx = np.arange(N)
-    bi = [idx, idx[1:], idx[:-1]]
-    bj = [idx, idx[:-1], idx[1:]]
-    vals = [parts.diag, parts.sub, np.swapaxes(parts.sub, 1, 2)]
+    lo_i, lo_j, lo_v = [idx[1:]], [idx[:-1]], [parts.sub]
     if parts.sub2 is not None and len(parts.sub2):
-        bi += [idx[2:], idx[:-2]]
-        bj += [idx[:-2], idx[2:]]
-        vals += [parts.sub2, np.swapaxes(parts.sub2, 1, 2)]
+        lo_i.append(idx[2:])
+        lo_j.append(idx[:-2])
+        lo_v.append(parts.sub2)
     if len(parts.off_ij):
-        i, j = parts.off_ij[:, 0], parts.off_ij[:, 1]
-        bi += [i, j]
-        bj += [j, i]
-        vals += [-parts.off_H, -np.swapaxes(parts.off_H, 1, 2)]
-    bi = np.concatenate(bi)
-    bj = np.concatenate(bj)
-    vals = np.concatenate(vals)
+        lo_i.append(parts.off_ij[:, 0])
+        lo_j.append(parts.off_ij[:, 1])
+        lo_v.append(-parts.off_H)
+    li, lj, lower = np.concatenate(lo_i), np.concatenate(lo_j), np.concatenate(lo_v)
+    return (
+        np.concatenate([idx, li, lj]),
+        np.concatenate([idx, lj, li]),
+        np.concatenate([parts.diag, lower, np.swapaxes(lower, 1, 2)]),
+    )
+
+
+def _bsr(keys: np.ndarray, data: np.ndarray, n: int) -> sp.bsr_matrix:
+    """The (6n, 6n) BSR matrix of the (B, 6, 6) blocks ``data`` at the sorted distinct keys
+    row * n + column (B,)."""
+    rows, cols = keys // n, keys % n
+    indptr = np.searchsorted(rows, np.arange(n + 1))
+    return sp.bsr_matrix((data, cols.astype(np.int32), indptr.astype(np.int32)), shape=(6 * n, 6 * n))
+
+
+def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
+    """The free system (profiles 1..N-1) as a (6(N-1), 6(N-1)) BSR matrix and its rhs."""
+    bi, bj, vals = matrix_blocks(parts)
     keep = (bi > 0) & (bj > 0)
     bi, bj, vals = bi[keep] - 1, bj[keep] - 1, vals[keep]
-    n = N - 1
+    n = len(parts.diag) - 1
     key = bi * n + bj
     uk, inv = np.unique(key, return_inverse=True)
     if len(uk) == len(key):
@@ -368,11 +383,7 @@ def assemble(parts: SystemParts) -> tuple[sp.bsr_matrix, np.ndarray]:
         for c in range(36):  # a loop over the 36 block entries, not over blocks
             data[:, c] = np.bincount(inv, weights=flat[:, c], minlength=len(uk))
         data = data.reshape(-1, 6, 6)
-    rows = uk // n
-    cols = uk % n
-    indptr = np.searchsorted(rows, np.arange(n + 1))
-    A = sp.bsr_matrix((data, cols.astype(np.int32), indptr.astype(np.int32)), shape=(6 * n, 6 * n))
-    return A, parts.rhs[1:].ravel()
+    return _bsr(uk, data, n), parts.rhs[1:].ravel()
 
 
 class BandPreconditioner:
@@ -613,25 +624,9 @@ class KnotMap:
         of the two knots k_i, k_j of profiles i and j with their interpolation weights c, without
         the profile matrix (a sparse product of it with P costs several times more).
         """
-        N = len(parts.diag)
         n = self.K - 1
-        idx = np.arange(N)
-        # the lower blocks of the profile matrix (diagonal, band, pairs), each once
-        lo_i = [idx[1:], idx[2:]] if parts.sub2 is not None and len(parts.sub2) else [idx[1:]]
-        lo_j = [idx[:-1], idx[:-2]] if len(lo_i) == 2 else [idx[:-1]]
-        lo_v = [parts.sub, parts.sub2] if len(lo_i) == 2 else [parts.sub]
-        if len(parts.off_ij):
-            lo_i.append(parts.off_ij[:, 0])
-            lo_j.append(parts.off_ij[:, 1])
-            lo_v.append(-parts.off_H)
-        li, lj = np.concatenate(lo_i), np.concatenate(lo_j)
-        lower = np.concatenate(lo_v).reshape(-1, 36)
-        # a lower block and its transpose (the upper one) both reach the knot system
-        blocks = np.concatenate(
-            [parts.diag.reshape(-1, 36), lower, np.swapaxes(lower.reshape(-1, 6, 6), 1, 2).reshape(-1, 36)]
-        )
-        bi = np.concatenate([idx, li, lj])
-        bj = np.concatenate([idx, lj, li])
+        bi, bj, vals = matrix_blocks(parts)
+        blocks = vals.reshape(-1, 36)
         src = np.arange(len(blocks))
         rows, cols, wts, srcs = [], [], [], []
         for s in (0, 1):  # the two knots of the row's profile ...
@@ -647,9 +642,8 @@ class KnotMap:
         uk, inv = np.unique(key, return_inverse=True)
         M = sp.csr_matrix((np.concatenate(wts), (inv, np.concatenate(srcs))), shape=(len(uk), len(blocks)))
         data = np.asarray(M @ blocks).reshape(-1, 6, 6)
+        Ak = _bsr(uk, data, n)
         kr, kc = uk // n, uk % n
-        indptr = np.searchsorted(kr, np.arange(n + 1))
-        Ak = sp.bsr_matrix((data, kc.astype(np.int32), indptr.astype(np.int32)), shape=(6 * n, 6 * n))
         diag = np.zeros((self.K, 6, 6))
         sub = np.zeros((self.K - 1, 6, 6))
         sub2 = np.zeros((max(self.K - 2, 0), 6, 6))
@@ -660,7 +654,7 @@ class KnotMap:
         kparts = SystemParts(
             diag, sub, np.zeros((0, 2), dtype=np.int64), np.zeros((0, 6, 6)), np.zeros((self.K, 6)), sub2
         )
-        return Ak, self.P.T @ parts.rhs[1:].ravel(), kparts
+        return Ak, self.project(parts.rhs[1:].ravel()), kparts
 
     def project(self, b: np.ndarray) -> np.ndarray:
         """P^T b: a right-hand side (6 (N-1),) or (6 (N-1), m) of the profiles on the knots."""
