@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -158,9 +159,17 @@ class _Stages:
         if (folder / "stage.json").exists() and not self.force and not upstream_rebuilt:
             raise InputError(f"{folder} holds the output of another configuration; pass --force to replace it")
         t0 = time.perf_counter()
-        fn(folder)
-        self.wall[name] = round(time.perf_counter() - t0, 3)
-        _mark(folder, name, section, self.wall[name])
+        try:
+            fn(folder)
+            self.wall[name] = round(time.perf_counter() - t0, 3)
+            _mark(folder, name, section, self.wall[name])
+        except BaseException:
+            # the stage moves its output into place before the marker is written: stopped in
+            # between (a signal, a full disk), the folder is complete but unmarked, and a folder
+            # without its marker is a partial output (rebuilt on resume): remove it
+            if folder.is_dir() and not (folder / "stage.json").exists():
+                shutil.rmtree(folder, ignore_errors=True)
+            raise
         self.ran.append(name)
         return folder
 

@@ -131,6 +131,35 @@ def test_an_exception_in_a_run_stage_keeps_the_finished_stages_and_a_rerun_resum
     assert res.metrics_input["trajectory.position_error_max_m"] == pytest.approx(0.5, abs=0.05)
 
 
+def test_a_stage_stopped_between_its_output_and_its_marker_leaves_no_unmarked_folder(tmp_path, monkeypatch):
+    """The stage's folder is moved into place before its marker is written; a signal in between
+    must not leave a complete-looking folder without a marker, and a rerun builds it again."""
+    import eval.run as runmod
+    from eval.run import run_pipeline
+    from eval.runspec import parse_spec
+
+    spec = parse_spec(
+        {"program": "x", "time_scale": 0.05, "correct": False, "rrd": False, "evaluation": "metrics"}, "test"
+    )
+    real = runmod._mark
+
+    def interrupted_at_eval(folder, stage, section, wall_s):
+        if stage == "eval":
+            assert (folder / "metrics.json").exists()  # the output has landed
+            raise KeyboardInterrupt
+        real(folder, stage, section, wall_s)
+
+    monkeypatch.setattr(runmod, "_mark", interrupted_at_eval)
+    out = tmp_path / "R"
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(spec, out)
+    assert sorted(d.name for d in out.iterdir() if d.is_dir()) == ["cloud", "dataset"]
+    assert leftovers(tmp_path) == []
+    monkeypatch.setattr(runmod, "_mark", real)
+    assert run_pipeline(spec, out).stages_run == ("eval",)
+    assert (out / "eval" / "stage.json").exists()
+
+
 def test_an_exception_while_simulate_writes_leaves_nothing(tmp_path, monkeypatch):
     import sim.simulate as simmod
 
