@@ -116,6 +116,7 @@ class IterationStats:
     solver: dict
     range_bias_m: float = 0.0
     normals_renewed: bool = False
+    normals_tilt_rad: float | None = None
     sigmas: dict = field(default_factory=dict)
     vce: dict = field(default_factory=dict)
 
@@ -255,6 +256,11 @@ def _metascan_stage(
         scans, T[windows.rep], stamps_rel[windows.rep], params, factors, sequential, progress, rep_cut
     )
     report.metascan_stats += [s.as_dict() for s in reg.stats]
+    if reg.sequential_move_m is not None:
+        report.metascan_check["sequential_move_m"] = reg.sequential_move_m
+    if reg.skipped:
+        report.metascan_check["skipped"] = True
+        return T
     if reg.unplaced:
         msg = (
             f"{len(reg.unplaced)} of {len(windows)} metascans have no closest-point pairs linking them to "
@@ -530,7 +536,7 @@ def _checked_metascans(
         # a metascan of several seconds is rigid only if the trajectory error changes slowly over it
         before = _consistency(T, pts.ps, n_sensor, pts.tgt_idx, pts.q_idx, params)
         after = _consistency(T_meta, pts.ps, n_sensor, pts.tgt_idx, pts.q_idx, params)
-        report.metascan_check = {"before": before, "after": after, "kept": after < before}
+        report.metascan_check.update(before=before, after=after, kept=after < before)
         return T_meta if after < before else T
     return T_meta
 
@@ -653,6 +659,7 @@ class _IterationState:
     cen_offset : (P, 3) offsets of the neighbourhood means in the sensor frame, m, or None.
     pairs_per_profile : (N,) pairs per profile of the last iteration.
     probe_rng : the random stream of the trace probes.
+    T_normals : (N, 4, 4) the trajectory the normals were last estimated at (None: the input's).
     """
 
     T: np.ndarray
@@ -662,6 +669,7 @@ class _IterationState:
     cen_offset: np.ndarray | None
     pairs_per_profile: np.ndarray
     probe_rng: np.random.Generator
+    T_normals: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -813,13 +821,18 @@ def _iteration(
     t0 = time.perf_counter()
     ps = fx.ps0 if s.bias == 0.0 else _with_range_offset(fx.ps0, fx.unit, fx.xyz0, s.bias)
     X = world_points(s.T, ps)
-    renew = s.n_sensor is not None and _renews_normals(it, params.normals)
+    renew, tilt = False, None
+    if s.n_sensor is not None and _renews_normals(it, params.normals):
+        T_then = fx.T_input if s.T_normals is None else s.T_normals
+        tilt = _normal_tilt(T_then, s.T, fx.stamps_rel, params.normals)
+        renew = tilt > _renew_tilt_limit(s.sig["pair"], params)
     if renew:
         # the first normals came from the input trajectory, whose errors tilt them (a floor seen
         # while the wave moves the scanner up and down); after the coarse iterations the
         # trajectory is closer, and with renormal_every closer again every few iterations.
         # The planar selection of targets and queries is kept.
         s.n_sensor, _, s.cen_offset = _sensor_normals(X, s.T, ps, params)
+        s.T_normals = s.T.copy()
     f = params.pairs.d_max_factors
     factor = f[min(it, len(f) - 1)]
     d_max = params.pairs.d_max_m * factor
@@ -864,10 +877,37 @@ def _iteration(
         step.sinfo,
         s.bias,
         renew,
+        tilt,
         sig_used,
         vce_info,
     )
     return st, step.beta
+
+
+def _normal_tilt(T_then: np.ndarray, T_now: np.ndarray, stamps_rel: np.ndarray, normals: NormalOptions) -> float:
+    """How far the trajectory's change from T_then to T_now (N, 4, 4) can tilt normals estimated at
+    T_then, rad: a normal is fitted to the points of about ``normals.window_s`` of profiles within
+    ``normals.radius_m``, so what tilts it is the change of the relative motion between a profile and
+    the one ``window_s`` later (its rotation, plus its translation over the radius). The 99th
+    percentile over the profiles: a few outlying stretches do not decide for the whole run."""
+    # the last profile at most window_s later (1 ns of slack for the stamps' rounding)
+    j = np.searchsorted(stamps_rel, stamps_rel + normals.window_s + 1e-9, side="right") - 1
+
+    def relative(T):
+        R = T[:, :3, :3]
+        return np.einsum("nji,njk->nik", R, T[j, :3, :3]), np.einsum("nji,nj->ni", R, T[j, :3, 3] - T[:, :3, 3])
+
+    (Ra, ta), (Rb, tb) = relative(T_then), relative(T_now)
+    dr = np.linalg.norm(se3.rotvec_from_R(np.einsum("nji,njk->nik", Ra, Rb)), axis=1)
+    tilt = dr + np.linalg.norm(tb - ta, axis=1) / normals.radius_m
+    return float(np.percentile(tilt, 99))
+
+
+def _renew_tilt_limit(pair_sigma_m, params: SlamParams) -> float:
+    """The normal tilt (rad) above which a scheduled renewal is done: the one that moves a pair's
+    point-to-plane residual at the fine d_max by ``normals.renew_residual_share`` of the pair
+    sigma (m, the current estimate; its largest per-axis value if it is per axis)."""
+    return params.normals.renew_residual_share * float(np.max(pair_sigma_m)) / params.pairs.d_max_m
 
 
 def _renews_normals(it: int, normals: NormalOptions) -> bool:

@@ -197,6 +197,8 @@ class MetascanRegistration:
     stats: list[LumStats] = field(default_factory=list)
     unplaced: list[int] = field(default_factory=list)
     edges_final: int = 0
+    sequential_move_m: float | None = None
+    skipped: bool = False
 
 
 def _solve6(H: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -442,10 +444,28 @@ def register_metascans(
         return reg
     if sequential:
         sequential_pass(scans, E, _sequential_options(params), reg.stats)
+        reg.sequential_move_m = largest_point_move(scans, E)
+        if reg.sequential_move_m < params.metascans.skip_share * params.pairs.d_max_m:
+            # the metascans already agree to within what a pair resolves: LUM would refine noise
+            reg.E[:] = np.eye(4)
+            reg.skipped = True
+            return reg
     edges = _lum_stages(scans, E, T_rep, t_rep_s, params, factors, progress, cut, reg.stats)
     if edges is not None:
         _mark_unplaced(reg, edges, M)
     return reg
+
+
+def largest_point_move(scans: list[Metascan], E: np.ndarray) -> float:
+    """The largest displacement (m) the corrections E (M, 4, 4) gave any point of the metascans
+    (whose points are already moved by them)."""
+    move = 0.0
+    for scan, e in zip(scans, E):
+        if len(scan.xyz):
+            ei = np.linalg.inv(e)
+            before = scan.xyz @ ei[:3, :3].T + ei[:3, 3]
+            move = max(move, float(np.sqrt(np.max(np.einsum("pi,pi->p", scan.xyz - before, scan.xyz - before)))))
+    return move
 
 
 def _sequential_options(params: SlamParams) -> SequentialOptions:

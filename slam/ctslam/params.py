@@ -42,6 +42,14 @@ class MetascanOptions(_Options):
         "correction forward (absorbs drifts far larger than d_max)",
     )
     sequential_window_s: float = Field(60.0, gt=0, description="earlier metascans used by the sequential pass, s")
+    skip_share: float = Field(
+        0.1,
+        ge=0,
+        description="after the sequential pass: if it moved no metascan point by this share of pairs.d_max_m, "
+        "the trajectory is already well inside the semi-rigid stage's reach (and the moves are about the "
+        "metascan registration's own noise: 17-18 mm on the undistorted Multiline); LUM and the check are "
+        "skipped and the stage leaves the trajectory as it was (0: never skip)",
+    )
     convergence_m: float = Field(
         1e-4, ge=0, description="a LUM stage stops when the mean metascan motion is below this, m"
     )
@@ -98,6 +106,14 @@ class NormalOptions(_Options):
         "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
     renew_every: int = Field(4, ge=0, description="... and again every this many iterations after it (0: only once)")
+    renew_residual_share: float = Field(
+        0.1,
+        ge=0,
+        description="renew at those iterations only if the trajectory's change since the normals were estimated "
+        "could tilt them enough to move a pair's point-to-plane residual at d_max by more than this share of the "
+        "pair sigma (the tilt: 99th percentile over the profiles of the change of the relative motion within "
+        "window_s, rotation plus translation over radius_m); 0: renew at every scheduled iteration",
+    )
 
 
 class PairOptions(_Options):

@@ -140,6 +140,7 @@ def test_pairs_by_orientation_reduce_a_z_drift(sim):
         "pairs.tangent_all_targets": True,
         "normals.renew_iteration": 3,
         "normals.renew_every": 2,
+        "normals.renew_residual_share": 0.0,  # at every scheduled iteration
     }
     res = correct(bad, PARAMS.with_overrides({**opts, "pairs.target_min_turn_deg_s": 20.0}))
     pos, rot = _errors(res.survey.trajectory, truth)
@@ -342,3 +343,14 @@ def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg
     # what the data chose is recorded: the prior's sigmas per axis, every iteration
     sig = res.report.iterations[-1].sigmas
     assert len(sig["vel_m"]) == 3 and len(sig["acc_rad"]) == 3 and sig["pair"] > 0
+    # ... and where the normals were estimated again: at the scheduled iterations, only where the
+    # trajectory had changed enough since their estimate to tilt them past the limit
+    n = SlamParams().normals
+    for st in res.report.iterations:
+        scheduled = st.iteration >= n.renew_iteration and (st.iteration - n.renew_iteration) % n.renew_every == 0
+        assert (st.normals_tilt_rad is not None) == scheduled
+        if scheduled:
+            limit = n.renew_residual_share * st.sigmas["pair"] / SlamParams().pairs.d_max_m
+            assert st.normals_renewed == (st.normals_tilt_rad > limit)
+        else:
+            assert not st.normals_renewed
