@@ -70,8 +70,35 @@ def register(app: typer.Typer) -> None:
             + (f", last: {last.pairs} pairs, mean change {last.mean_dt_m:.2e} m" if last else "")
             + f"; {rep.wall_s.get('total', 0.0):.1f} s"
         )
+        for line in _choices(rep, params):
+            echo(f"  {line}")
         if params.range_offset.estimate and its:
             echo(f"  range offset of the scanner: {1000 * rep.range_bias_m:+.1f} mm (removed from the corrected cloud)")
         for w in rep.warnings:
             echo(f"  warning: {w}")
         echo(f"  {run.out_dir}/ (trajectory.tum, cloud.ply, survey.json, slam.json)")
+
+
+def _choices(rep, params) -> list[str]:
+    """What the data decided in the run: whether LUM ran after the sequential pass and whether its
+    correction was kept; where the normals were estimated again."""
+    out = []
+    mc = rep.metascan_check
+    move = mc.get("sequential_move_m")
+    if mc.get("skipped"):
+        out.append(
+            f"metascans: LUM skipped, the sequential pass moved no point by more than {1000 * move:.0f} mm "
+            f"(limit {1000 * params.metascans.skip_share * params.pairs.d_max_m:.0f} mm)"
+        )
+    elif "kept" in mc:
+        out.append(f"metascans: correction {'kept' if mc['kept'] else 'refused'} by the surface check")
+    asked = [st for st in rep.iterations if st.normals_tilt_rad is not None]
+    if asked:
+        done = [st.iteration for st in asked if st.normals_renewed]
+        out.append(
+            "normals: estimated again before iteration(s) " + ", ".join(map(str, done))
+            if done
+            else f"normals: kept (the trajectory's change would tilt them by {1000 * max(st.normals_tilt_rad for st in asked):.2f} mrad at most)"
+        )
+    return out
+

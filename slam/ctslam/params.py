@@ -46,9 +46,9 @@ class MetascanOptions(_Options):
         0.1,
         ge=0,
         description="after the sequential pass: if it moved no metascan point by this share of pairs.d_max_m, "
-        "the trajectory is already well inside the semi-rigid stage's reach (and the moves are about the "
-        "metascan registration's own noise: 17-18 mm on the undistorted Multiline); LUM and the check are "
-        "skipped and the stage leaves the trajectory as it was (0: never skip)",
+        "the trajectory is already well inside the semi-rigid stage's reach (moves of that size are the "
+        "metascan registration's own noise, docs/ctslam-tuning.md); LUM and the check are skipped and the "
+        "stage leaves the trajectory as it was (0: never skip)",
     )
     convergence_m: float = Field(
         1e-4, ge=0, description="a LUM stage stops when the mean metascan motion is below this, m"
