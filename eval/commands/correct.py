@@ -101,4 +101,3 @@ def _choices(rep, params) -> list[str]:
             else f"normals: kept (the trajectory's change would tilt them by {1000 * max(st.normals_tilt_rad for st in asked):.2f} mrad at most)"
         )
     return out
-

@@ -890,3 +890,57 @@ def test_topic_decoding_of_raw_messages():
         "sensor_msgs/msg/JointState",
     )
     assert decode_joints(jr + [other]) is None  # same size, other names
+
+
+def test_ros1_payloads_are_the_typestore_serialisation(streams):
+    """The ROS1 bytes built for all messages at once equal rosbags' serialize_ros1 of each message
+    (NaN ranges, a non-ASCII joint name, an empty frame id)."""
+    from dataclasses import replace
+
+    from slam.io.bag.messages import SCAN_TIME_S, MessageBuilder, ros1_payloads
+
+    prof, js, ps = streams
+    r = prof.ranges_m.copy()
+    r[::3, ::7] = np.nan
+    prof = replace(prof, ranges_m=r)
+    js = JointStream(js.stamps_s, js.q_rad, ("é_1",) + tuple(js.names[1:]))
+    got = ros1_payloads(prof, js, ps, "", "base_link")
+    b = MessageBuilder(1)
+    for i in (0, 1, len(prof.stamps_s) - 1):
+        sec, nsec = stamps_to_sec_nsec(prof.stamps_s[i])
+        msg = b.LaserScan(
+            header=b.header(i, sec[0], nsec[0], ""),
+            angle_min=float(prof.angles_rad[0]),
+            angle_max=float(prof.angles_rad[-1]),
+            angle_increment=float((prof.angles_rad[-1] - prof.angles_rad[0]) / (len(prof.angles_rad) - 1)),
+            time_increment=prof.beam_dt_s,
+            scan_time=SCAN_TIME_S,
+            range_min=prof.range_min_m,
+            range_max=prof.range_max_m,
+            ranges=prof.ranges_m[i].astype(np.float32),
+            intensities=prof.intensities[i].astype(np.float32),
+        )
+        assert got[0][i].tobytes() == b.serialize(msg, "sensor_msgs/msg/LaserScan")
+    empty = np.zeros(0)
+    for i in (0, len(js.stamps_s) // 2, len(js.stamps_s) - 1):
+        sec, nsec = stamps_to_sec_nsec(js.stamps_s[i])
+        msg = b.JointState(
+            header=b.header(i, sec[0], nsec[0], ""),
+            name=list(js.names),
+            position=js.q_rad[i],
+            velocity=empty,
+            effort=empty,
+        )
+        assert got[1][i].tobytes() == b.serialize(msg, "sensor_msgs/msg/JointState")
+    q = se3.quat_xyzw_from_R(ps.T_base_flange[:, :3, :3])
+    for i in (0, len(ps.stamps_s) - 1):
+        sec, nsec = stamps_to_sec_nsec(ps.stamps_s[i])
+        p = ps.T_base_flange[i, :3, 3]
+        msg = b.PoseStamped(
+            header=b.header(i, sec[0], nsec[0], "base_link"),
+            pose=b.Pose(
+                position=b.Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                orientation=b.Quaternion(x=float(q[i, 0]), y=float(q[i, 1]), z=float(q[i, 2]), w=float(q[i, 3])),
+            ),
+        )
+        assert got[2][i].tobytes() == b.serialize(msg, "geometry_msgs/msg/PoseStamped")

@@ -108,6 +108,12 @@ def messages(
     nsec = np.concatenate([n for _, _, n in streams]) if streams else np.zeros(0, np.int64)
     ns = sec * 1_000_000_000 + nsec
     order = np.lexsort((idx, rank, ns))
+    if b.ros == 1:
+        # every message of a stream has the same length: all of them serialised at once
+        parts = ros1_payloads(profiles, joints, tool_poses, frame_id, pose_frame_id)
+        for r, i, t in zip(rank[order].tolist(), idx[order].tolist(), ns[order].tolist()):
+            yield r, t, parts[r][i].tobytes()
+        return
     names = list(joints.names) if joints is not None else []
     empty = np.zeros(0, dtype=np.float64)
     for k in order.tolist():
@@ -138,3 +144,91 @@ def messages(
                 ),
             )
         yield r, int(ns[k]), b.serialize(msg, STREAM_TYPES[r])
+
+
+def _ros1_string(text: str) -> tuple[int, bytes]:
+    raw = text.encode()
+    return len(raw), raw
+
+
+def _ros1_header_fields(frame_id: str) -> list[tuple]:
+    # std_msgs/Header: uint32 seq, time stamp (uint32 sec, uint32 nsec), string frame_id
+    n, _ = _ros1_string(frame_id)
+    fields = [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("frame_len", "<u4")]
+    return fields + ([("frame", f"S{n}")] if n else [])
+
+
+def _fill_header(rec: np.ndarray, stamps_s: np.ndarray, frame_id: str) -> None:
+    sec, nsec = stamps_to_sec_nsec(stamps_s)
+    n, raw = _ros1_string(frame_id)
+    rec["seq"] = np.arange(len(rec))
+    rec["sec"], rec["nsec"], rec["frame_len"] = sec, nsec, n
+    if n:
+        rec["frame"] = raw
+
+
+def ros1_payloads(
+    profiles: Profiles | None,
+    joints: JointStream | None,
+    tool_poses: PoseStream | None,
+    frame_id: str,
+    pose_frame_id: str,
+) -> dict[int, np.ndarray]:
+    """The ROS1 wire bytes of every message, per stream index of :data:`STREAM_TYPES`: a (n, bytes)
+    uint8 array whose row i is message i (header seq = i), the same bytes as rosbags'
+    ``serialize_ros1`` of the typestore's message (tests/slam_io compares them)."""
+    out: dict[int, np.ndarray] = {}
+    if profiles is not None:
+        B = profiles.n_beams
+        dt = np.dtype(
+            _ros1_header_fields(frame_id)
+            + [("scalars", "<f4", (7,)), ("n_ranges", "<u4"), ("ranges", "<f4", (B,))]
+            + [("n_intens", "<u4"), ("intens", "<f4", (B,))]
+        )
+        rec = np.zeros(len(profiles.stamps_s), dtype=dt)
+        _fill_header(rec, profiles.stamps_s, frame_id)
+        angle_min, inc = _uniform_angles(profiles.angles_rad)
+        angle_max = float(profiles.angles_rad[-1]) if B else 0.0
+        rec["scalars"] = np.array(
+            [
+                angle_min,
+                angle_max,
+                inc,
+                profiles.beam_dt_s,
+                SCAN_TIME_S,
+                profiles.range_min_m,
+                profiles.range_max_m,
+            ]
+        ).astype("<f4")
+        rec["n_ranges"] = rec["n_intens"] = B
+        rec["ranges"] = profiles.ranges_m
+        rec["intens"] = profiles.intensities
+        out[0] = rec.view(np.uint8).reshape(len(rec), dt.itemsize)
+    if joints is not None:
+        J = joints.q_rad.shape[1]
+        names = [_ros1_string(nm) for nm in joints.names]
+        fields = _ros1_header_fields("") + [("n_names", "<u4")]
+        for j, (n, _) in enumerate(names):
+            fields += [(f"len{j}", "<u4"), (f"name{j}", f"S{n}")] if n else [(f"len{j}", "<u4")]
+        fields += [("n_pos", "<u4"), ("pos", "<f8", (J,)), ("n_vel", "<u4"), ("n_eff", "<u4")]
+        dt = np.dtype(fields)
+        rec = np.zeros(len(joints.stamps_s), dtype=dt)
+        _fill_header(rec, joints.stamps_s, "")
+        rec["n_names"] = len(names)
+        for j, (n, raw) in enumerate(names):
+            rec[f"len{j}"] = n
+            if n:
+                rec[f"name{j}"] = raw
+        rec["n_pos"] = J
+        rec["pos"] = joints.q_rad
+        out[1] = rec.view(np.uint8).reshape(len(rec), dt.itemsize)
+    if tool_poses is not None:
+        dt = np.dtype(_ros1_header_fields(pose_frame_id) + [("position", "<f8", (3,)), ("orientation", "<f8", (4,))])
+        rec = np.zeros(len(tool_poses.stamps_s), dtype=dt)
+        _fill_header(rec, tool_poses.stamps_s, pose_frame_id)
+        T = tool_poses.T_base_flange
+        rec["position"] = T[:, :3, 3]
+        if len(T):
+            rec["orientation"] = se3.quat_xyzw_from_R(T[:, :3, :3])
+        out[2] = rec.view(np.uint8).reshape(len(rec), dt.itemsize)
+    return out
