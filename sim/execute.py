@@ -118,22 +118,31 @@ def _track(
         step = pb.stepSimulation
         get_states = pb.getJointStates
         mode = pb.POSITION_CONTROL
+        # the loop runs at pybullet's own step cost: Python lists in, rows kept as lists and
+        # written to q_out once per publication (a numpy row per step costs ~10 % of the loop)
+        targets, velocities = q_target.tolist(), qd_target.tolist()
+        rows: list[list[float]] = []
+        k0 = 1
         for k in range(1, n):
             set_motors(
                 body,
                 idx,
                 mode,
-                targetPositions=q_target[k],
-                targetVelocities=qd_target[k],
+                targetPositions=targets[k],
+                targetVelocities=velocities[k],
                 positionGains=kp,
                 velocityGains=kd,
                 forces=forces,
                 physicsClientId=cid,
             )
             step(physicsClientId=cid)
-            q_out[k] = [s[0] for s in get_states(body, idx, physicsClientId=cid)]
+            rows.append([s[0] for s in get_states(body, idx, physicsClientId=cid)])
             if k % PUBLISH_EVERY == 0:
+                q_out[k0 : k + 1] = rows
+                rows, k0 = [], k + 1
                 publish(k + 1)
+        if rows:
+            q_out[k0:n] = rows
         publish(n)
     finally:
         pb.disconnect(physicsClientId=cid)
