@@ -343,6 +343,9 @@ def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg
     # what the data chose is recorded: the prior's sigmas per axis, every iteration
     sig = res.report.iterations[-1].sigmas
     assert len(sig["vel_m"]) == 3 and len(sig["acc_rad"]) == 3 and sig["pair"] > 0
+    # ... whether LUM ran: the drifts move the metascans far beyond a tenth of d_max
+    if dists[0].startswith(("linear:x", "random-walk")):
+        assert not res.report.metascan_check.get("skipped") and "kept" in res.report.metascan_check
     # ... and where the normals were estimated again: at the scheduled iterations, only where the
     # trajectory had changed enough since their estimate to tilt them past the limit
     n = SlamParams().normals
@@ -354,3 +357,18 @@ def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg
             assert st.normals_renewed == (st.normals_tilt_rad > limit)
         else:
             assert not st.normals_renewed
+
+
+@pytest.mark.slow
+def test_the_default_leaves_an_undistorted_survey_to_the_semi_rigid_stage(sim):
+    """Undistorted: the sequential pass moves no metascan point by a tenth of d_max, so LUM and its
+    check are skipped, the normals are not estimated again, and the trajectory stays on the truth."""
+    survey, truth = sim
+    res = correct(survey, SlamParams())
+    mc = res.report.metascan_check
+    assert mc.get("skipped") is True and mc["sequential_move_m"] < 0.1 * SlamParams().pairs.d_max_m, mc
+    assert "kept" not in mc
+    assert not any(st.normals_renewed for st in res.report.iterations)
+    pos, rot = _errors(res.survey.trajectory, truth)
+    assert pos.max() < 0.002, pos.max()
+    assert rot.max() < 0.05, rot.max()
