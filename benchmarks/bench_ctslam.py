@@ -219,6 +219,9 @@ def run_row(name: str, work: Path, config: str | None = None) -> dict:
         "converged": rep.converged,
         "range_bias_m": rep.range_bias_m,
         "warnings": rep.warnings,
+        # what the data decided: LUM skipped or checked, where the normals were estimated again
+        "metascan_check": rep.metascan_check,
+        "normals_renewed_at": [st.iteration for st in rep.iterations if st.normals_renewed],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     out.update(_cloud_errors(res.survey, truth))
@@ -362,6 +365,7 @@ def main() -> None:
             names.insert(0, ref)
     results: dict[tuple[str, str], dict] = {}
     configs: list[str] = []
+    out = a.out or a.work / "bench_ctslam.json"
     for name in names:
         row = ROWS[name]
         todo = [a.config or row.params or "default"]
@@ -373,6 +377,7 @@ def main() -> None:
             t0 = time.perf_counter()
             r = _child(name, a.work, None if config == "default" else config)
             results[(name, config)] = r
+            _save(out, results)  # an interrupted run keeps its finished rows
             msg = r.get("error") or (
                 f"pos max {r['pos_max_m']:.4f} m, rot max {r['rot_max_deg']:.3f} deg, "
                 f"surf p95 {r['surf_p95_m']:.4f} m, {r['wall_s']:.0f} s"
@@ -383,9 +388,14 @@ def main() -> None:
     if a.presets:
         print()
         print("\n".join(_speed_lines(names, results)))
-    out = a.out or a.work / "bench_ctslam.json"
-    out.write_text(json.dumps([{"key": list(k), **v} for k, v in results.items()], indent=1, default=float))
+    _save(out, results)
     print(f"\nresults: {out}")
+
+
+def _save(out: Path, results: dict[tuple[str, str], dict]) -> None:
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps([{"key": list(k), **v} for k, v in results.items()], indent=1, default=float))
+    os.replace(tmp, out)
 
 
 if __name__ == "__main__":
