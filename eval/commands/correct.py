@@ -88,7 +88,8 @@ def _choices(rep, params) -> list[str]:
     if mc.get("skipped"):
         out.append(
             f"metascans: LUM skipped, the sequential pass moved no point by more than {1000 * move:.0f} mm "
-            f"(limit {1000 * params.metascans.skip_share * params.pairs.d_max_m:.0f} mm)"
+            f"(limit {1000 * params.metascans.skip_share * params.pairs.d_max_m:.0f} mm); "
+            f"semi-rigid from the fine d_max"
         )
     elif "kept" in mc:
         out.append(f"metascans: correction {'kept' if mc['kept'] else 'refused'} by the surface check")

@@ -139,6 +139,7 @@ class SlamReport:
     unconstrained: list[dict] = field(default_factory=list)
     input_jumps: list[int] = field(default_factory=list)
     metascan_check: dict = field(default_factory=dict)
+    d_max_factors: list = field(default_factory=list)
     turn_thresholds_deg_s: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     wall_s: dict = field(default_factory=dict)
@@ -1244,6 +1245,10 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
     T = _checked_metascans(T, pts, n_sensor, stamps_rel, jumps, params, report, progress)
     report.wall_s["metascans"] = time.perf_counter() - t0
 
+    if report.metascan_check.get("skipped"):
+        # the survey is within a tenth of d_max of itself at the metascans' scale: no coarse stage
+        params = params.with_overrides({"pairs.d_max_factors": (params.pairs.d_max_factors[-1],)})
+    report.d_max_factors = list(params.pairs.d_max_factors)
     t_semi = time.perf_counter()
     fx = _semi_rigid_setup(pts, n_sensor, T_input, stamps_rel, jumps, params)
     s = _IterationState(

@@ -445,8 +445,12 @@ def register_metascans(
     if sequential:
         sequential_pass(scans, E, _sequential_options(params), reg.stats)
         reg.sequential_move_m = largest_point_move(scans, E)
-        if reg.sequential_move_m < params.metascans.skip_share * params.pairs.d_max_m:
-            # the metascans already agree to within what a pair resolves: LUM would refine noise
+        # the pass's verdict stands on most of the survey (those without overlap with the earlier
+        # ones, e.g. in the raises between the Multiline lines, keep the carried-forward correction)
+        registered = sum(st.stage == "sequential (converged)" for st in reg.stats) > 0.5 * (M - 1)
+        if registered and reg.sequential_move_m < params.metascans.skip_share * params.pairs.d_max_m:
+            # most metascans were registered against the earlier ones and none had to move by more
+            # than the registration's own noise: LUM would refine noise
             reg.E[:] = np.eye(4)
             reg.skipped = True
             return reg

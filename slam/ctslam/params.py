@@ -45,10 +45,12 @@ class MetascanOptions(_Options):
     skip_share: float = Field(
         0.1,
         ge=0,
-        description="after the sequential pass: if it moved no metascan point by this share of pairs.d_max_m, "
-        "the trajectory is already well inside the semi-rigid stage's reach (moves of that size are the "
-        "metascan registration's own noise, docs/ctslam-tuning.md); LUM and the check are skipped and the "
-        "stage leaves the trajectory as it was (0: never skip)",
+        description="after the sequential pass: if it registered most metascans and moved no point by this "
+        "share of pairs.d_max_m, the trajectory is already well inside the semi-rigid stage's reach (moves of "
+        "that size are the metascan registration's own noise, docs/ctslam-tuning.md); LUM and the check are "
+        "skipped, the stage leaves the trajectory as it was, and the semi-rigid iterations start at the fine "
+        "d_max (the last of pairs.d_max_factors: the coarse ones widen the reach for errors the metascans "
+        "would have removed); 0: never skip",
     )
     convergence_m: float = Field(
         1e-4, ge=0, description="a LUM stage stops when the mean metascan motion is below this, m"

@@ -346,6 +346,7 @@ def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg
     # ... whether LUM ran: the drifts move the metascans far beyond a tenth of d_max
     if dists[0].startswith(("linear:x", "random-walk")):
         assert not res.report.metascan_check.get("skipped") and "kept" in res.report.metascan_check
+        assert res.report.d_max_factors == list(SlamParams().pairs.d_max_factors)
     # ... and where the normals were estimated again: at the scheduled iterations, only where the
     # trajectory had changed enough since their estimate to tilt them past the limit
     n = SlamParams().normals
@@ -362,12 +363,15 @@ def test_the_default_corrects_a_short_program(sim, dists, pos_max_m, rot_max_deg
 @pytest.mark.slow
 def test_the_default_leaves_an_undistorted_survey_to_the_semi_rigid_stage(sim):
     """Undistorted: the sequential pass moves no metascan point by a tenth of d_max, so LUM and its
-    check are skipped, the normals are not estimated again, and the trajectory stays on the truth."""
+    check are skipped, the semi-rigid stage starts at the fine d_max, the normals are not
+    estimated again, and the trajectory stays on the truth."""
     survey, truth = sim
     res = correct(survey, SlamParams())
     mc = res.report.metascan_check
     assert mc.get("skipped") is True and mc["sequential_move_m"] < 0.1 * SlamParams().pairs.d_max_m, mc
     assert "kept" not in mc
+    # ... and the semi-rigid iterations start at the fine d_max
+    assert res.report.d_max_factors == [SlamParams().pairs.d_max_factors[-1]]
     assert not any(st.normals_renewed for st in res.report.iterations)
     pos, rot = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.002, pos.max()

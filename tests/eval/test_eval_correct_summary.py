@@ -16,7 +16,8 @@ def test_a_skipped_lum_and_kept_normals_are_reported_with_their_figures():
         iterations=[_it(0), _it(4, 0.0007), _it(5)],
     )
     assert _choices(rep, SlamParams()) == [
-        "metascans: LUM skipped, the sequential pass moved no point by more than 17 mm (limit 25 mm)",
+        "metascans: LUM skipped, the sequential pass moved no point by more than 17 mm (limit 25 mm); "
+        "semi-rigid from the fine d_max",
         "normals: kept (the trajectory's change would tilt them by 0.70 mrad at most)",
     ]
 
