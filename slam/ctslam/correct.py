@@ -660,7 +660,7 @@ class _IterationState:
     cen_offset : (P, 3) offsets of the neighbourhood means in the sensor frame, m, or None.
     pairs_per_profile : (N,) pairs per profile of the last iteration.
     probe_rng : the random stream of the trace probes.
-    T_normals : (N, 4, 4) the trajectory the normals were last estimated at (None: the input's).
+    T_normals : (N, 4, 4) the trajectory the normals were last estimated at (first the input's).
     """
 
     T: np.ndarray
@@ -670,7 +670,7 @@ class _IterationState:
     cen_offset: np.ndarray | None
     pairs_per_profile: np.ndarray
     probe_rng: np.random.Generator
-    T_normals: np.ndarray | None = None
+    T_normals: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -824,8 +824,7 @@ def _iteration(
     X = world_points(s.T, ps)
     renew, tilt = False, None
     if s.n_sensor is not None and _renews_normals(it, params.normals):
-        T_then = fx.T_input if s.T_normals is None else s.T_normals
-        tilt = _normal_tilt(T_then, s.T, fx.stamps_rel, params.normals)
+        tilt = _normal_tilt(s.T_normals, s.T, fx.stamps_rel, params.normals)
         renew = tilt > _renew_tilt_limit(s.sig["pair"], params)
     if renew:
         # the first normals came from the input trajectory, whose errors tilt them (a floor seen
@@ -1259,6 +1258,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
         cen_offset,
         np.zeros(N),
         np.random.default_rng(params.seed + 7),
+        T_input,  # the first normals come from the input (its re-centring tilts nothing)
     )
     _semi_rigid(s, fx, params, report, progress)
     report.wall_s["semi_rigid"] = time.perf_counter() - t_semi

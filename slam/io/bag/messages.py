@@ -100,8 +100,6 @@ def messages(
     if tool_poses is not None:
         _check_stamps("PoseStream", tool_poses.stamps_s)
         streams.append((2,) + stamps_to_sec_nsec(tool_poses.stamps_s))
-        pos = tool_poses.T_base_flange[:, :3, 3]
-        quat = se3.quat_xyzw_from_R(tool_poses.T_base_flange[:, :3, :3]) if len(tool_poses) else np.zeros((0, 4))
     rank = np.concatenate([np.full(len(s), r) for r, s, _ in streams]) if streams else np.zeros(0, int)
     idx = np.concatenate([np.arange(len(s)) for _, s, _ in streams]) if streams else np.zeros(0, int)
     sec = np.concatenate([s for _, s, _ in streams]) if streams else np.zeros(0, np.int64)
@@ -114,6 +112,9 @@ def messages(
         for r, i, t in zip(rank[order].tolist(), idx[order].tolist(), ns[order].tolist()):
             yield r, t, parts[r][i].tobytes()
         return
+    if tool_poses is not None:
+        pos = tool_poses.T_base_flange[:, :3, 3]
+        quat = se3.quat_xyzw_from_R(tool_poses.T_base_flange[:, :3, :3]) if len(tool_poses) else np.zeros((0, 4))
     names = list(joints.names) if joints is not None else []
     empty = np.zeros(0, dtype=np.float64)
     for k in order.tolist():
