@@ -119,7 +119,6 @@ class IterationStats:
     normals_tilt_rad: float | None = None
     sigmas: dict = field(default_factory=dict)
     vce: dict = field(default_factory=dict)
-    solves: int = 1
 
 
 @dataclass
@@ -844,32 +843,23 @@ def _iteration(
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)
         return None
-    do_vce = params.prior.estimate and it >= params.prior.estimate_from and params.pairs.metric == "plane"
+    t0 = time.perf_counter()
+    system = _system(X, s, fx, pairs, params)
+    t_asm = time.perf_counter() - t0
+    do_vce = params.prior.estimate and it >= params.prior.estimate_from
     nprobe = params.prior.probes if do_vce else 0
-    t_asm, t_solves, solves = 0.0, 0.0, 0
-    while True:
-        t0 = time.perf_counter()
-        system = _system(X, s, fx, pairs, params)
-        t_asm += time.perf_counter() - t0
-        sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in s.sig.items()}
-        step = _solve(system, s.probe_rng, nprobe, s.bias, fx, params)
-        solves += 1
-        t_solves += step.sinfo["solve_s"]
-        vce_info = {}
-        if not do_vce:
-            break
-        # the sigmas settle at this linearisation before its step is taken (prior.repeats)
-        vce_info = _estimate_sigmas(system, step, pairs, s, fx, params.prior, nprobe)
-        repeats = params.prior.repeats if it < params.prior.estimate_from + params.prior.repeat_iterations else 0
-        if solves > repeats or _sigmas_settled(sig_used, s.sig, params.prior.repeat_rtol):
-            break
+    step = _solve(system, s.probe_rng, nprobe, s.bias, fx, params)
     s.bias = step.bias
+    vce_info = {}
+    sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in s.sig.items()}
+    if do_vce and params.pairs.metric == "plane":
+        vce_info = _estimate_sigmas(system, step, pairs, s, fx, params.prior, nprobe)
     t1 = time.perf_counter()
     N = len(s.T)
     delta = np.zeros((N, 6))
     delta[1:] = step.x.reshape(N - 1, 6)
     s.T = geo.apply_motion(delta, s.T)
-    t_solve = t_solves + time.perf_counter() - t1
+    t_solve = step.sinfo["solve_s"] + time.perf_counter() - t1
     mdt, mdr, xdt = _motion_stats(delta, s.T)
     s.pairs_per_profile = (np.bincount(pairs.pi, minlength=N) + np.bincount(pairs.pj, minlength=N)).astype(float)
     st = IterationStats(
@@ -890,16 +880,8 @@ def _iteration(
         tilt,
         sig_used,
         vce_info,
-        solves,
     )
     return st, step.beta
-
-
-def _sigmas_settled(before: dict, after: dict, rtol: float) -> bool:
-    """Whether no sigma changed from ``before`` to ``after`` by more than the relative ``rtol``."""
-    return all(
-        np.all(np.abs(np.asarray(after[g], float) / np.asarray(before[g], float) - 1.0) <= rtol) for g in before
-    )
 
 
 def _normal_tilt(T_then: np.ndarray, T_now: np.ndarray, stamps_rel: np.ndarray, normals: NormalOptions) -> float:

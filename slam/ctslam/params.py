@@ -102,11 +102,10 @@ class NormalOptions(_Options):
     )
     window_s: float = Field(1.0, gt=0, description="neighbours only among points measured within about this time, s")
     renew_iteration: int = Field(
-        2,
+        4,
         ge=0,
         description="estimate the normals (and neighbourhood means) again from the corrected trajectory before this "
-        "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them; the "
-        "default is the first iteration at the fine d_max of pairs.d_max_factors",
+        "semi-rigid iteration (0: never): the first estimate comes from the input, whose errors tilt them",
     )
     renew_every: int = Field(4, ge=0, description="... and again every this many iterations after it (0: only once)")
     renew_residual_share: float = Field(
@@ -125,7 +124,7 @@ class PairOptions(_Options):
     td_s: float = Field(1.0, gt=0, description="point pairs only between points at least td seconds apart")
     d_max_m: float = Field(0.25, gt=0, description="largest point-pair distance of the fine stages, m")
     d_max_factors: tuple[float, ...] = Field(
-        (2.0, 1.5, 1.0),
+        (2.0, 2.0, 1.5, 1.5, 1.0),
         description="coarse-to-fine d_max of the semi-rigid iterations: iteration i uses d_max_m times factor i "
         "(the last factor for all later iterations)",
     )
@@ -222,18 +221,6 @@ class PriorOptions(_Options):
     estimate_from: int = Field(0, ge=0, description="first semi-rigid iteration whose solve re-estimates them")
     probes: int = Field(4, ge=1, description="random probe vectors of the trace estimates")
     probe_tol: float = Field(1e-6, gt=0, description="relative residual of the probes' solves")
-    repeats: int = Field(
-        3,
-        ge=0,
-        description="solve again with the new sigmas at the same trajectory and pairs, at most this many times, "
-        "while a sigma changes by more than repeat_rtol: the starting sigmas are guesses, and a first step taken "
-        "with loose ones follows the pairs' noise (docs/ctslam-tuning.md, 'Sigmas settled before the first step'; "
-        "0: one solve per iteration)",
-    )
-    repeat_iterations: int = Field(
-        1, ge=0, description="... in this many iterations from estimate_from (later ones start from settled sigmas)"
-    )
-    repeat_rtol: float = Field(0.25, gt=0, description="... relative change of a sigma that asks for another solve")
     vel_min_m: float = Field(1e-4, gt=0, description="smallest first-order sigma the estimation may choose, m/sqrt(s)")
     vel_min_rad: float = Field(1e-5, gt=0, description="... rad/sqrt(s)")
     acc_min_m: float = Field(1e-5, gt=0, description="smallest second-order sigma, m/s^1.5")
