@@ -17,7 +17,7 @@ its acceptance bounds (``ok`` / ``MISSED`` in the table); ``p95_ratio`` bounds t
 against the same program's undistorted row on the same seed.
 
 Usage:
-    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...|GROUP] [--presets]
+    .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...|GROUP] [--presets] [--lanes N]
     .venv/bin/python benchmarks/bench_ctslam.py --list
     .venv/bin/python benchmarks/bench_ctslam.py --scaling
 Groups for --rows: all (default), table, random-walk, mixtures, quick (one row per kind).
@@ -32,6 +32,7 @@ import resource
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -338,6 +339,12 @@ def main() -> None:
     ap.add_argument("--config", help="run this preset instead of the default (NAME or NAME:paper)")
     ap.add_argument("--out", type=Path, help="JSON file for the results (default: WORK/bench_ctslam.json)")
     ap.add_argument("--scaling", action="store_true", help="only the wall time of the default on 2k..12k profiles")
+    ap.add_argument(
+        "--lanes",
+        type=int,
+        default=1,
+        help="rows run at once, each in its own process (wall times are then those of a loaded machine)",
+    )
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -366,6 +373,7 @@ def main() -> None:
     results: dict[tuple[str, str], dict] = {}
     configs: list[str] = []
     out = a.out or a.work / "bench_ctslam.json"
+    jobs = []
     for name in names:
         row = ROWS[name]
         todo = [a.config or row.params or "default"]
@@ -374,15 +382,26 @@ def main() -> None:
         for config in todo:
             if config not in configs:
                 configs.append(config)
-            t0 = time.perf_counter()
-            r = _child(name, a.work, None if config == "default" else config)
+            jobs.append((name, config))
+    if a.lanes > 1:
+        # the datasets first, one at a time: two rows of one program must not simulate it together
+        for program, seed in dict.fromkeys((ROWS[n].program, ROWS[n].seed) for n, _ in jobs):
+            prepare(a.work, program, seed)
+
+    def run(job: tuple[str, str]) -> tuple[tuple[str, str], dict, float]:
+        t0 = time.perf_counter()
+        name, config = job
+        return job, _child(name, a.work, None if config == "default" else config), time.perf_counter() - t0
+
+    with ThreadPoolExecutor(max_workers=max(1, a.lanes)) as pool:
+        for (name, config), r, wall in pool.map(run, jobs) if a.lanes <= 1 else _as_done(pool, run, jobs):
             results[(name, config)] = r
             _save(out, results)  # an interrupted run keeps its finished rows
             msg = r.get("error") or (
                 f"pos max {r['pos_max_m']:.4f} m, rot max {r['rot_max_deg']:.3f} deg, "
                 f"surf p95 {r['surf_p95_m']:.4f} m, {r['wall_s']:.0f} s"
             )
-            print(f"[{time.perf_counter() - t0:5.0f} s] {name} ({config}): {msg}", flush=True)
+            print(f"[{wall:5.0f} s] {name} ({config}): {msg}", flush=True)
     print()
     print(_table(names, configs, results))
     if a.presets:
@@ -390,6 +409,13 @@ def main() -> None:
         print("\n".join(_speed_lines(names, results)))
     _save(out, results)
     print(f"\nresults: {out}")
+
+
+def _as_done(pool: ThreadPoolExecutor, fn, jobs: list):
+    """fn(job) for every job on the pool, yielded as each finishes."""
+    futs = [pool.submit(fn, j) for j in jobs]
+    for f in as_completed(futs):
+        yield f.result()
 
 
 def _save(out: Path, results: dict[tuple[str, str], dict]) -> None:
