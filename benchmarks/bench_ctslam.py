@@ -383,10 +383,9 @@ def main() -> None:
             if config not in configs:
                 configs.append(config)
             jobs.append((name, config))
-    if a.lanes > 1:
-        # the datasets first, one at a time: two rows of one program must not simulate it together
-        for program, seed in dict.fromkeys((ROWS[n].program, ROWS[n].seed) for n, _ in jobs):
-            prepare(a.work, program, seed)
+    # the datasets first, one at a time: two rows of one program must not simulate it together
+    for program, seed in dict.fromkeys((ROWS[n].program, ROWS[n].seed) for n, _ in jobs):
+        prepare(a.work, program, seed)
 
     def run(job: tuple[str, str]) -> tuple[tuple[str, str], dict, float]:
         t0 = time.perf_counter()
@@ -394,7 +393,9 @@ def main() -> None:
         return job, _child(name, a.work, None if config == "default" else config), time.perf_counter() - t0
 
     with ThreadPoolExecutor(max_workers=max(1, a.lanes)) as pool:
-        for (name, config), r, wall in pool.map(run, jobs) if a.lanes <= 1 else _as_done(pool, run, jobs):
+        # one lane finishes the jobs in their order; several, in the order they end
+        for fut in as_completed([pool.submit(run, j) for j in jobs]):
+            (name, config), r, wall = fut.result()
             results[(name, config)] = r
             _save(out, results)  # an interrupted run keeps its finished rows
             msg = r.get("error") or (
@@ -409,13 +410,6 @@ def main() -> None:
         print("\n".join(_speed_lines(names, results)))
     _save(out, results)
     print(f"\nresults: {out}")
-
-
-def _as_done(pool: ThreadPoolExecutor, fn, jobs: list):
-    """fn(job) for every job on the pool, yielded as each finishes."""
-    futs = [pool.submit(fn, j) for j in jobs]
-    for f in as_completed(futs):
-        yield f.result()
 
 
 def _save(out: Path, results: dict[tuple[str, str], dict]) -> None:
