@@ -62,7 +62,6 @@ from slam.ctslam.pairs import (
     per_profile_subset,
     profile_tangents,
     query_past_by_orientation,
-    range_steps,
     reduce_points,
     sensor_origins,
     world_points,
@@ -375,8 +374,6 @@ class _Points:
     tangents : (P, 3) scan-line tangents in the sensor frame (NaN where the scan-line test is off),
         or None (no scan-line test).
     n_reduced : points after the voxel reduction, before keeping only the targets and queries.
-    at_step : (P,) bool, the points next to a range step of their profile (pairs.range_steps with
-        ``points.edge_filter_m``; all False when that is 0).
     """
 
     ps: PointSet
@@ -385,7 +382,6 @@ class _Points:
     q_idx: np.ndarray
     tangents: np.ndarray | None
     n_reduced: int
-    at_step: np.ndarray
 
 
 def _turn_rates(T_in: np.ndarray, stamps_rel: np.ndarray) -> np.ndarray:
@@ -457,12 +453,7 @@ def _select_points(
             # the scan-line test only where the scanner hardly turns
             tangents[(turn_deg_s > tangent_turn)[ps.profile[used]]] = np.nan
     tgt_idx, q_idx = np.searchsorted(used, tgt_idx), np.searchsorted(used, q_idx)
-    ps_used = ps.subset(used)
-    if points.edge_filter_m > 0:
-        at_step = range_steps(survey.profiles.ranges_m, ps_used.profile, ps_used.beam, points.edge_filter_m)
-    else:
-        at_step = np.zeros(len(used), dtype=bool)
-    return _Points(ps_used, X0[used], tgt_idx, q_idx, tangents, len(ps), at_step), c
+    return _Points(ps.subset(used), X0[used], tgt_idx, q_idx, tangents, len(ps)), c
 
 
 def _planar_points(
@@ -622,8 +613,6 @@ class _SemiRigid:
     ps0 : the points (P of them) with their measured ranges, sensor frame.
     xyz0 : (P, 3) their sensor-frame coordinates, m.
     unit : (P, 3) their unit rays (the range offset moves them along these).
-    offset_ok : (P,) bool, the points whose pairs enter the range offset's equations
-        (``range_offset.edge_guard``: not next to a range step).
     tgt_idx, q_idx : indices into ``ps0`` of the pair targets and the queries.
     tangents : (P, 3) scan-line tangents in the sensor frame, or None (:class:`_Points`).
     T_input : (N, 4, 4) the input trajectory re-centred, T_world_sensor (the smoothness prior's).
@@ -642,7 +631,6 @@ class _SemiRigid:
     ps0: PointSet
     xyz0: np.ndarray
     unit: np.ndarray
-    offset_ok: np.ndarray
     tgt_idx: np.ndarray
     q_idx: np.ndarray
     tangents: np.ndarray | None
@@ -785,7 +773,6 @@ def _semi_rigid_setup(
         ps0=ps,
         xyz0=xyz0,
         unit=xyz0 / np.linalg.norm(xyz0, axis=1)[:, None],
-        offset_ok=~pts.at_step if params.range_offset.edge_guard else np.ones(len(ps), dtype=bool),
         tgt_idx=pts.tgt_idx,
         q_idx=pts.q_idx,
         tangents=pts.tangents,
@@ -1086,9 +1073,7 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
         pq = np.concatenate([qi, tj])
         Dr = X[pq] - sensor_origins(T, fx.ps0.profile[pq], fx.ps0.alpha[pq])
         Dr /= np.linalg.norm(Dr, axis=1)[:, None]
-        # (a pair with a point next to a range step places the poses but not the offset)
-        w_off = w * (fx.offset_ok[qi] & fx.offset_ok[tj])
-        offset = range_offset_terms(Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w_off, N, params.pairs.metric, nq)
+        offset = range_offset_terms(Xq, Xt, Dr[: len(qi)], Dr[len(qi) :], pi, pj, w, N, params.pairs.metric, nq)
     diag_s, sub, rhs_s, _ = smoothness_terms(T, fx.T_input, fx.stamps_rel, s.sig["vel_m"], s.sig["vel_rad"], fx.jumps)
     diag = diag_d + diag_s
     sub2 = None

@@ -86,27 +86,6 @@ def depth_edges(ranges_m: np.ndarray, edge_m: float) -> np.ndarray:
     return out
 
 
-def range_steps(ranges_m: np.ndarray, rows: np.ndarray, beams: np.ndarray, step_m: float) -> np.ndarray:
-    """(P,) bool: whether beam ``beams[p]`` of profile ``rows[p]`` (ranges_m (N, B), m) differs
-    in range from a neighbour by more than ``step_m``, or sits next to a missing return or at
-    either end of the profile.
-
-    A beam whose footprint is partly on a near and partly on a far surface returns a range
-    between the two; :func:`depth_edges` leaves out those that float between both neighbours, but
-    one whose footprint was mostly on one surface stays within ``step_m`` of it and keeps a range
-    a few cm long or short, always on the same side for a given viewpoint. Such beams sit next to
-    a range step.
-    """
-    rows, beams = np.asarray(rows, dtype=np.int64), np.asarray(beams, dtype=np.int64)
-    B = ranges_m.shape[1]
-    r = ranges_m[rows, beams].astype(np.float64)
-    out = (beams == 0) | (beams == B - 1)
-    for nb in (np.maximum(beams - 1, 0), np.minimum(beams + 1, B - 1)):
-        with np.errstate(invalid="ignore"):
-            out |= ~(np.abs(ranges_m[rows, nb].astype(np.float64) - r) <= step_m)  # NaN: a step
-    return out
-
-
 def reduce_points(profiles: Profiles, voxel_m: float, per_beam: bool, edge_m: float = 0.0) -> PointSet:
     """The valid points of every profile, reduced to one per voxel of ``voxel_m`` in the scan
     plane (the first beam of each voxel, so that the choice does not depend on the pose).

@@ -274,12 +274,6 @@ class RangeOffsetOptions(_Options):
         "it removed",
     )
     prior_m: float = Field(0.03, gt=0, description="standard deviation of its prior (centred on 0), m")
-    edge_guard: bool = Field(
-        True,
-        description="leave the pairs with a point next to a range step above points.edge_filter_m out of the "
-        "offset's own equations (they still place the poses): a beam at a depth edge can be a mixed pixel a few cm "
-        "long or short, always on the same side from the same viewpoint (pairs.range_steps)",
-    )
 
 
 class SlamParams(_Options):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from slam.ctslam.normals import estimate_normals
-from slam.ctslam.pairs import depth_edges, range_steps
+from slam.ctslam.pairs import depth_edges
 from slam.ctslam.semirigid import data_terms, range_offset_terms, solve_system
 from tests.ctslam.test_ctslam_solver import _system
 
@@ -88,30 +88,6 @@ def test_depth_edges_flag_the_floating_beam_only():
     # the outward gap of beam 3 is NaN there: not judged either
     assert not got[3].any()
     assert not depth_edges(r, 0.0).any()
-
-
-def test_range_steps_flag_both_sides_of_a_step_and_the_ends():
-    r = np.array(
-        [
-            [2.0, 2.0, 2.0, 2.02, 3.2, 3.2, 3.2],  # a mixed pixel kept by depth_edges (beam 3), then a step
-            [2.0, 2.1, 2.2, 2.3, 2.4, 2.5, 2.6],  # steps of 0.1 m everywhere (a slanted plane)
-            [2.0, 2.0, np.nan, 2.0, 2.0, 2.04, 2.08],  # a missing return; steps of 0.04 m
-        ]
-    )
-    rows, beams = np.nonzero(np.ones(r.shape, bool))
-    got = range_steps(r, rows, beams, 0.05).reshape(r.shape)
-    expect = np.array(
-        [
-            [1, 0, 0, 1, 1, 0, 1],
-            [1, 1, 1, 1, 1, 1, 1],
-            [1, 1, 1, 1, 0, 0, 1],
-        ],
-        dtype=bool,
-    )
-    np.testing.assert_array_equal(got, expect)
-    # any subset of beams gets the same answer
-    pick = np.array([5, 3, 17])
-    np.testing.assert_array_equal(range_steps(r, rows[pick], beams[pick], 0.05), got.ravel()[pick])
 
 
 def test_neighbourhood_means_lie_closer_to_the_surface_than_the_points():
