@@ -575,17 +575,17 @@ def _output_trajectory(T: np.ndarray, c: np.ndarray, T_in: np.ndarray) -> np.nda
     return T_out
 
 
-def _kept_range_offset(bias: float, held_at: int | None, range_offset: RangeOffsetOptions, report: SlamReport) -> float:
-    """The estimated range offset ``bias`` (m) the output keeps, with a warning if iteration
-    ``held_at`` found it beyond its limit (then it is 0); sets ``report.range_bias_m``."""
-    if range_offset.estimate and held_at is not None:
+def _kept_range_offset(bias: float, bias_lim: float, range_offset: RangeOffsetOptions, report: SlamReport) -> float:
+    """The estimated range offset ``bias`` (m) the output keeps: 0 (with a warning) if it ran to
+    its limit ``bias_lim`` (m); sets ``report.range_bias_m``."""
+    if range_offset.estimate and abs(bias) >= bias_lim * (1 - 1e-9):
         msg = (
-            f"the range offset ran beyond its limit (3 x range_offset.prior_m = "
-            f"{3000 * range_offset.prior_m:.0f} mm) at semi-rigid iteration {held_at}: the pairs do not determine "
-            f"it; it was set back to 0 there, and the corrected cloud keeps the measured ranges"
+            f"the range offset ran to its limit ({1000 * bias:+.0f} mm = 3 x range_offset.prior_m): the pairs do not "
+            f"determine it; the corrected cloud keeps the measured ranges"
         )
         log.warning("ct-SLAM: %s", msg)
         report.warnings.append(msg)
+        bias = 0.0
     report.range_bias_m = bias
     return bias
 
@@ -661,8 +661,6 @@ class _IterationState:
     pairs_per_profile : (N,) pairs per profile of the last iteration.
     probe_rng : the random stream of the trace probes.
     T_normals : (N, 4, 4) the trajectory the normals were last estimated at (first the input's).
-    offset_held_at : the iteration whose step would have taken the range offset beyond its limit
-        (from then on it is 0 and not estimated), or None.
     """
 
     T: np.ndarray
@@ -673,7 +671,6 @@ class _IterationState:
     pairs_per_profile: np.ndarray
     probe_rng: np.random.Generator
     T_normals: np.ndarray
-    offset_held_at: int | None = None
 
 
 @dataclass(frozen=True)
@@ -730,7 +727,6 @@ class _Step:
     beta : the range offset's step, m (0 if not estimated).
     bias : the range offset after the step, m.
     sinfo : the solver's information (:func:`solve_system`).
-    held : the offset would have left its limit: this step took it back to 0, where it stays.
     """
 
     x: np.ndarray
@@ -739,7 +735,6 @@ class _Step:
     beta: float
     bias: float
     sinfo: dict
-    held: bool = False
 
 
 def _initial_sigmas(pairs: PairOptions, prior: PriorOptions) -> dict:
@@ -855,8 +850,6 @@ def _iteration(
     nprobe = params.prior.probes if do_vce else 0
     step = _solve(system, s.probe_rng, nprobe, s.bias, fx, params)
     s.bias = step.bias
-    if step.held:
-        s.offset_held_at = it
     vce_info = {}
     sig_used = {g: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for g, v in s.sig.items()}
     if do_vce and params.pairs.metric == "plane":
@@ -1068,7 +1061,7 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
         Xq, Xt = X[qi], X[tj]
     diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.pairs.metric, nq)
     offset = None
-    if params.range_offset.estimate and s.offset_held_at is None:
+    if params.range_offset.estimate:
         # unit rays, sensor origin to point, of the pairs' two points
         pq = np.concatenate([qi, tj])
         Dr = X[pq] - sensor_origins(T, fx.ps0.profile[pq], fx.ps0.alpha[pq])
@@ -1119,7 +1112,6 @@ def _solve(
     else:
         (A_s, b_s), parts_s, coarse_s = assemble(system.parts), system.parts, solver.coarse_profiles
     probes = probe_rng.choice([-1.0, 1.0], size=(len(b_s), nprobe)) if nprobe else np.zeros((len(b_s), 0))
-    held = False
     if system.offset is not None:
         # one more unknown beta (the offset's step) coupled to all poses: its Schur complement,
         # with A x1 = b and A y = C solved with one preconditioner
@@ -1138,12 +1130,9 @@ def _solve(
         schur = h_b + prior + damp - Cf_s @ y
         if schur > 4.0 * prior:
             beta = float((-e_b - prior * bias - Cf_s @ x1) / schur)
-            if abs(bias + beta) >= fx.bias_lim:
-                # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
-                # systematic error is 40 mm) is not a scanner bias but the trajectory's error
-                # taken for one: this step takes it back to 0 (with the poses' response to
-                # that), and it stays there
-                beta, held = -bias, True
+            # a range offset beyond 3 prior sigmas (90 mm by default; the LMS141's largest
+            # systematic error is 40 mm) is not a scanner bias but wrong pairs: held at the limit
+            beta = float(np.clip(bias + beta, -fx.bias_lim, fx.bias_lim) - bias)
         else:
             beta = 0.0  # the data barely see the offset (less than 3x the prior's information)
         x = x1 - beta * y
@@ -1158,7 +1147,7 @@ def _solve(
         x, Yp = xs[:, 0], xs[:, 1:]
     if knots is not None:
         x, Yp, probes = knots.expand(x), knots.expand(Yp), knots.expand(probes)
-    return _Step(x, Yp, probes, beta, bias, sinfo, held)
+    return _Step(x, Yp, probes, beta, bias, sinfo)
 
 
 def _estimate_sigmas(
@@ -1276,7 +1265,7 @@ def _correct(survey: Survey, params: SlamParams, progress: Progress | None = Non
 
     _report_unconstrained(s.pairs_per_profile, stamps_rel, params, report)
     T_out = _output_trajectory(s.T, c, T_in)
-    bias = _kept_range_offset(s.bias, s.offset_held_at, params.range_offset, report)
+    bias = _kept_range_offset(s.bias, fx.bias_lim, params.range_offset, report)
     out = _output_survey(survey, T_out, bias)
     report.wall_s["total"] = time.perf_counter() - t_start
     return SlamResult(out, report)
