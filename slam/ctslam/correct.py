@@ -132,6 +132,7 @@ class SlamReport:
     n_metascans: int
     n_targets: int = 0
     range_bias_m: float = 0.0
+    range_offset_lever: float | None = None
     metascan_stats: list[dict] = field(default_factory=list)
     metascans_unplaced: list[int] = field(default_factory=list)
     iterations: list[IterationStats] = field(default_factory=list)
@@ -661,6 +662,8 @@ class _IterationState:
     pairs_per_profile : (N,) pairs per profile of the last iteration.
     probe_rng : the random stream of the trace probes.
     T_normals : (N, 4, 4) the trajectory the normals were last estimated at (first the input's).
+    offset_on : whether the range offset is estimated (decided at the first iteration from its
+        lever, ``range_offset.min_lever``; None before).
     """
 
     T: np.ndarray
@@ -671,6 +674,7 @@ class _IterationState:
     pairs_per_profile: np.ndarray
     probe_rng: np.random.Generator
     T_normals: np.ndarray
+    offset_on: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -845,6 +849,8 @@ def _iteration(
         return None
     t0 = time.perf_counter()
     system = _system(X, s, fx, pairs, params)
+    if system.offset is not None and s.offset_on is None:
+        system = _decide_offset(system, s, params.range_offset, report)
     t_asm = time.perf_counter() - t0
     do_vce = params.prior.estimate and it >= params.prior.estimate_from
     nprobe = params.prior.probes if do_vce else 0
@@ -1061,7 +1067,7 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
         Xq, Xt = X[qi], X[tj]
     diag_d, rhs_d, off_ij, off_H = data_terms(Xq, Xt, pi, pj, w, N, params.pairs.metric, nq)
     offset = None
-    if params.range_offset.estimate:
+    if params.range_offset.estimate and s.offset_on is not False:
         # unit rays, sensor origin to point, of the pairs' two points
         pq = np.concatenate([qi, tj])
         Dr = X[pq] - sensor_origins(T, fx.ps0.profile[pq], fx.ps0.alpha[pq])
@@ -1079,6 +1085,34 @@ def _system(X: np.ndarray, s: _IterationState, fx: _SemiRigid, pairs: _Pairs, pa
         diag = diag + _damping(T, params.solver)
     parts = SystemParts(diag, sub, off_ij, off_H, rhs_d + rhs_s, sub2)
     return _System(parts, Xq, Xt, nq, sigma, int(len(off_ij)), offset)
+
+
+def _decide_offset(
+    system: _System, s: _IterationState, range_offset: RangeOffsetOptions, report: SlamReport
+) -> _System:
+    """At the first iteration: whether the range offset is estimated (sets ``s.offset_on`` and
+    ``report.range_offset_lever``); the system without the offset's terms if not.
+
+    The lever is the RMS over the pairs of g, the change of a pair's residual per metre of
+    offset (``h = sum w g^2`` with the pairs' one weight w = 1 / sigma^2). A residual that the
+    pairs carry systematically (mixed pixels at the same edges, normals of curved surfaces) moves
+    the estimate by about its size over the lever.
+    """
+    _, h, _ = system.offset
+    lever = float(np.sqrt(h * system.sigma**2 / max(len(system.Xq), 1)))
+    report.range_offset_lever = lever
+    s.offset_on = lever >= range_offset.min_lever
+    if s.offset_on:
+        return system
+    msg = (
+        f"the range offset is not estimated: its lever is {lever:.3f} m/m, below range_offset.min_lever="
+        f"{range_offset.min_lever:g} (the surfaces are seen from too few directions: a systematic pair residual of "
+        f"1 mm would move it by about {1e-3 / max(lever, 1e-9) * 1e3:.0f} mm); the corrected cloud keeps the measured "
+        f"ranges"
+    )
+    log.warning("ct-SLAM: %s", msg)
+    report.warnings.append(msg)
+    return replace(system, offset=None)
 
 
 def _damping(T: np.ndarray, solver: SolverOptions) -> np.ndarray:

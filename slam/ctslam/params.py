@@ -274,6 +274,15 @@ class RangeOffsetOptions(_Options):
         "it removed",
     )
     prior_m: float = Field(0.03, gt=0, description="standard deviation of its prior (centred on 0), m")
+    min_lever: float = Field(
+        0.05,
+        ge=0,
+        description="estimate it only if the first semi-rigid iteration's pairs see it with at least this lever: the "
+        "RMS over the pairs of how far one metre of offset moves a pair's residual (m/m; 0: always). A systematic "
+        "residual of e moves the estimate by about e / lever; surveys that view each surface from nearly one "
+        "direction (a scanner that does not roll) have a small lever (X 0.02-0.03, Multiline and Circle 0.08-0.09: "
+        "docs/ctslam-tuning.md, the offset's lever)",
+    )
 
 
 class SlamParams(_Options):

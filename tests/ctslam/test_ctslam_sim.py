@@ -220,6 +220,8 @@ def test_a_constant_range_offset_is_estimated_and_removed(sim):
     )
     res = correct(biased, PARAMS)
     assert res.report.range_bias_m == pytest.approx(0.02, abs=0.002)
+    # the rolling scanner sees the surfaces from many directions: the lever is well above the limit
+    assert res.report.range_offset_lever > 1.5 * PARAMS.range_offset.min_lever
     pos, _ = _errors(res.survey.trajectory, truth)
     assert pos.max() < 0.005, pos.max()
     ok = np.isfinite(P.ranges_m)
@@ -229,6 +231,23 @@ def test_a_constant_range_offset_is_estimated_and_removed(sim):
     off = correct(biased, PARAMS.with_overrides({"range_offset.estimate": False}))
     assert off.report.range_bias_m == 0.0
     np.testing.assert_array_equal(off.survey.profiles.ranges_m, biased.profiles.ranges_m)
+
+
+def test_a_range_offset_without_enough_lever_is_not_estimated(sim):
+    """Below ``range_offset.min_lever`` the offset stays 0 from the first iteration on, with a
+    warning, and the output keeps the measured ranges."""
+    survey, _ = sim
+    P = survey.profiles
+    biased = Survey(
+        dataclasses.replace(P, ranges_m=P.ranges_m + np.float32(0.02)), survey.trajectory, survey.per_beam_poses
+    )
+    # |g| = |n.(d_p - d_q)| <= 2 for unit rays and normals: no survey reaches a lever of 2.5
+    res = correct(biased, PARAMS.with_overrides({"range_offset.min_lever": 2.5, "solver.iterations": 2}))
+    assert 0.0 < res.report.range_offset_lever <= 2.0
+    assert [it.range_bias_m for it in res.report.iterations] == [0.0, 0.0]
+    assert res.report.range_bias_m == 0.0
+    assert any("range offset is not estimated: its lever" in w for w in res.report.warnings)
+    np.testing.assert_array_equal(res.survey.profiles.ranges_m, biased.profiles.ranges_m)
 
 
 def test_a_range_offset_beyond_its_limit_is_reported_and_not_applied(sim):
