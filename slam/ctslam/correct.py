@@ -1107,7 +1107,7 @@ def _decide_offset(
     msg = (
         f"the range offset is not estimated: its lever is {lever:.3f} m/m, below range_offset.min_lever="
         f"{range_offset.min_lever:g} (the surfaces are seen from too few directions: a systematic pair residual of "
-        f"1 mm would move it by about {1e-3 / max(lever, 1e-9) * 1e3:.0f} mm); the corrected cloud keeps the measured "
+        f"1 mm would move it by about {1.0 / max(lever, 1e-9):.0f} mm); the corrected cloud keeps the measured "
         f"ranges"
     )
     log.warning("ct-SLAM: %s", msg)
