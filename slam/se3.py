@@ -305,6 +305,7 @@ class SplinePoseInterpolator:
             q = q * sign[:, None]
         self._T0 = T[0]
         self._t0 = self.stamps_s[0]
+        self._pos = None  # the position part of the spline, built on first use
         # one spline of (x y z qx qy qz qw): the same coefficients as one spline per quantity, one
         # interval search per time
         self._spline = (
@@ -391,6 +392,18 @@ class SplinePoseInterpolator:
             for i in range(3):
                 dw[i] += col[i] * d[:, j]
         return V[:3], dw
+
+    def positions(self, t_s: np.ndarray) -> np.ndarray:
+        """(M, 3) interpolated positions at t_s (clamped to the span): the translation of
+        :meth:`poses`, the same numbers, without evaluating the rotation."""
+        t = np.atleast_1d(np.asarray(t_s, dtype=float))
+        if self._spline is None:
+            return np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy()
+        if self._pos is None:
+            from scipy.interpolate import PPoly
+
+            self._pos = PPoly(self._spline.c[:, :, :3], self._spline.x, extrapolate=self._spline.extrapolate)
+        return self._pos(np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0))
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(M, 4, 4) interpolated poses at t_s (clamped to the span)."""

@@ -17,6 +17,17 @@ from slam.errors import InputError
 
 
 def _frozen(a: np.ndarray, dtype=None) -> np.ndarray:
+    """A read-only array of ``a``: ``a`` itself when it is already a read-only array that owns its
+    data (another frozen field, a freshly read column), else a read-only copy. Sharing is safe
+    because neither side can write; it saves copying millions of points at every ``replace``."""
+    if (
+        isinstance(a, np.ndarray)
+        and type(a) is np.ndarray
+        and a.base is None
+        and not a.flags.writeable
+        and (dtype is None or a.dtype == np.dtype(dtype))
+    ):
+        return a
     a = np.array(a, dtype=dtype, copy=True)
     a.setflags(write=False)
     return a
@@ -234,7 +245,9 @@ class PointCloud:
     stamp_s: np.ndarray
 
     def __post_init__(self) -> None:
-        xyz = np.asarray(self.xyz_m, dtype=float).reshape(-1, 3)
+        xyz = np.asarray(self.xyz_m, dtype=float)
+        if xyz.ndim != 2 or xyz.shape[1:] != (3,):
+            xyz = xyz.reshape(-1, 3)
         n = len(xyz)
         for name in ("intensity", "profile", "beam", "stamp_s"):
             if np.asarray(getattr(self, name)).shape != (n,):

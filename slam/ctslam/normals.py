@@ -66,7 +66,8 @@ def estimate_normals(
         src = s_order[s_start[max(b - 1, 0)] : s_start[min(b + 2, nb)]]
         if len(src) == 0:
             continue
-        tree = cKDTree(src_xyz[src], leafsize=16, balanced_tree=False, compact_nodes=False)
+        src_pts = src_xyz[src]
+        tree = cKDTree(src_pts, leafsize=16, balanced_tree=False, compact_nodes=False)
         for c0 in range(qs, qe, chunk):
             qi = q_order[c0 : min(qe, c0 + chunk)]
             kk = min(k, len(src))
@@ -74,18 +75,20 @@ def estimate_normals(
             if kk == 1:
                 d, i = d[:, None], i[:, None]
             m = np.isfinite(d)
-            pts = src_xyz[src[np.where(m, i, 0)]]
+            pts = src_pts[np.where(m, i, 0)]
             cnt = m.sum(axis=1)
             w = m.astype(float)
             inv = 1.0 / np.maximum(cnt, 1)
             mean = np.einsum("pk,pki->pi", w, pts) * inv[:, None]
-            dlt = (pts - mean[:, None, :]) * w[:, :, None]
-            # the six entries of the covariance: products of columns are several times faster than
-            # one einsum over the (P, k, 3) blocks
-            cxx, cyy, czz = ((dlt[:, :, a] * dlt[:, :, a]).sum(axis=1) * inv for a in range(3))
-            cxy = (dlt[:, :, 0] * dlt[:, :, 1]).sum(axis=1) * inv
-            cxz = (dlt[:, :, 0] * dlt[:, :, 2]).sum(axis=1) * inv
-            cyz = (dlt[:, :, 1] * dlt[:, :, 2]).sum(axis=1) * inv
+            # the deviations coordinate first, (3, P, k): each product below reads two contiguous
+            # blocks; the six entries of the covariance as products of columns are several times
+            # faster than one einsum over the (P, k, 3) blocks
+            dlt = pts.transpose(2, 0, 1) - mean.T[:, :, None]
+            dlt *= w
+            cxx, cyy, czz = ((dlt[a] * dlt[a]).sum(axis=1) * inv for a in range(3))
+            cxy = (dlt[0] * dlt[1]).sum(axis=1) * inv
+            cxz = (dlt[0] * dlt[2]).sum(axis=1) * inv
+            cyz = (dlt[1] * dlt[2]).sum(axis=1) * inv
             lam, vec = symmetric3_smallest(cxx, cyy, czz, cxy, cxz, cyz)
             tot = lam.sum(axis=1)
             good = (cnt >= 5) & (tot > 0)

@@ -309,12 +309,23 @@ def _integer_column(p: Path, a: np.ndarray, name: str) -> np.ndarray:
             raise InputError(f"{p}: property {name!r} must hold integers")
     if a.size and (a.min() < np.iinfo(np.int32).min or a.max() > np.iinfo(np.int32).max):
         raise InputError(f"{p}: property {name!r} exceeds the int32 range")
-    return a.astype(np.int32)
+    return a.astype(np.int32, copy=False)
 
 
 def _xyz(p: Path, cols: dict[str, np.ndarray]) -> np.ndarray:
-    xyz = np.column_stack([_column(p, cols, c).astype(np.float64) for c in ("x", "y", "z")])
+    xyz = np.empty((len(_column(p, cols, "x")), 3))
+    for j, c in enumerate(("x", "y", "z")):
+        xyz[:, j] = _column(p, cols, c)
     return xyz
+
+
+def _read_only(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as ``dtype``, read-only; no copy when it already is one (the types keep it as it is)."""
+    a = np.asarray(a).astype(dtype, copy=False)
+    if a.base is not None:
+        a = a.copy()
+    a.setflags(write=False)
+    return a
 
 
 def write_cloud(path: Path | str, cloud: PointCloud) -> None:
@@ -357,7 +368,11 @@ def read_cloud(path: Path | str) -> PointCloud:
     if not np.all(np.isfinite(t)):
         raise InputError(f"{p}: NaN or infinite 'time' values")
     return PointCloud(
-        xyz_m=xyz, intensity=inten.astype(np.float32), profile=profile, beam=beam, stamp_s=t.astype(np.float64)
+        xyz_m=_read_only(xyz, np.float64),
+        intensity=_read_only(inten, np.float32),
+        profile=_read_only(profile, np.int32),
+        beam=_read_only(beam, np.int32),
+        stamp_s=_read_only(t, np.float64),
     )
 
 

@@ -276,18 +276,16 @@ def _cells(cloud, lay: _Layout, d: Path, N: int) -> tuple[np.ndarray, np.ndarray
 
 
 def _ranges(cloud, traj, lay: _Layout, row: np.ndarray) -> np.ndarray:
-    """(P,) range of every point: its distance to the sensor origin of the pose that built it."""
+    """(P,) range of every point: its distance to the sensor origin of the pose that built it
+    (the origin alone: a distance needs no rotation)."""
     N, P, per_beam = len(traj), len(cloud), lay.per_beam
     r = np.empty(P)
-    T_inv_all = se3.inv_T(traj.T_world_sensor) if N else np.zeros((0, 4, 4))
-    step = 1 << 18  # points per chunk: bounded memory for the (chunk, 4, 4) poses
+    origins = traj.T_world_sensor[:, :3, 3]
+    step = 1 << 18  # points per chunk: bounded memory for the temporaries
     # the same C2 spline that Survey.points_world used to build the points
     spline = se3.SplinePoseInterpolator(traj.stamps_s, traj.T_world_sensor) if per_beam and N > 1 else None
     for s in range(0, P, step):
         sl = slice(s, min(s + step, P))
-        if spline is not None:
-            Ti = se3.inv_T(spline.poses(cloud.stamp_s[sl]))
-        else:
-            Ti = T_inv_all[row[sl]]
-        r[sl] = np.linalg.norm(se3.transform_points(Ti, cloud.xyz_m[sl]), axis=1)
+        o = spline.positions(cloud.stamp_s[sl]) if spline is not None else origins[row[sl]]
+        r[sl] = np.linalg.norm(cloud.xyz_m[sl] - o, axis=1)
     return r

@@ -199,3 +199,36 @@ def test_point_twice_and_unsorted_cloud(tmp_path):
     )
     with pytest.raises(InputError, match=rf"cloud\.ply holds profile {c.profile[7]} beam {c.beam[7]} more than once"):
         read_survey(tmp_path / "s")
+
+
+def test_frozen_fields_are_shared_only_when_nobody_can_write(tmp_path):
+    from dataclasses import replace
+
+    from slam.io.ply import read_cloud, write_cloud
+    from slam.types import PointCloud
+
+    s = survey(5, per_beam=True)
+    pc = s.points_world()
+    # writable inputs are copied: the caller's later edits do not reach the cloud
+    xyz = pc.xyz_m.copy()
+    own = PointCloud(xyz, pc.intensity.copy(), pc.profile.copy(), pc.beam.copy(), pc.stamp_s.copy())
+    xyz[0] = 99.0
+    assert own.xyz_m[0, 0] != 99.0 and not own.xyz_m.flags.writeable
+    # a frozen field passes to a new object as it is (replace does not copy millions of points)
+    moved = replace(own, stamp_s=own.stamp_s + 1.0)
+    assert moved.xyz_m is own.xyz_m and moved.stamp_s is not own.stamp_s
+    # a read-only view of a writable array is copied
+    base = pc.xyz_m.copy()
+    view = base[:]
+    view.setflags(write=False)
+    viewed = replace(own, xyz_m=view)
+    base[0] = -5.0
+    assert viewed.xyz_m[0, 0] != -5.0
+    # the cloud read from a file is read-only and equal to what was written
+    write_cloud(tmp_path / "c.ply", own)
+    back = read_cloud(tmp_path / "c.ply")
+    for a, b in zip(
+        (back.xyz_m, back.intensity, back.profile, back.beam, back.stamp_s),
+        (own.xyz_m, own.intensity, own.profile, own.beam, own.stamp_s),
+    ):
+        assert not a.flags.writeable and a.dtype == b.dtype and np.array_equal(a, b)

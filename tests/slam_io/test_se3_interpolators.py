@@ -69,6 +69,15 @@ def test_rays_equal_poses_applied_to_the_directions():
     np.testing.assert_allclose(w, np.einsum("nij,nj->ni", T[:, :3, :3], d), atol=1e-13)
 
 
+def test_positions_are_the_translations_of_the_poses_bit_for_bit():
+    knots = np.linspace(0, 2, 60)
+    s = se3.SplinePoseInterpolator(knots, _screw(knots))
+    t = np.concatenate([[-1.0, 3.0], np.random.default_rng(2).uniform(0, 2, 500)])  # clamped ends too
+    assert np.array_equal(s.positions(t), s.poses(t)[:, :3, 3])
+    one = se3.SplinePoseInterpolator(knots[:1], _screw(knots[:1]))
+    assert np.array_equal(one.positions(t), one.poses(t)[:, :3, 3])
+
+
 def test_single_pose_and_two_poses():
     T = _screw(np.array([0.3, 0.5]))
     one = se3.SplinePoseInterpolator(np.array([0.3]), T[:1])
