@@ -25,8 +25,8 @@ def register(app: typer.Typer) -> None:
             None,
             "--preset",
             help="A tuned preset instead of the default configuration: circle, multiline, "
-            "multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine, NAME:paper (Table 1: k, l, "
-            "iterations as published) or a .toml file of overrides.",
+            "multiline-sine (wavenumber ~20), multiline-sine40, x-a, x-b, circle-sine, NAME:paper (the paper's "
+            "method, point-to-point, with Table 1's k, l and iterations) or a .toml file of overrides.",
         ),
         k: int | None = typer.Option(None, "--k", help="A metascan every k profiles."),
         l: int | None = typer.Option(None, "--l", help="Profiles per metascan (l >= k)."),

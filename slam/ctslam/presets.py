@@ -4,8 +4,9 @@ A preset file holds a ``description`` and up to two tables of overrides (nested 
 keys, as :meth:`SlamParams.with_overrides` takes them):
 
 - ``[recommended]``: the values tuned for one shape of trajectory error (``NAME``);
-- ``[paper]``: the paper's Table 1 values for the row group, k, l and iterations as published
-  with no early stop, everything else the default (``NAME:paper``).
+- ``[paper]``: the paper's method with its Table 1 values for the row group (``NAME:paper``):
+  point-to-point pairs (its Eq. 2), no range offset, a fixed first-order prior, k, l and
+  iterations as published with no early stop, none of the default's additions to the pair search.
 
 The built-in presets are ``presets/<name>.toml`` beside this module; a path to a ``.toml`` file
 of the same form (or of bare overrides, without the two tables) works wherever a name does. The

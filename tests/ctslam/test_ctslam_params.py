@@ -36,6 +36,8 @@ def test_presets_keep_the_paper_values():
             0.25,
         )
         assert (p.solver.convergence_m, p.solver.convergence_rad) == (0.0, 0.0)  # the paper's iterations, all of them
+        # the paper's method: point-to-point pairs (its Eq. 2), a fixed prior, no range offset
+        assert p.pairs.metric == "point" and not p.prior.estimate and not p.range_offset.estimate
     with pytest.raises(SlamError, match="unknown preset"):
         load_preset("spiral")
     with pytest.raises(SlamError, match="variant"):
