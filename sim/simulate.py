@@ -429,17 +429,19 @@ class _ChunkBeams:
 
 class _ScanParts:
     """The measurements of :func:`_scan` as the chunks are finished: ranges and intensities
-    (N, B), and per chunk the truth points of the valid beams with their profile, beam and
-    mixed-pixel flag."""
+    (N, B), and the truth points of the valid beams with their profile, beam and mixed-pixel flag,
+    written chunk after chunk into arrays sized for every beam (no list of parts to concatenate
+    at the end; the pages past the last valid beam are never touched)."""
 
     def __init__(self, N: int, B: int) -> None:
         self.B = B
         self.ranges = np.empty((N, B), np.float32)
         self.intens = np.empty((N, B), np.float32)
-        self.pts: list[np.ndarray] = []
-        self.prof: list[np.ndarray] = []
-        self.beam: list[np.ndarray] = []
-        self.mix: list[np.ndarray] = []
+        self.pts = np.empty((N * B, 3))
+        self.prof = np.empty(N * B, np.int32)
+        self.beam = np.empty(N * B, np.int32)
+        self.mix = np.empty(N * B, bool)
+        self.n = 0
         self.n_hit = self.n_dropped = 0
 
     def add(self, batch: lms141.ScanBatch, n0: int, n1: int, o: np.ndarray, d: np.ndarray) -> None:
@@ -450,25 +452,29 @@ class _ScanParts:
         self.intens[n0:n1] = batch.intensities
         r_true = batch.true_ranges_m.ravel()
         ok = np.flatnonzero(np.isfinite(r_true))
+        a, b = self.n, self.n + len(ok)
         o, d = o.reshape(-1, 3), d.reshape(-1, 3)
-        self.pts.append(np.take(o, ok, axis=0) + np.take(d, ok, axis=0) * np.take(r_true, ok)[:, None])
+        pts = self.pts[a:b]
+        np.take(d, ok, axis=0, out=pts)  # truth point = origin + direction x true range
+        pts *= np.take(r_true, ok)[:, None]
+        pts += np.take(o, ok, axis=0)
         nn, bb = np.divmod(ok, self.B)
-        self.prof.append((nn + n0).astype(np.int32))
-        self.beam.append(bb.astype(np.int32))
-        self.mix.append(np.take(batch.mixed.ravel(), ok))
+        self.prof[a:b] = nn + n0
+        self.beam[a:b] = bb
+        np.take(batch.mixed.ravel(), ok, out=self.mix[a:b])
+        self.n = b
 
     def result(self, T_first: np.ndarray) -> _Scan:
-        """The whole scan, the chunks' truth points concatenated."""
-        cat = lambda xs, dtype: np.concatenate(xs) if xs else np.empty(0, dtype)
-        pts = np.concatenate(self.pts) if self.pts else np.empty((0, 3))
+        """The whole scan."""
+        n = self.n
         return _Scan(
             self.ranges,
             self.intens,
             T_first,
-            pts,
-            cat(self.prof, np.int32),
-            cat(self.beam, np.int32),
-            cat(self.mix, bool),
+            self.pts[:n],
+            self.prof[:n],
+            self.beam[:n],
+            self.mix[:n],
             self.n_hit,
             self.n_dropped,
         )
