@@ -270,6 +270,9 @@ def main() -> None:
         help="sync without the whole-motion refinement (the standstills, end and stop fits only)",
     )
     a = ap.parse_args()
+    from eval.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as ctbench's own processes run (eval.allocator)
     work = a.work or Path(tempfile.mkdtemp(prefix="bench_cloud_"))
     work.mkdir(parents=True, exist_ok=True)
     print(f"bench_cloud: programs {a.programs}, time scale {a.time_scale}, datasets in {work}")

@@ -49,6 +49,9 @@ def main() -> None:
     ap.add_argument("--program", default="circle")
     ap.add_argument("--time-scale", type=float, default=1.0)
     args = ap.parse_args()
+    from eval.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as ctbench's own processes run (eval.allocator)
     print(f"load average before: {_load()}")
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from eval.allocator import release_freed_memory
 from eval.runspec import RunSpec, spec_hash
 from slam.errors import InputError, validation_message
 from slam.io.outdir import read_json, write_json
@@ -158,6 +159,7 @@ class _Stages:
             return folder
         if (folder / "stage.json").exists() and not self.force and not upstream_rebuilt:
             raise InputError(f"{folder} holds the output of another configuration; pass --force to replace it")
+        release_freed_memory()  # what the previous stage freed: the peak is one stage's, not the sum
         t0 = time.perf_counter()
         try:
             fn(folder)
