@@ -14,7 +14,9 @@ Rows: the paper's Table 1 shapes (none, linear, sinusoidal, on Circle, Multiline
 walks on all six axes at once on every program and simulation seed, and mixtures no issue names
 (several kinds and axes at once, errors that change character along the run). Each row carries
 its acceptance bounds (``ok`` / ``MISSED`` in the table); ``p95_ratio`` bounds the cloud p95
-against the same program's undistorted row on the same seed.
+against the same program's undistorted row on the same seed. The two X rows of Table 1 also run
+with the paper's method (``x-a:paper``, ``x-b:paper``), whose failure there the paper reports:
+``fails`` asks for a final position error of at least that share of the input's.
 
 Usage:
     .venv/bin/python benchmarks/bench_ctslam.py [--work DIR] [--rows ROW,...|GROUP] [--presets] [--lanes N]
@@ -91,6 +93,8 @@ def _rows() -> dict[str, Row]:
     rows["x/linear-x-0.5m-a-paper"] = Row(
         "x", ("linear:x:0.5",), None, {"fails": 0.5}, params="x-a:paper", expect_warning="linking them to the first"
     )
+    # and the paper's row b: metascans of 250 profiles that do not overlap, the cloud breaks
+    rows["x/linear-x-0.5m-b-paper"] = Row("x", ("linear:x:0.5",), None, {"fails": 0.5}, params="x-b:paper")
     for seed in (0, 1, 2):
         for prog in ("multiline", "circle", "x"):
             if seed:
@@ -348,6 +352,9 @@ def main() -> None:
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    from eval.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as ctbench's own processes run (eval.allocator)
     if a.list:
         for g, names in GROUPS.items():
             print(f"group {g}: {len(names)} rows")
