@@ -4,9 +4,10 @@ A preset file holds a ``description`` and up to two tables of overrides (nested 
 keys, as :meth:`SlamParams.with_overrides` takes them):
 
 - ``[recommended]``: the values tuned for one shape of trajectory error (``NAME``);
-- ``[paper]``: the paper's method with its Table 1 values for the row group (``NAME:paper``):
-  point-to-point pairs (its Eq. 2), no range offset, a fixed first-order prior, k, l and
-  iterations as published with no early stop, none of the default's additions to the pair search.
+- ``[paper]``: the paper's Table 1 values for the row group (k, l, iterations), over the paper's
+  method, which ``presets/_paper.toml`` holds once for all of them: point-to-point pairs (its
+  Eq. 2), no range offset, a fixed first-order prior, no early stop, none of the default's
+  additions to the pair search (``NAME:paper``).
 
 The built-in presets are ``presets/<name>.toml`` beside this module; a path to a ``.toml`` file
 of the same form (or of bare overrides, without the two tables) works wherever a name does. The
@@ -25,13 +26,15 @@ from slam.errors import InputError, SlamError, validation_message
 
 PRESET_DIR = Path(__file__).with_name("presets")
 VARIANTS = ("recommended", "paper")
+PAPER_METHOD = PRESET_DIR / "_paper.toml"
+"""The paper's method, under every ``[paper]`` table (not a preset of its own)."""
 TABLE1_ORDER = ("circle", "multiline", "multiline-sine", "multiline-sine40", "x-a", "x-b", "circle-sine")
 """The order presets are listed in messages (the Table 1 rows first)."""
 
 
 def preset_names() -> list[str]:
     """The built-in presets, Table 1's rows first."""
-    found = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+    found = sorted(p.stem for p in PRESET_DIR.glob("*.toml") if not p.stem.startswith("_"))
     return [n for n in TABLE1_ORDER if n in found] + [n for n in found if n not in TABLE1_ORDER]
 
 
@@ -91,7 +94,10 @@ def load_preset(name: str) -> SlamParams:
         where = str(path)
     if not isinstance(overrides, dict):
         raise InputError(f"{where}: must be a table of parameters")
+    base = SlamParams()
+    if variant == "paper":
+        base = base.with_overrides(_read(PAPER_METHOD)["paper"])
     try:
-        return SlamParams().with_overrides(overrides)
+        return base.with_overrides(overrides)
     except ValidationError as e:
         raise InputError(f"{where}: {validation_message(e)}") from None
