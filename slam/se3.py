@@ -312,6 +312,10 @@ class SplinePoseInterpolator:
             None if n == 1 else CubicSpline(self.stamps_s - self._t0, np.concatenate([T[:, :3, 3], q], 1), axis=0)
         )
 
+    def _local(self, t: np.ndarray) -> np.ndarray:
+        """Times (s) as the spline's abscissa: since the first stamp, clamped to the span."""
+        return np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0)
+
     def _eval(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (M,3) and flat rotation matrices (M,9) at t_s."""
         t = np.asarray(t_s, dtype=float)
@@ -320,7 +324,7 @@ class SplinePoseInterpolator:
                 np.broadcast_to(self._T0[:3, 3], (len(t), 3)).copy(),
                 np.broadcast_to(self._T0[:3, :3].reshape(9), (len(t), 9)).copy(),
             )
-        x = np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0)
+        x = self._local(t)
         v = self._spline(x)
         q = np.ascontiguousarray(v[:, 3:].T)
         R = np.empty((9, len(t)))  # entry-major: each entry written and read contiguously
@@ -335,7 +339,7 @@ class SplinePoseInterpolator:
             p, R = self._eval(t)
             return p, _rotate_rows(R, d[:, 0], d[:, 1], d[:, 2])
         # vectors in the sensor's x-y plane (a laser profile): the rotation's third column is not needed
-        v = self._spline(np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0))
+        v = self._spline(self._local(t))
         qx, qy, qz, qw = np.ascontiguousarray(v[:, 3:].T)
         s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
         out = np.empty((len(t), 3))
@@ -403,7 +407,7 @@ class SplinePoseInterpolator:
             from scipy.interpolate import PPoly
 
             self._pos = PPoly(self._spline.c[:, :, :3], self._spline.x, extrapolate=self._spline.extrapolate)
-        return self._pos(np.clip(t - self._t0, 0.0, self.stamps_s[-1] - self._t0))
+        return self._pos(self._local(t))
 
     def poses(self, t_s: np.ndarray) -> np.ndarray:
         """(M, 4, 4) interpolated poses at t_s (clamped to the span)."""

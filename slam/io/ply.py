@@ -313,9 +313,9 @@ def _integer_column(p: Path, a: np.ndarray, name: str) -> np.ndarray:
 
 
 def _xyz(p: Path, cols: dict[str, np.ndarray]) -> np.ndarray:
-    xyz = np.empty((len(_column(p, cols, "x")), 3))
-    for j, c in enumerate(("x", "y", "z")):
-        xyz[:, j] = _column(p, cols, c)
+    x, y, z = (_column(p, cols, c) for c in ("x", "y", "z"))
+    xyz = np.empty((len(x), 3))
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = x, y, z
     return xyz
 
 
